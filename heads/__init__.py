@@ -1,0 +1,1 @@
+"""Doppelgangers++ classifier heads and the pair-score vote rules."""

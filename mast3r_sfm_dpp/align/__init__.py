@@ -1,0 +1,1 @@
+"""Coarse-to-fine sparse global alignment, one connected component at a time."""

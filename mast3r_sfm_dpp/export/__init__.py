@@ -1,0 +1,1 @@
+"""Exporters: PLY point clouds, COLMAP sparse models, GLB scenes, reports."""

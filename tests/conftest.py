@@ -1,0 +1,60 @@
+"""Shared fixtures: where the reference set and the photo sets live.
+
+The reference set defaults to ``../shared/reference`` beside the repository and can be replaced
+with ``MAST3R_REFERENCE_DIR`` (same layout, driven by its ``manifest.json``). Photo sets default to
+``../shared/data`` (``MAST3R_DATA_DIR``). Tests that need them skip with a reason when absent.
+"""
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import pytest
+import torch
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def reference_dir() -> Path:
+    return Path(os.environ.get("MAST3R_REFERENCE_DIR", REPO.parent / "shared" / "reference"))
+
+
+def data_dir() -> Path:
+    return Path(os.environ.get("MAST3R_DATA_DIR", REPO.parent / "shared" / "data"))
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _float32_everywhere():
+    torch.backends.cuda.matmul.allow_tf32 = False
+    torch.backends.cudnn.allow_tf32 = False
+    yield
+
+
+@pytest.fixture(scope="session")
+def reference() -> Path:
+    root = reference_dir()
+    if not (root / "manifest.json").is_file():
+        pytest.skip(f"reference set not found at {root} (set MAST3R_REFERENCE_DIR)")
+    return root
+
+
+@pytest.fixture(scope="session")
+def manifest(reference) -> dict:
+    return json.loads((reference / "manifest.json").read_text())
+
+
+@pytest.fixture(scope="session")
+def tiny_checkpoint(reference, manifest) -> Path:
+    path = reference / manifest["checkpoint"]
+    if not path.is_file():
+        pytest.skip(f"reference checkpoint {path} missing")
+    return path
+
+
+@pytest.fixture(scope="session")
+def photo_sets() -> Path:
+    root = data_dir()
+    if not root.is_dir():
+        pytest.skip(f"photo sets not found at {root} (set MAST3R_DATA_DIR)")
+    return root
