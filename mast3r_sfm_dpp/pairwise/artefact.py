@@ -29,8 +29,9 @@ key                shape / dtype       meaning
 
 Geometry keys (``pts_*``, ``conf_*``, matches) are absent when only scores were computed
 (``meta['has_geometry'] = false``), e.g. for pairs the classifier dropped. Point maps are stored
-as float16 unless the producer asked for float32 (``meta['precision']``); at 512x384 with the
-default stride 8 a pair takes about 3.3 MB in float16 (6.5 MB in float32) plus ~20 bytes/match.
+as float16 unless the producer asked for float32; confidences as float32. At 512x384 with the
+default stride 8 a pair with geometry takes about 4.0 MB (float16 points; 6.4 MB with float32
+points) plus 20 bytes per match; a score-only pair about 1 KB.
 
 Conventions: OpenCV camera frame (x right, y down, z forward); pixel ``(x, y)`` has its centre at
 integer coordinates.

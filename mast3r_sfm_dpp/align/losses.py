@@ -1,0 +1,82 @@
+"""Robust kernels and the two match losses (coarse 3D, fine 2D), vectorised over flat match tensors."""
+from __future__ import annotations
+
+import torch
+
+from mast3r_sfm_dpp.align.matches import MatchSet
+from mast3r_sfm_dpp.align.model import MIN_DEPTH, Cameras, SceneModel, lift, project
+
+
+def gamma_loss(r: torch.Tensor, gamma: float) -> torch.Tensor:
+    """The official "gamma loss" ``(r + r0)^g - r0^g`` with ``r0 = (1/g)^(1/(g-1))`` (slope 1 at 0);
+    ``g = 1`` is plain L1."""
+    if gamma == 1.0:
+        return r
+    r0 = (1.0 / gamma) ** (1.0 / (gamma - 1.0))
+    return (r + r0) ** gamma - r0**gamma
+
+
+def robust(r: torch.Tensor, kind: str, scale: float) -> torch.Tensor:
+    """Robust kernel of non-negative residuals ``r``, all with ``rho(r) ~ r^2 / 2`` near 0 for scale 1.
+
+    * ``cauchy``: ``c^2/2 log(1 + (r/c)^2)`` -- influence decays as ``1/r``;
+    * ``geman-mcclure``: ``(r^2/2) / (1 + (r/c)^2)`` -- redescending faster, influence ``~1/r^3``;
+    * ``l1``: ``r``; ``gamma-<g>``: :func:`gamma_loss` (scale ignored).
+    """
+    if kind == "cauchy":
+        return 0.5 * scale**2 * torch.log1p((r / scale) ** 2)
+    if kind == "geman-mcclure":
+        return 0.5 * r**2 / (1.0 + (r / scale) ** 2)
+    if kind == "l1":
+        return r
+    if kind.startswith("gamma-"):
+        return gamma_loss(r, float(kind[len("gamma-"):]))
+    raise ValueError(f"unknown robust kernel {kind!r} (cauchy, geman-mcclure, l1, gamma-<g>)")
+
+
+def _lifts(cams: Cameras, m: MatchSet) -> tuple[torch.Tensor, ...]:
+    """World points and depths of both sides of every match."""
+    xa, da = lift(cams, m.img_a, m.anchor_a, m.offset_a, m.uv_a)
+    xb, db = lift(cams, m.img_b, m.anchor_b, m.offset_b, m.uv_b)
+    return xa, xb, da, db
+
+
+def coarse_residuals(cams: Cameras, m: MatchSet) -> torch.Tensor:
+    """(M,) 3D distance between the two lifts of every match divided by their mean current depth.
+
+    Dividing by the *current* depths makes every residual invariant to scaling the cameras' depths:
+    a plain 3D distance can always be lowered by shrinking the non-fixed cameras, which biases the
+    optimum towards a smaller scene as soon as the matches are noisy.
+    """
+    xa, xb, da, db = _lifts(cams, m)
+    return 2.0 * torch.linalg.vector_norm(xa - xb, dim=-1) / (da + db).clamp_min(MIN_DEPTH)
+
+
+def coarse_loss(cams: Cameras, m: MatchSet, kind: str, scale: float) -> torch.Tensor:
+    """Confidence-weighted mean of the robust 3D matching residuals."""
+    return (m.conf * robust(coarse_residuals(cams, m), kind, scale)).sum() / m.conf.sum()
+
+
+def reprojection_residuals(cams: Cameras, m: MatchSet) -> tuple[torch.Tensor, torch.Tensor]:
+    """(M,) pixel distances: b's lift reprojected into a against ``uv_a``, and a's into b against ``uv_b``."""
+    xa, xb, _, _ = _lifts(cams, m)
+    ea = torch.linalg.vector_norm(project(cams, m.img_a, xb) - m.uv_a, dim=-1)
+    eb = torch.linalg.vector_norm(project(cams, m.img_b, xa) - m.uv_b, dim=-1)
+    return ea, eb
+
+
+def fine_loss(cams: Cameras, m: MatchSet, gamma: float) -> torch.Tensor:
+    """Confidence-weighted mean of ``rho_gamma`` of both reprojection errors of every match (px)."""
+    ea, eb = reprojection_residuals(cams, m)
+    return (m.conf * (gamma_loss(ea, gamma) + gamma_loss(eb, gamma))).sum() / (2 * m.conf.sum())
+
+
+def prior_loss(model: SceneModel, focal_sigma: float, pp_sigma: float, depth_sigma: float | None) -> torch.Tensor:
+    """Gaussian priors of the fine stage: log focals and principal points around their initial values,
+    and (when ``depth_sigma`` is given) relative anchor depths around the canonical ones; each term is a
+    mean over its parameters, so one sigma deviation costs about one unit of the data term."""
+    loss = (((model.log_focal - model.log_focal0) / focal_sigma) ** 2).mean()
+    loss = loss + (((model.pp - model.pp_init) / pp_sigma) ** 2).sum(-1).mean()
+    if depth_sigma is not None:
+        loss = loss + (((model.depth - model.depth0) / (model.depth0 * depth_sigma)) ** 2).mean()
+    return loss

@@ -1,0 +1,30 @@
+"""Options shared by several sub-commands (one definition each, so help texts agree)."""
+from __future__ import annotations
+
+import argparse
+
+from heads.vote import DEFAULT_TAU
+from mast3r_sfm_dpp.network import DEFAULT_WEIGHTS
+
+
+def add_weights_option(p: argparse.ArgumentParser, default: str = DEFAULT_WEIGHTS) -> None:
+    p.add_argument("--weights", default=default,
+                   help="weights file or known name (dgpp, dgpp-dg, mast3r); known names are downloaded into the "
+                        f"cache on first use (default: {default})")
+
+
+def add_tau_option(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--tau", type=float, default=DEFAULT_TAU,
+                   help=f"keep a pair iff its doppelganger score >= tau; higher tau = stricter (default {DEFAULT_TAU})")
+
+
+def add_device_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--device", default=None, help="cuda, mps or cpu (default: the best available)")
+    p.add_argument("--batch-size", type=int, default=4, help="pairs per decoder call (default 4)")
+    p.add_argument("--autocast", choices=("bf16", "fp16"), default=None,
+                   help="CUDA only: reduced-precision encoder/decoder; classifier heads stay float32")
+
+
+def add_vote_option(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--vote", choices=("four", "two"), default="four",
+                   help="four: both pair orders x both heads (paper, default); two: one order (official MASt3R-SfM)")
