@@ -64,6 +64,14 @@ class ModelConfig:
     """Training image size (informational; any multiple of 16 works)."""
 
     def __post_init__(self) -> None:
+        for f in fields(self):
+            value = getattr(self, f.name)
+            kind = _FIELD_TYPES[f.name]
+            ok = (isinstance(value, kind) and not (kind is int and isinstance(value, bool))) or (
+                f.name == "desc_conf_mode" and value is None) or (kind is float and isinstance(value, int)
+                                                                  and not isinstance(value, bool))
+            if not ok:
+                raise ConfigError(f"{f.name}={value!r} must be of type {kind.__name__}")
         if self.dec_depth <= 9:
             raise ConfigError(f"dec_depth must be > 9 for the DPT head, got {self.dec_depth}")
         for name in ("enc", "dec"):
@@ -173,6 +181,13 @@ class ModelConfig:
             parts.append("add_dg_pred_head=True")
         return "AsymmetricMASt3R(" + ", ".join(parts) + ")"
 
+
+_FIELD_TYPES = {
+    "enc_embed_dim": int, "enc_depth": int, "enc_num_heads": int, "dec_embed_dim": int, "dec_depth": int,
+    "dec_num_heads": int, "patch_size": int, "mlp_ratio": float, "rope_base": float, "desc_dim": int,
+    "two_confs": bool, "depth_mode": tuple, "conf_mode": tuple, "desc_conf_mode": tuple, "add_dg_pred_head": bool,
+    "norm_im2_in_dec": bool, "img_size": tuple,
+}
 
 _IGNORED_KWARGS = {"freeze", "landscape_only", "patch_embed_cls", "mask_ratio", "img_size_dg"}
 

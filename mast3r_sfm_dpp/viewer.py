@@ -29,6 +29,7 @@ import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -37,9 +38,12 @@ from mast3r_sfm_dpp.export import colmap_model
 from mast3r_sfm_dpp.export.cameras import FRUSTUM_EDGES, default_frustum_depth, frustum_vertices, read_cameras
 from mast3r_sfm_dpp.export.layout import OutputLayout
 from mast3r_sfm_dpp.export.ply import PointCloud, read_ply
-from mast3r_sfm_dpp.graph import EdgeRecord, SceneGraphRecord
+from mast3r_sfm_dpp.graph import DEFAULT_TAU, EdgeRecord, FilteredGraph, SceneGraphRecord, filter_graph
 from mast3r_sfm_dpp.pairwise.artefact import atomic_write_bytes
-from mast3r_sfm_dpp.scene import RegisteredImage
+from mast3r_sfm_dpp.scene import AlignedComponent, Reconstruction, RegisteredImage, SparsePoints
+
+if TYPE_CHECKING:
+    from mast3r_sfm_dpp.synthetic import SyntheticConfig, SyntheticScene
 
 log = logging.getLogger(__name__)
 
@@ -294,29 +298,26 @@ def build_figure(scene: ViewerScene, max_points: int = DEFAULT_MAX_POINTS, seed:
     """The plotly figure of ``scene`` (see the module docstring)."""
     go, make_subplots = _plotly()
     panels = (["histogram"] if scene.edges else []) + (["geo"] if scene.geo else [])
-    if panels:
-        specs = [[{"type": "scene", "rowspan": len(panels)}, {"type": "xy"}]] + [[None, {"type": "xy"}]] * (len(panels) - 1)
-        fig = make_subplots(rows=len(panels), cols=2, specs=specs, column_widths=[0.72, 0.28],
-                            horizontal_spacing=0.06, vertical_spacing=0.14,
-                            subplot_titles=[None] + [_PANEL_TITLES[p] for p in panels])
+    if panels:  # the 3D scene on the left, up to two 2D panels stacked on the right
+        specs = [[{"type": "scene", "rowspan": 2}, {"type": "xy"}], [None, {"type": "xy"} if len(panels) > 1 else None]]
+        fig = make_subplots(rows=2, cols=2, specs=specs, column_widths=[0.74, 0.26], horizontal_spacing=0.07,
+                            vertical_spacing=0.16, subplot_titles=[_PANEL_TITLES[p] for p in panels])
     else:
         fig = make_subplots(rows=1, cols=1, specs=[[{"type": "scene"}]])
     offsets = component_offsets(scene.components, side_by_side)
     clouds = _split_points(scene.components, max_points, seed)
     centres: dict[str, np.ndarray] = {}
-    all_xyz = [c.xyz + o for c, o in zip(clouds, offsets)]
     for k, (comp, cloud, offset) in enumerate(zip(scene.components, clouds, offsets)):
         colour = COMPONENT_COLOURS[k % len(COMPONENT_COLOURS)]
         comp_centres = np.array([im.center for im in comp.images]).reshape(-1, 3) + offset
         centres.update({im.name: c for im, c in zip(comp.images, comp_centres)})
-        all_xyz.append(comp_centres)
         _add_component(fig, go, comp, cloud, offset, comp_centres, colour)
     if scene.edges:
         _add_edges(fig, go, scene, centres)
         _add_histogram(fig, go, scene, row=1 + panels.index("histogram"))
     if scene.geo:
         _add_geo(fig, go, scene, centres, row=1 + panels.index("geo"))
-    _layout(fig, scene, np.vstack(all_xyz) if all_xyz else np.zeros((0, 3)), side_by_side)
+    _layout(fig, scene, side_by_side, legend_below=len(panels) == 1)
     return fig
 
 
@@ -422,7 +423,7 @@ def _add_geo(fig, go, scene: ViewerScene, centres: dict[str, np.ndarray], row: i
 
 
 def _view_direction(scene: ViewerScene) -> tuple[np.ndarray, np.ndarray]:
-    """(up, eye) unit vectors: up = mean camera up (-y of the OpenCV frame), eye behind-above camera 0."""
+    """(up, eye) unit vectors: up = mean camera up (-y of the OpenCV frame), eye above and behind camera 0."""
     images = [im for c in scene.components for im in c.images]
     if not images:
         return np.array([0.0, -1, 0]), np.array([1.0, -1, 1]) / math.sqrt(3)
@@ -431,11 +432,11 @@ def _view_direction(scene: ViewerScene) -> tuple[np.ndarray, np.ndarray]:
     up = up / np.linalg.norm(up) if np.linalg.norm(up) > 1e-6 else np.array([0.0, -1, 0])
     back = -rot[0, :, 2] + (rot[0, :, 2] @ up) * up
     back = back / np.linalg.norm(back) if np.linalg.norm(back) > 1e-6 else np.cross(up, [1.0, 0, 0])
-    eye = back + 0.6 * up
+    eye = 0.6 * back + up  # about 60 degrees above the horizon
     return up, eye / np.linalg.norm(eye)
 
 
-def _layout(fig, scene: ViewerScene, xyz: np.ndarray, side_by_side: bool) -> None:
+def _layout(fig, scene: ViewerScene, side_by_side: bool, legend_below: bool) -> None:
     up, eye = _view_direction(scene)
     n_images = sum(len(c.images) for c in scene.components)
     subtitle = [f"{len(scene.components)} component(s), {n_images} registered image(s)"]
@@ -449,9 +450,9 @@ def _layout(fig, scene: ViewerScene, xyz: np.ndarray, side_by_side: bool) -> Non
     axis = dict(showbackground=False, showspikes=False, title=dict(text=""))
     fig.update_layout(
         title=dict(text=f"{scene.title}<br><sup>{'; '.join(subtitle)}</sup>", x=0.01),
-        height=820, margin=dict(l=10, r=10, t=70, b=10), legend=dict(itemsizing="constant"),
+        height=820, margin=dict(l=10, r=10, t=70, b=10), legend=dict(itemsizing="constant", **(dict(x=0.77, y=0.42, yanchor="top") if legend_below else {})),
         scene=dict(aspectmode="data", xaxis=axis, yaxis=axis, zaxis=axis, dragmode="orbit",
-                   camera=dict(up=dict(zip("xyz", up.tolist())), eye=dict(zip("xyz", (2.4 * eye).tolist())))),
+                   camera=dict(up=dict(zip("xyz", up.tolist())), eye=dict(zip("xyz", (2.2 * eye).tolist())))),
         template="plotly_white")
     if scene.unregistered:
         lines = [f"{name}: {why}" for name, why in sorted(scene.unregistered.items())[:12]]
@@ -569,3 +570,89 @@ def render_in_browser(html_path: Path, screenshot: Path | None = None, browser: 
         finally:
             context.close()
     return BrowserResult(errors, requests, ready, box)
+
+
+# ---------------------------------------------------------------------------------------------- demo
+def demo_scene_config() -> SyntheticConfig:
+    """The synthetic doppelganger scene of :func:`write_demo`: two 8-camera arcs (two components) in the
+    box room, one isolated image and four doppelganger edges (score 0.1) among true edges (score 0.95)."""
+    from mast3r_sfm_dpp.synthetic import SyntheticConfig
+
+    return SyntheticConfig(n_images=8, width=160, height=120, components=2, doppelgangers=4, isolated_image=True,
+                           graph="swin-2-noncyclic")
+
+
+def truth_reconstruction(scene: SyntheticScene, graph: FilteredGraph, match_step: int = 4) -> Reconstruction:
+    """The reconstruction a perfect aligner would return for ``graph``'s components of a synthetic scene.
+
+    True poses, intrinsics and depths; depth confidence ``conf_ii`` of one of the image's kept pairs;
+    sparse points = every ``match_step``-th match of each kept pair, lifted with the true depth of image i
+    and observed in both images.
+    """
+    index = {n: k for k, n in enumerate(scene.names)}
+    components = []
+    for k, names in enumerate(graph.components):
+        arts = [scene.artefacts[e] for e in graph.component_edges(k)]
+        conf = {}
+        for art in arts:
+            conf.setdefault(art.image_i, art.geometry["conf_ii"])
+            conf.setdefault(art.image_j, art.geometry["conf_jj"])
+        images = []
+        for name in names:
+            i, meta = index[name], scene.images[name]
+            K = scene.K[i]
+            images.append(RegisteredImage(
+                name=name, cam2world=scene.cam2world[i], K=K, size=tuple(meta.size),
+                K_orig=None if meta.to_orig is None else meta.to_orig @ K, orig_size=meta.orig_size,
+                depth=scene.depth[i].astype(np.float32), depth_conf=np.asarray(conf[name], np.float32),
+                colors=meta.colors))
+        local = {n: j for j, n in enumerate(names)}
+        xyz, rgb, observations = [], [], []
+        for art in arts:
+            image = images[local[art.image_i]]
+            xy_i, xy_j = art.geometry["xy_i"][::match_step], art.geometry["xy_j"][::match_step]
+            points = image.dense_points()[xy_i[:, 1], xy_i[:, 0]]
+            xyz.append(points)
+            rgb.append(image.colors[xy_i[:, 1], xy_i[:, 0]])
+            observations += [[(local[art.image_i], float(a[0]), float(a[1])), (local[art.image_j], float(b[0]), float(b[1]))]
+                             for a, b in zip(xy_i, xy_j)]
+        sparse = SparsePoints(np.concatenate(xyz).astype(np.float32), np.concatenate(rgb), observations)
+        components.append(AlignedComponent(images, sparse, edges=[(a.image_i, a.image_j) for a in arts],
+                                           stats={"source": "synthetic ground truth"}))
+    return Reconstruction(components, dict(graph.isolated))
+
+
+def _hide_ceiling(recon: Reconstruction, scene: SyntheticScene, ceiling_y: float) -> None:
+    """Zero the confidence of the pixels that truly see the ceiling (world ``y <= ceiling_y``; y points
+    down), so that a view from above shows the cameras inside the room."""
+    index = {n: k for k, n in enumerate(scene.names)}
+    for image in (im for comp in recon.components for im in comp.images):
+        k = index[image.name]
+        truth = RegisteredImage(image.name, scene.cam2world[k], scene.K[k], image.size, depth=scene.depth[k])
+        ceiling = truth.dense_points()[..., 1] <= ceiling_y
+        image.depth_conf = np.where(ceiling, 0.0, image.depth_conf).astype(np.float32)
+
+
+def write_demo(out: Path, config: SyntheticConfig | None = None, align: bool = False, tau: float = DEFAULT_TAU,
+               max_points: int = DEFAULT_MAX_POINTS) -> Path:
+    """Export a synthetic doppelganger scene (:func:`demo_scene_config`) into ``out`` and write its viewer.
+
+    The scene graph is filtered at ``tau``; components are the ground truth (:func:`truth_reconstruction`)
+    or, with ``align``, aligned from the pair artefacts by :func:`mast3r_sfm_dpp.align.component.align_scene`
+    (minutes on a CPU). Returns the path of ``viewer.html``.
+    """
+    from mast3r_sfm_dpp.export.writer import export_reconstruction
+    from mast3r_sfm_dpp.synthetic import make_scene
+
+    config = config or demo_scene_config()
+    scene = make_scene(config)
+    graph = filter_graph(scene.artefacts, tau, images=scene.names)
+    if align:
+        from mast3r_sfm_dpp.align.component import align_scene
+
+        recon = align_scene(scene.artefacts, scene.images, graph=graph)
+    else:
+        recon = truth_reconstruction(scene, graph)
+    _hide_ceiling(recon, scene, ceiling_y=-0.499 * config.room[1] * config.scale)
+    export_reconstruction(recon, out, graph.record, viewer=False)
+    return write_viewer(out, max_points=max_points)
