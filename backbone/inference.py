@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
-from collections.abc import Hashable, Iterable, Iterator, Mapping, Sequence
+from collections.abc import Callable, Hashable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from types import MappingProxyType
 from typing import Any
@@ -109,18 +109,19 @@ class PairResult:
     """(2 orders, 2 heads, 2 classes) float32 DG logits: order 0 = i->j, 1 = j->i; head 0 = head3
     (branch 1), 1 = head4 (branch 2); class 1 = same surface. ``None`` without DG heads."""
     geometry: PairGeometry | None = None
-    """The four views' 3D/descriptor outputs, only when asked for (``geometry=True``)."""
+    """The four views' 3D/descriptor outputs, only when asked for (``geometry``)."""
     tokens: PairTokens | None = None
     """Per-order head-input token lists, only when asked for (``tokens=True``)."""
 
 
 @dataclass(frozen=True)
-class _Rows:
-    """Raw per-row outputs of one decoder call (rows = ordered pairs ``(a, b)``)."""
+class _Call:
+    """Outputs of one decoder call over ``rows`` (row indices of a chunk), on the compute device."""
 
+    rows: list[int]
     logits: torch.Tensor | None  # (R, 2 heads, 2)
-    views: tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]] | None  # head-1 / head-2 outputs, (R, ...)
-    lists: tuple[list[torch.Tensor], list[torch.Tensor]] | None  # branch lists, entries (R, N, C)
+    lists: tuple[list[torch.Tensor], list[torch.Tensor]]  # branch lists, entries (R, N, C)
+    shapes: tuple[tuple[int, int], tuple[int, int]]  # (H, W) of view 1 and view 2
 
 
 class PairInference:
@@ -132,7 +133,8 @@ class PairInference:
         batch_size: images per encoder call and unordered pairs per decoder call (each pair gives
             two rows, one per order). Default 4.
         autocast_dtype: ``torch.bfloat16`` / ``torch.float16`` runs the encoder and decoders under
-            CUDA autocast (the heads always run in float32); ``None`` (default) = float32 everywhere.
+            autocast (the heads always run in float32); ``None`` (default) = float32 everywhere. Meant
+            for CUDA; CPU bf16 autocast also works but is only faster on CPUs with bf16 units.
         output_device: where returned tensors live (default CPU); encodings stay on ``device``.
         progress: show tqdm progress bars (default True).
     """
@@ -143,11 +145,8 @@ class PairInference:
         self.device = torch.device(device) if device is not None else default_device()
         if batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
-        if autocast_dtype is not None:
-            if autocast_dtype not in AUTOCAST_DTYPES:
-                raise ValueError(f"autocast_dtype must be one of {AUTOCAST_DTYPES} or None, got {autocast_dtype}")
-            if self.device.type != "cuda":
-                raise ValueError(f"autocast is only supported on CUDA (device is {self.device})")
+        if autocast_dtype is not None and autocast_dtype not in AUTOCAST_DTYPES:
+            raise ValueError(f"autocast_dtype must be one of {AUTOCAST_DTYPES} or None, got {autocast_dtype}")
         self.model = model.to(self.device).eval()
         self.batch_size = batch_size
         self.autocast_dtype = autocast_dtype
@@ -195,22 +194,27 @@ class PairInference:
         return tokens.float(), pos
 
     # ------------------------------------------------------------------ pairs
-    def run_pairs(self, pairs: Sequence[tuple[ImageId, ImageId]], geometry: bool = False,
+    def run_pairs(self, pairs: Sequence[tuple[ImageId, ImageId]],
+                  geometry: bool | Callable[[torch.Tensor | None], bool] = False,
                   tokens: bool = False) -> list[PairResult]:
         """Results for ``pairs`` (unordered ``(i, j)``, both images encoded), in the given order.
 
-        ``geometry=True`` also runs the 3D/descriptor heads on the four views; ``tokens=True`` returns
-        the head-input token lists. See :meth:`iter_pairs` to stream results instead.
+        ``geometry=True`` also runs the 3D/descriptor heads on the four views (a callable decides per
+        pair from its logits, see :meth:`iter_pairs`); ``tokens=True`` returns the head-input token
+        lists. See :meth:`iter_pairs` to stream results instead.
         """
         results = {}
         for res in self.iter_pairs(pairs, geometry=geometry, tokens=tokens):
             results.setdefault((res.i, res.j), []).append(res)
         return [results[(i, j)].pop() for i, j in pairs]
 
-    def iter_pairs(self, pairs: Iterable[tuple[ImageId, ImageId]], geometry: bool = False,
+    def iter_pairs(self, pairs: Iterable[tuple[ImageId, ImageId]],
+                   geometry: bool | Callable[[torch.Tensor | None], bool] = False,
                    tokens: bool = False) -> Iterator[PairResult]:
         """Yield a :class:`PairResult` per pair as its batch completes (grouped by image shapes, so not
-        necessarily in input order). Arguments as in :meth:`run_pairs`."""
+        necessarily in input order). Arguments as in :meth:`run_pairs`; ``geometry`` may also be a
+        per-pair decision taking the pair's (2, 2, 2) logits (``None`` without DG heads), so that the
+        3D/descriptor heads run only for, e.g., the pairs the classifier keeps."""
         pairs = list(pairs)
         groups: dict[tuple, list[tuple[ImageId, ImageId, bool]]] = {}
         for i, j in pairs:
@@ -232,57 +236,71 @@ class PairInference:
         except KeyError:
             raise KeyError(f"image {key!r} has not been encoded; call encode_images first") from None
 
-    def _run_chunk(self, chunk: list[tuple[ImageId, ImageId, bool]], geometry: bool, tokens: bool
-                   ) -> Iterator[PairResult]:
+    def _run_chunk(self, chunk: list[tuple[ImageId, ImageId, bool]],
+                   geometry: bool | Callable[[torch.Tensor | None], bool], tokens: bool) -> Iterator[PairResult]:
+        """Pairs of one shape group. Row ``k`` is pass a->b of oriented pair ``k``, row ``n + k`` pass b->a."""
+        n = len(chunk)
         oriented = [(j, i) if flip else (i, j) for i, j, flip in chunk]
-        forward = oriented
-        backward = [(b, a) for a, b in oriented]
-        n = len(oriented)
-        if self._encodings[oriented[0][0]].shape == self._encodings[oriented[0][1]].shape:
-            both = self._decode_rows(forward + backward, geometry, tokens)
-            fwd, bwd = _take(both, slice(0, n)), _take(both, slice(n, 2 * n))
-        else:
-            fwd, bwd = self._decode_rows(forward, geometry, tokens), self._decode_rows(backward, geometry, tokens)
+        rows = oriented + [(b, a) for a, b in oriented]
+        same_shape = self._encodings[rows[0][0]].shape == self._encodings[rows[0][1]].shape
+        row_sets = [list(range(2 * n))] if same_shape else [list(range(n)), list(range(n, 2 * n))]
+        calls = [self._decode(rows, r) for r in row_sets]
+        at = {r: (call, p) for call in calls for p, r in enumerate(call.rows)}  # row -> (call, position)
+
+        def pass_rows(k: int, flip: bool) -> tuple[int, int]:  # rows of passes i->j and j->i
+            return (n + k, k) if flip else (k, n + k)
+
+        logits = []
+        for k, (_, _, flip) in enumerate(chunk):
+            if calls[0].logits is None:
+                logits.append(None)
+                continue
+            logits.append(self._export(torch.stack([at[r][0].logits[at[r][1]] for r in pass_rows(k, flip)])))
+        wanted = [geometry(lg) if callable(geometry) else bool(geometry) for lg in logits]
+        views: dict[int, tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]] = {}
+        for call in calls:
+            selected = [p for p, r in enumerate(call.rows) if wanted[r % n]]
+            if selected:
+                heads = self._heads_3d(call, selected)
+                for q, p in enumerate(selected):
+                    views[call.rows[p]] = tuple({name: self._export(t[q]) for name, t in h.items()} for h in heads)
+
+        def lists(r: int) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
+            call, p = at[r]
+            return tuple([self._export(t[p]) for t in branch] for branch in call.lists)
+
         for k, (i, j, flip) in enumerate(chunk):
-            ij, ji = (bwd, fwd) if flip else (fwd, bwd)
-            yield self._result(i, j, ij, ji, k)
+            ij, ji = pass_rows(k, flip)
+            geo = None
+            if wanted[k]:
+                geo = PairGeometry(ii=ViewGeometry(**views[ij][0]), ji=ViewGeometry(**views[ij][1]),
+                                   jj=ViewGeometry(**views[ji][0]), ij=ViewGeometry(**views[ji][1]))
+            toks = PairTokens(forward=lists(ij), backward=lists(ji)) if tokens else None
+            yield PairResult(i=i, j=j, logits=logits[k], geometry=geo, tokens=toks)
 
     @torch.inference_mode()
-    def _decode_rows(self, rows: list[tuple[ImageId, ImageId]], geometry: bool, tokens: bool) -> _Rows:
-        """One decoder call over ordered pairs sharing the (view 1, view 2) shapes."""
-        model = self.model
-        enc1 = [self._encodings[a] for a, _ in rows]
-        enc2 = [self._encodings[b] for _, b in rows]
+    def _decode(self, rows: list[tuple[ImageId, ImageId]], row_set: list[int]) -> _Call:
+        """One decoder call (+ DG heads) over the ordered pairs ``rows[r]``, ``r`` in ``row_set``, which
+        share the (view 1, view 2) shapes."""
+        enc1 = [self._encodings[rows[r][0]] for r in row_set]
+        enc2 = [self._encodings[rows[r][1]] for r in row_set]
         tok1, pos1 = torch.stack([e.tokens for e in enc1]), torch.stack([e.pos for e in enc1])
         tok2, pos2 = torch.stack([e.tokens for e in enc2]), torch.stack([e.pos for e in enc2])
         with self._autocast():
-            list1, list2 = model.decode(tok1, pos1, tok2, pos2)
-        with self._no_autocast():  # heads in float32 (decode already returns float32 lists)
-            logits = torch.stack(model.classify(list1, list2), dim=1) if model.has_dg_heads else None
-            views = None
-            if geometry:
-                views = (model.head_3d(1, list1, enc1[0].shape), model.head_3d(2, list2, enc2[0].shape))
-        return _Rows(logits, views, (list1, list2) if tokens else None)
-
-    def _result(self, i: ImageId, j: ImageId, ij: _Rows, ji: _Rows, k: int) -> PairResult:
-        """Assemble pair ``k`` of a chunk from the rows of pass i->j and pass j->i (outside inference mode)."""
-        out = self._export
+            list1, list2 = self.model.decode(tok1, pos1, tok2, pos2)
         logits = None
-        if ij.logits is not None:
-            logits = out(torch.stack((ij.logits[k], ji.logits[k])))
-        geometry = None
-        if ij.views is not None:
-            def view(rows: _Rows, branch: int) -> ViewGeometry:
-                return ViewGeometry(**{name: out(t[k]) for name, t in rows.views[branch].items()})
+        if self.model.has_dg_heads:
+            with self._no_autocast():  # heads in float32 (decode already returns float32 lists)
+                logits = torch.stack(self.model.classify(list1, list2), dim=1)
+        return _Call(row_set, logits, (list1, list2), (enc1[0].shape, enc2[0].shape))
 
-            geometry = PairGeometry(ii=view(ij, 0), ji=view(ij, 1), jj=view(ji, 0), ij=view(ji, 1))
-        tokens = None
-        if ij.lists is not None:
-            def lists(rows: _Rows) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
-                return tuple([out(t[k]) for t in branch] for branch in rows.lists)
-
-            tokens = PairTokens(forward=lists(ij), backward=lists(ji))
-        return PairResult(i=i, j=j, logits=logits, geometry=geometry, tokens=tokens)
+    @torch.inference_mode()
+    def _heads_3d(self, call: _Call, positions: list[int]) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]:
+        """3D/descriptor heads of both branches on the rows ``positions`` of a decoder call."""
+        index = torch.tensor(positions, device=self.device)
+        with self._no_autocast():
+            return tuple(self.model.head_3d(b, [t.index_select(0, index) for t in call.lists[b - 1]],
+                                            call.shapes[b - 1]) for b in (1, 2))
 
     def _export(self, t: torch.Tensor) -> torch.Tensor:
         return t.to(self.output_device, copy=True)
@@ -308,11 +326,3 @@ def _as_batch(value: Any, key: ImageId) -> torch.Tensor:
         raise ValueError(f"image {key!r}: expected a (1, 3, H, W) or (3, H, W) tensor, got {tuple(img.shape)}")
     return img
 
-
-def _take(rows: _Rows, index: slice) -> _Rows:
-    """The rows ``index`` of a decoder call's outputs."""
-    return _Rows(
-        logits=rows.logits[index] if rows.logits is not None else None,
-        views=tuple({k: v[index] for k, v in view.items()} for view in rows.views) if rows.views else None,
-        lists=tuple([t[index] for t in branch] for branch in rows.lists) if rows.lists else None,
-    )

@@ -15,8 +15,8 @@ offline mode: plotly.js is embedded inline; no external script, style or font). 
   the Sim(3)-aligned camera centres, RANSAC inliers and outliers marked, and outlier cameras ringed
   in 3D.
 
-Components have independent world frames, so by default they are drawn side by side along x
-(``side_by_side=False`` draws them in their own frames, overlapping). plotly is the optional extra
+Components have independent world frames, so by default they are drawn side by side across the
+initial view (``side_by_side=False`` draws them in their own frames, overlapping). plotly is the optional extra
 ``viz`` (``pip install 'mast3r_sfm_dpp[viz]'``).
 """
 from __future__ import annotations
@@ -38,6 +38,7 @@ from mast3r_sfm_dpp.export import colmap_model
 from mast3r_sfm_dpp.export.cameras import FRUSTUM_EDGES, default_frustum_depth, frustum_vertices, read_cameras
 from mast3r_sfm_dpp.export.layout import OutputLayout
 from mast3r_sfm_dpp.export.ply import PointCloud, read_ply
+from mast3r_sfm_dpp.geo import find_models
 from mast3r_sfm_dpp.graph import DEFAULT_TAU, EdgeRecord, FilteredGraph, SceneGraphRecord, filter_graph
 from mast3r_sfm_dpp.pairwise.artefact import atomic_write_bytes
 from mast3r_sfm_dpp.scene import AlignedComponent, Reconstruction, RegisteredImage, SparsePoints
@@ -125,7 +126,8 @@ def load_output_folder(out: Path) -> ViewerScene:
         try:
             record = SceneGraphRecord.read_json(layout.scene_graph_json)
         except (ValueError, KeyError, TypeError) as exc:
-            raise UserError(f"{layout.scene_graph_json}: not a scene graph record ({type(exc).__name__}: {exc})") from None
+            raise UserError(f"{layout.scene_graph_json}: not a scene graph record "
+                            f"({type(exc).__name__}: {exc})") from None
     geo = _read_json(layout.geo_eval) if layout.geo_eval.is_file() else None
     unregistered = report.get("unregistered", record.isolated if record else {})
     return ViewerScene(title=Path(out).resolve().name, components=components, record=record,
@@ -133,23 +135,14 @@ def load_output_folder(out: Path) -> ViewerScene:
 
 
 def load_colmap(folder: Path) -> ViewerScene:
-    """One component per COLMAP model in ``folder`` (the model itself or numbered sub-models)."""
-    folder = Path(folder)
-    if colmap_model.detect_format(folder):
-        models = [(folder.name, folder)]
-    else:
-        models = sorted(((p.name, p) for p in folder.iterdir() if p.is_dir() and p.name.isdigit()
-                         and colmap_model.detect_format(p)), key=lambda m: int(m[0]))
-    if not models:
-        raise UserError(f"{folder}: neither a run output folder (no components/, no report.json) nor a COLMAP "
-                        "model (no cameras/images/points3D .bin or .txt, no numbered model folders)")
+    """One component per COLMAP model of ``folder`` (see :func:`mast3r_sfm_dpp.geo.find_models`)."""
     components = []
-    for label, path in models:
+    for label, path in find_models(folder):
         model = colmap_model.read_model(path)
         pts = sorted(model.points3D.values(), key=lambda p: p.point3D_id)
         cloud = PointCloud(np.array([p.xyz for p in pts]).reshape(-1, 3), np.array([p.rgb for p in pts]).reshape(-1, 3))
         components.append(ViewerComponent(f"model {label}", colmap_images(model), cloud))
-    return ViewerScene(title=folder.resolve().name, components=components)
+    return ViewerScene(title=Path(folder).resolve().name, components=components)
 
 
 def colmap_images(model: colmap_model.ColmapModel) -> list[RegisteredImage]:
@@ -239,25 +232,47 @@ def _robust_box(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return tuple(np.percentile(points, [2, 98], axis=0))
 
 
-def component_offsets(components: list[ViewerComponent], side_by_side: bool = True) -> np.ndarray:
-    """(C, 3) display translation of each component: side by side along x, gap = 20% of the widest.
+def view_axes(components: list[ViewerComponent]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(up, back, right) unit vectors of the initial view, from the first component's cameras.
 
-    Each component's robust box (cameras and points) is placed right of the previous one, with the
-    y and z centres of its box moved onto those of the first component.
+    up: mean camera up (-y of the OpenCV frame); back: opposite of the mean viewing direction, made
+    orthogonal to up (camera 0's when the mean vanishes, e.g. on a full ring); right = up x back.
+    """
+    images = components[0].images if components and components[0].images else []
+    if not images:
+        return np.array([0.0, -1, 0]), np.array([0.0, 0, -1]), np.array([1.0, 0, 0])
+    rot = np.array([im.cam2world[:3, :3] for im in images])
+    up = -rot[:, :, 1].mean(0)
+    up = up / np.linalg.norm(up) if np.linalg.norm(up) > 1e-6 else np.array([0.0, -1, 0])
+    back = None
+    for forward in (rot[:, :, 2].mean(0), rot[0, :, 2], np.cross(up, [1.0, 0, 0]), np.cross(up, [0, 0, 1.0])):
+        b = -(forward - (forward @ up) * up)
+        if np.linalg.norm(b) > 0.1 * np.linalg.norm(forward) > 0:
+            back = b / np.linalg.norm(b)
+            break
+    return up, back, np.cross(up, back)
+
+
+def component_offsets(components: list[ViewerComponent], axis: np.ndarray, side_by_side: bool = True) -> np.ndarray:
+    """(C, 3) display translation of each component: side by side along ``axis``, gap = 20% of the widest.
+
+    Each component's robust box (2-98th percentiles of its cameras and points) is centred on the
+    first one's, then moved along ``axis`` until it clears the previous component.
     """
     offsets = np.zeros((len(components), 3))
     if not side_by_side or len(components) < 2:
         return offsets
-    boxes = [_robust_box(np.vstack([np.array([im.center for im in c.images]).reshape(-1, 3), c.points.xyz]))
-             for c in components]
-    gap = 0.2 * max(float(hi[0] - lo[0]) for lo, hi in boxes) or 1.0
-    right = boxes[0][1][0]
-    mid0 = (boxes[0][0] + boxes[0][1]) / 2
+    axis = np.asarray(axis, np.float64) / np.linalg.norm(axis)
+    clouds = [np.vstack([np.array([im.center for im in c.images]).reshape(-1, 3), c.points.xyz]) for c in components]
+    centres = [np.mean(_robust_box(c), axis=0) for c in clouds]
+    extents = [np.percentile(c @ axis, [2, 98]) - centre @ axis if len(c) else np.zeros(2)
+               for c, centre in zip(clouds, centres)]
+    gap = 0.2 * max(float(hi - lo) for lo, hi in extents) or 1.0
+    right = extents[0][1]
     for k in range(1, len(components)):
-        lo, hi = boxes[k]
-        offsets[k] = mid0 - (lo + hi) / 2
-        offsets[k, 0] = right + gap - lo[0]
-        right = hi[0] + offsets[k, 0]
+        shift = right + gap - extents[k][0]
+        offsets[k] = centres[0] - centres[k] + shift * axis
+        right = shift + extents[k][1]
     return offsets
 
 
@@ -301,10 +316,11 @@ def build_figure(scene: ViewerScene, max_points: int = DEFAULT_MAX_POINTS, seed:
     if panels:  # the 3D scene on the left, up to two 2D panels stacked on the right
         specs = [[{"type": "scene", "rowspan": 2}, {"type": "xy"}], [None, {"type": "xy"} if len(panels) > 1 else None]]
         fig = make_subplots(rows=2, cols=2, specs=specs, column_widths=[0.74, 0.26], horizontal_spacing=0.07,
-                            vertical_spacing=0.16, subplot_titles=[_PANEL_TITLES[p] for p in panels])
+                            vertical_spacing=0.16, subplot_titles=["", *(_PANEL_TITLES[p] for p in panels)])
     else:
         fig = make_subplots(rows=1, cols=1, specs=[[{"type": "scene"}]])
-    offsets = component_offsets(scene.components, side_by_side)
+    up, back, right = view_axes(scene.components)
+    offsets = component_offsets(scene.components, right, side_by_side)
     clouds = _split_points(scene.components, max_points, seed)
     centres: dict[str, np.ndarray] = {}
     for k, (comp, cloud, offset) in enumerate(zip(scene.components, clouds, offsets)):
@@ -317,7 +333,7 @@ def build_figure(scene: ViewerScene, max_points: int = DEFAULT_MAX_POINTS, seed:
         _add_histogram(fig, go, scene, row=1 + panels.index("histogram"))
     if scene.geo:
         _add_geo(fig, go, scene, centres, row=1 + panels.index("geo"))
-    _layout(fig, scene, side_by_side, legend_below=len(panels) == 1)
+    _layout(fig, scene, side_by_side, legend_below=len(panels) == 1, up=up, back=back)
     return fig
 
 
@@ -354,7 +370,8 @@ def _add_edges(fig, go, scene: ViewerScene, centres: dict[str, np.ndarray]) -> N
     drawn = [e for e in scene.edges if e.image_i in centres and e.image_j in centres]
     colourscale = _score_colourscale(scene.tau)
     tick = {} if scene.tau is None else dict(tickvals=[0, scene.tau, 1], ticktext=["0", f"tau = {scene.tau:.2f}", "1"])
-    colourbar = dict(title=dict(text="pair score"), x=-0.02, len=0.6, thickness=14, **tick)
+    colourbar = dict(title=dict(text="pair score"), x=0.76, xanchor="left", y=0.02, yanchor="bottom", len=0.4,
+                     thickness=14, **tick)
     first = True
     for kept, dash, name in ((True, "solid", "kept edges"), (False, "dash", "dropped edges")):
         edges = [e for e in drawn if e.kept == kept]
@@ -364,12 +381,12 @@ def _add_edges(fig, go, scene: ViewerScene, centres: dict[str, np.ndarray]) -> N
         lines = _segments([(centres[e.image_i], centres[e.image_j]) for e in edges])
         fig.add_trace(go.Scatter3d(
             x=lines[:, 0], y=lines[:, 1], z=lines[:, 2], mode="lines", name=f"{name} ({len(edges)})",
-            line=dict(color=np.repeat(scores, 3), colorscale=colourscale, cmin=0, cmax=1, width=4, dash=dash),
+            line=dict(color=np.repeat(scores, 3), colorscale=colourscale, cmin=0, cmax=1, width=6, dash=dash),
             hoverinfo="skip", legendgroup=name), row=1, col=1)
         mid = np.array([(centres[e.image_i] + centres[e.image_j]) / 2 for e in edges])
         fig.add_trace(go.Scatter3d(
             x=mid[:, 0], y=mid[:, 1], z=mid[:, 2], mode="markers", text=[_edge_hover(e, scene.tau) for e in edges],
-            marker=dict(size=3, color=scores, colorscale=colourscale, cmin=0, cmax=1, showscale=first,
+            marker=dict(size=4, color=scores, colorscale=colourscale, cmin=0, cmax=1, showscale=first,
                         colorbar=colourbar),
             hovertemplate="%{text}<extra></extra>", legendgroup=name, showlegend=False), row=1, col=1)
         first = False
@@ -422,22 +439,9 @@ def _add_geo(fig, go, scene: ViewerScene, centres: dict[str, np.ndarray], row: i
     fig.update_yaxes(title_text="north (m)", scaleanchor=f"x{'' if row == 1 else row}", row=row, col=2)
 
 
-def _view_direction(scene: ViewerScene) -> tuple[np.ndarray, np.ndarray]:
-    """(up, eye) unit vectors: up = mean camera up (-y of the OpenCV frame), eye above and behind camera 0."""
-    images = [im for c in scene.components for im in c.images]
-    if not images:
-        return np.array([0.0, -1, 0]), np.array([1.0, -1, 1]) / math.sqrt(3)
-    rot = np.array([im.cam2world[:3, :3] for im in images])
-    up = -rot[:, :, 1].mean(0)
-    up = up / np.linalg.norm(up) if np.linalg.norm(up) > 1e-6 else np.array([0.0, -1, 0])
-    back = -rot[0, :, 2] + (rot[0, :, 2] @ up) * up
-    back = back / np.linalg.norm(back) if np.linalg.norm(back) > 1e-6 else np.cross(up, [1.0, 0, 0])
+def _layout(fig, scene: ViewerScene, side_by_side: bool, legend_below: bool, up: np.ndarray, back: np.ndarray) -> None:
     eye = 0.6 * back + up  # about 60 degrees above the horizon
-    return up, eye / np.linalg.norm(eye)
-
-
-def _layout(fig, scene: ViewerScene, side_by_side: bool, legend_below: bool) -> None:
-    up, eye = _view_direction(scene)
+    eye /= np.linalg.norm(eye)
     n_images = sum(len(c.images) for c in scene.components)
     subtitle = [f"{len(scene.components)} component(s), {n_images} registered image(s)"]
     if scene.unregistered:
@@ -446,11 +450,12 @@ def _layout(fig, scene: ViewerScene, side_by_side: bool, legend_below: bool) -> 
         subtitle.append(f"tau {scene.tau:.2f} (keep iff score >= tau)" if scene.record.filter_enabled
                         else f"doppelganger filter off (tau {scene.tau:.2f} marked for reference)")
     if side_by_side and len(scene.components) > 1:
-        subtitle.append("components shown side by side (independent frames)")
+        subtitle.append("components shown side by side (each in its own frame)")
     axis = dict(showbackground=False, showspikes=False, title=dict(text=""))
     fig.update_layout(
         title=dict(text=f"{scene.title}<br><sup>{'; '.join(subtitle)}</sup>", x=0.01),
-        height=820, margin=dict(l=10, r=10, t=70, b=10), legend=dict(itemsizing="constant", **(dict(x=0.77, y=0.42, yanchor="top") if legend_below else {})),
+        height=820, margin=dict(l=10, r=10, t=70, b=10),
+        legend=dict(itemsizing="constant", **(dict(x=0.84, y=0.42, yanchor="top") if legend_below else {})),
         scene=dict(aspectmode="data", xaxis=axis, yaxis=axis, zaxis=axis, dragmode="orbit",
                    camera=dict(up=dict(zip("xyz", up.tolist())), eye=dict(zip("xyz", (2.2 * eye).tolist())))),
         template="plotly_white")
@@ -614,8 +619,8 @@ def truth_reconstruction(scene: SyntheticScene, graph: FilteredGraph, match_step
             points = image.dense_points()[xy_i[:, 1], xy_i[:, 0]]
             xyz.append(points)
             rgb.append(image.colors[xy_i[:, 1], xy_i[:, 0]])
-            observations += [[(local[art.image_i], float(a[0]), float(a[1])), (local[art.image_j], float(b[0]), float(b[1]))]
-                             for a, b in zip(xy_i, xy_j)]
+            i, j = local[art.image_i], local[art.image_j]
+            observations += [[(i, float(a[0]), float(a[1])), (j, float(b[0]), float(b[1]))] for a, b in zip(xy_i, xy_j)]
         sparse = SparsePoints(np.concatenate(xyz).astype(np.float32), np.concatenate(rgb), observations)
         components.append(AlignedComponent(images, sparse, edges=[(a.image_i, a.image_j) for a in arts],
                                            stats={"source": "synthetic ground truth"}))

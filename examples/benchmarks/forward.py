@@ -20,13 +20,19 @@ import time
 from collections.abc import Callable
 
 import torch
-from torch.utils.flop_counter import FlopCounterMode
+from torch.utils.flop_counter import FlopCounterMode, register_flop_formula, sdpa_flop_count
 
 from backbone.config import DGPP_VITL_512
 from backbone.model import MASt3R
 
 AUTHORS_SECONDS = {"encode": 4.8 / 2, "decode": 5.0 / 2, "head_3d": 4.0 / 4, "dg_head": 3.1 / 4}
 """The authors' implementation, same machine class (performance.md), per unit."""
+
+
+@register_flop_formula(torch.ops.aten._scaled_dot_product_flash_attention_for_cpu)
+def _sdpa_cpu_flops(query_shape, key_shape, value_shape, *args, out_shape=None, **kwargs) -> int:
+    """The CPU attention kernel is not in the flop counter's table: same count as the CUDA kernels."""
+    return sdpa_flop_count(query_shape, key_shape, value_shape)
 
 
 def random_model() -> MASt3R:
@@ -47,8 +53,13 @@ def random_model() -> MASt3R:
 def measure(fn: Callable[[], object], repeats: int) -> tuple[float, float]:
     """(median seconds over ``repeats`` runs, GFLOP of one run counted on a warm-up run)."""
     counter = FlopCounterMode(display=False)
-    with counter:
-        fn()
+    fastpath = torch.backends.mha.get_fastpath_enabled()
+    torch.backends.mha.set_fastpath_enabled(False)  # the fused transformer-layer kernel is invisible to the counter
+    try:
+        with counter:
+            fn()
+    finally:
+        torch.backends.mha.set_fastpath_enabled(fastpath)
     times = []
     for _ in range(repeats):
         start = time.perf_counter()

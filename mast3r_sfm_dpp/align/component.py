@@ -130,7 +130,7 @@ def _coarse(prob: _Problem, cfg: AlignConfig) -> dict:
 
     def loss_fn(it: int) -> torch.Tensor:
         scale = cfg.coarse_scale * cfg.coarse_anneal ** max(0.0, 1.0 - it / half)
-        return losses.coarse_loss(model(), m, cfg.coarse_loss, scale)
+        return losses.coarse_loss(model(), m, cfg.coarse_loss, scale, cfg.coarse_ray_weight)
 
     t0 = time.perf_counter()
     hist = minimize(params, loss_fn, cfg.lr1, cfg.niter1, model.freeze_gauge, desc="coarse")
@@ -142,7 +142,7 @@ def _coarse(prob: _Problem, cfg: AlignConfig) -> dict:
 def _fine(prob: _Problem, cfg: AlignConfig, level: str) -> dict:
     model = prob.model
     with torch.no_grad():
-        r = losses.coarse_residuals(model(), prob.matches)
+        r = losses.coarse_residuals(model(), prob.matches, cfg.coarse_ray_weight)
     inliers = r <= cfg.fine_outlier_factor * cfg.coarse_scale
     m = prob.matches.select(inliers)
     opt_depth = level == "refine+depth"

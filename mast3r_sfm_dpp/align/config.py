@@ -31,6 +31,8 @@ class AlignConfig:
     coarse_scale: float = 0.05
     """Scale of the coarse kernel, in units of the match's depth (distances are divided by it):
     3D residuals much larger than 5 % of the depth count as outliers."""
+    coarse_ray_weight: float = 1.0
+    """Weight of the component of a 3D residual along the viewing ray (1 = isotropic distance)."""
     coarse_anneal: float = 20.0
     """The coarse kernel scale starts this many times larger and shrinks geometrically to
     ``coarse_scale`` over the first half of the coarse stage (graduated non-convexity), so that a

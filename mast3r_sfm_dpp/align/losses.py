@@ -41,20 +41,29 @@ def _lifts(cams: Cameras, m: MatchSet) -> tuple[torch.Tensor, ...]:
     return xa, xb, da, db
 
 
-def coarse_residuals(cams: Cameras, m: MatchSet) -> torch.Tensor:
-    """(M,) 3D distance between the two lifts of every match divided by their mean current depth.
+def coarse_residuals(cams: Cameras, m: MatchSet, ray_weight: float = 1.0) -> torch.Tensor:
+    """(M,) 3D distance between the two lifts of every match, divided by their mean current depth.
 
-    Dividing by the *current* depths makes every residual invariant to scaling the cameras' depths:
-    a plain 3D distance can always be lowered by shrinking the non-fixed cameras, which biases the
-    optimum towards a smaller scene as soon as the matches are noisy.
+    The component of the difference along the (mean) viewing ray is multiplied by ``ray_weight``: point
+    maps are much less accurate in depth than in direction, so with ``ray_weight < 1`` the distance is
+    closer to a Mahalanobis distance of that anisotropic error. Dividing by the *current* depths makes
+    every residual invariant to scaling the cameras' depths: a plain 3D distance can always be lowered by
+    shrinking the non-fixed cameras, which biases the optimum towards a smaller scene when matches are noisy.
     """
     xa, xb, da, db = _lifts(cams, m)
-    return 2.0 * torch.linalg.vector_norm(xa - xb, dim=-1) / (da + db).clamp_min(MIN_DEPTH)
+    diff = xa - xb
+    if ray_weight != 1.0:
+        ray = torch.nn.functional.normalize(xa - cams.center[m.img_a], dim=-1) + \
+            torch.nn.functional.normalize(xb - cams.center[m.img_b], dim=-1)
+        ray = torch.nn.functional.normalize(ray, dim=-1)
+        along = (diff * ray).sum(-1, keepdim=True)
+        diff = diff - (1.0 - ray_weight) * along * ray
+    return 2.0 * torch.linalg.vector_norm(diff, dim=-1) / (da + db).clamp_min(MIN_DEPTH)
 
 
-def coarse_loss(cams: Cameras, m: MatchSet, kind: str, scale: float) -> torch.Tensor:
+def coarse_loss(cams: Cameras, m: MatchSet, kind: str, scale: float, ray_weight: float = 1.0) -> torch.Tensor:
     """Confidence-weighted mean of the robust 3D matching residuals."""
-    return (m.conf * robust(coarse_residuals(cams, m), kind, scale)).sum() / m.conf.sum()
+    return (m.conf * robust(coarse_residuals(cams, m, ray_weight), kind, scale)).sum() / m.conf.sum()
 
 
 def reprojection_residuals(cams: Cameras, m: MatchSet) -> tuple[torch.Tensor, torch.Tensor]:

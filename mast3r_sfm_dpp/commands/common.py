@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import argparse
 
+from backbone.preprocess import PreprocessConfig
+
 from heads.vote import DEFAULT_TAU
 from mast3r_sfm_dpp.network import DEFAULT_WEIGHTS
 
@@ -28,3 +30,13 @@ def add_device_options(p: argparse.ArgumentParser) -> None:
 def add_vote_option(p: argparse.ArgumentParser) -> None:
     p.add_argument("--vote", choices=("four", "two"), default="four",
                    help="four: both pair orders x both heads (paper, default); two: one order (official MASt3R-SfM)")
+
+
+def add_preprocess_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--size", type=int, default=512, help="network image size (long side; default 512)")
+    p.add_argument("--frontend", choices=("loader", "sfm"), default="loader",
+                   help="image front-end: loader (EXIF-aware, default) or sfm (the Doppelgangers++ MASt3R-SfM one)")
+
+
+def preprocess_from_args(args: argparse.Namespace) -> PreprocessConfig:
+    return PreprocessConfig(frontend=args.frontend, size=args.size)

@@ -4,9 +4,9 @@ from __future__ import annotations
 import argparse
 import logging
 
-from backbone.preprocess import PreprocessConfig
 from mast3r_sfm_dpp.align.config import LEVELS, AlignConfig
-from mast3r_sfm_dpp.commands.common import add_device_options, add_tau_option, add_vote_option, add_weights_option
+from mast3r_sfm_dpp.commands.common import (add_device_options, add_preprocess_options, add_tau_option,
+                                            add_vote_option, add_weights_option, preprocess_from_args)
 from mast3r_sfm_dpp.export.writer import DEFAULT_CONF_THRESHOLD
 from mast3r_sfm_dpp.pairwise.stage import PairwiseConfig
 from mast3r_sfm_dpp.pipeline import RunConfig, reconstruct
@@ -26,9 +26,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="scene graph: complete, swin-N[-noncyclic], logwin-N[-noncyclic], oneref-K, retrieval-Na-k "
                         "(default: complete up to 30 images, retrieval-20-10 beyond)")
     p.add_argument("--pairs", default=None, help="explicit pair list ('name1 name2' per line), instead of --graph")
-    p.add_argument("--size", type=int, default=512, help="network image size (long side; default 512)")
-    p.add_argument("--frontend", choices=("loader", "sfm"), default="loader",
-                   help="image front-end: loader (EXIF-aware, default) or sfm (the Doppelgangers++ MASt3R-SfM one)")
+    add_preprocess_options(p)
     add_vote_option(p)
     add_device_options(p)
     p.add_argument("--level", choices=LEVELS, default=AlignConfig.level,
@@ -45,7 +43,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def config_from_args(args: argparse.Namespace) -> RunConfig:
     return RunConfig(
         weights=args.weights, graph=args.graph, pairs_file=args.pairs, tau=args.tau, filter_enabled=not args.no_filter,
-        on_bad_image=args.on_bad_image, preprocess=PreprocessConfig(frontend=args.frontend, size=args.size),
+        on_bad_image=args.on_bad_image, preprocess=preprocess_from_args(args),
         pairwise=PairwiseConfig(tau=args.tau, vote=args.vote, batch_size=args.batch_size, device=args.device,
                                 autocast=args.autocast),
         align=AlignConfig(level=args.level, shared_intrinsics=args.shared_intrinsics),

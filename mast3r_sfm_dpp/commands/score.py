@@ -5,7 +5,8 @@ import argparse
 import logging
 from itertools import combinations
 
-from mast3r_sfm_dpp.commands.common import add_device_options, add_tau_option, add_vote_option, add_weights_option
+from mast3r_sfm_dpp.commands.common import (add_device_options, add_preprocess_options, add_tau_option,
+                                            add_vote_option, add_weights_option, preprocess_from_args)
 from mast3r_sfm_dpp.errors import UserError
 from mast3r_sfm_dpp.images import discover_images, validate_images
 from mast3r_sfm_dpp.network import load_network
@@ -27,6 +28,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_tau_option(p)
     add_vote_option(p)
     add_device_options(p)
+    add_preprocess_options(p)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -45,7 +47,8 @@ def run(args: argparse.Namespace) -> int:
     validate_images([files[i] for i in used], on_error="fail")
     model, _ = load_network(args.weights)
     scores = score_pairs([files[i].path for i in range(len(files))], pairs, model, names=names, tau=args.tau,
-                         vote=args.vote, batch_size=args.batch_size, device=args.device, autocast=args.autocast)
+                         vote=args.vote, batch_size=args.batch_size, device=args.device, autocast=args.autocast,
+                         preprocess=preprocess_from_args(args))
     write_scores_csv(args.out, scores)
     kept = sum(s.keep for s in scores)
     log.info("wrote %s: %d pairs, %d kept at tau=%.3g", args.out, len(scores), kept, args.tau)

@@ -103,10 +103,13 @@ def export_reconstruction(recon: Reconstruction, out: Path, scene_graph_record: 
         dense_counts.append(export_component(comp, layout.component(k), k, conf_threshold, sparse_only, glb,
                                              dense_stride))
     report = write_report(layout.root, recon, scene_graph_record, dense_counts, timings)
+    if viewer and importlib.util.find_spec("plotly") is None:
+        log.warning("viewer.html not written: plotly is missing (pip install 'mast3r_sfm_dpp[viz]')")
+        viewer = False
     if viewer:
-        if importlib.util.find_spec("plotly") is None:
-            log.warning("viewer.html not written: plotly is missing (pip install 'mast3r_sfm_dpp[viz]')")
-        else:
-            write_viewer(layout.root)
+        write_viewer(layout.root)
+    elif layout.viewer.is_file():
+        layout.viewer.unlink()
+        log.info("removed %s (left by an earlier export)", layout.viewer)
     log.info("exported %d component(s) to %s", len(recon.components), layout.root)
     return report

@@ -75,8 +75,9 @@ class PassDescriptors(NamedTuple):
 
 def subsample_grid(height: int, width: int, subsample: int, device: torch.device | str | None = None) -> torch.Tensor:
     """Flat indices ``y * width + x`` (Q,) int64 of the grid ``x, y = subsample // 2 + k * subsample``, row-major."""
-    ys = torch.arange(subsample // 2, height, subsample, device=device)
-    xs = torch.arange(subsample // 2, width, subsample, device=device)
+    start = subsample // 2
+    ys = torch.arange(start, max(start, height), subsample, device=device)
+    xs = torch.arange(start, max(start, width), subsample, device=device)
     return (ys[:, None] * width + xs[None, :]).reshape(-1)
 
 

@@ -21,7 +21,7 @@ from tqdm.auto import tqdm
 
 from backbone.inference import PairInference, PairResult
 from backbone.model import MASt3R
-from backbone.preprocess import PreprocessConfig
+from backbone.preprocess import PreprocessConfig, PreprocessedImage
 from heads.vote import DEFAULT_TAU, softmax_probs, vote_many
 from mast3r_sfm_dpp.images import ImageFile
 
@@ -102,8 +102,12 @@ class PairwiseStats:
 def run_pairwise(images: Sequence[ImageFile], pairs: Sequence[tuple[int, int]], model: MASt3R,
                  weights_id: str, store: ArtefactStore, config: PairwiseConfig = PairwiseConfig(),
                  preprocess: PreprocessConfig = PreprocessConfig(), progress: bool = True,
-                 inference: PairInference | None = None) -> tuple[list[PairArtefact], PairwiseStats]:
+                 inference: PairInference | None = None, prepared: Sequence[PreprocessedImage] | None = None
+                 ) -> tuple[list[PairArtefact], PairwiseStats]:
     """Artefacts for ``pairs`` (indices into ``images``), computing only what the store lacks.
+
+    ``inference``: a runner that may already hold encodings (keyed by image index) to reuse;
+    ``prepared``: the images already preprocessed with ``preprocess`` (same order as ``images``).
 
     Returns the artefacts in the order of ``pairs`` (oriented as given) and run statistics.
     """
@@ -125,8 +129,9 @@ def run_pairwise(images: Sequence[ImageFile], pairs: Sequence[tuple[int, int]], 
         runner = inference or PairInference(model, device=config.device, batch_size=config.batch_size,
                                             autocast_dtype=autocast_dtype(config.autocast), progress=False)
         needed = sorted({i for k in todo for i in pairs[k]})
-        runner.encode_images({i: preprocess.load(images[i].path) for i in tqdm(
-            needed, desc="load images", unit="img", disable=not progress, leave=False)})
+        runner.encode_images({i: prepared[i] if prepared is not None else preprocess.load(images[i].path)
+                              for i in tqdm(needed, desc="load images", unit="img", disable=not progress,
+                                            leave=False) if i not in runner.encodings})
         index = {pairs[k]: k for k in todo}
         wants = _geometry_rule(config, model.has_dg_heads)
         with tqdm(total=len(todo), desc="pairs", unit="pair", disable=not progress) as bar:

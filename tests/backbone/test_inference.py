@@ -115,6 +115,33 @@ def test_geometry_heads_only_when_asked(model, images):
     torch.testing.assert_close(full[0].logits, scores[0].logits, rtol=0, atol=0)
 
 
+def test_geometry_decided_per_pair_from_logits(model, images):
+    """A callable ``geometry`` sees each pair's logits; heads run only on the rows of chosen pairs."""
+    pairs = [("a", "b"), ("b", "c"), ("c", "a"), ("a", "portrait")]
+    inf = engine(model, images, batch_size=4)
+    logits = {(r.i, r.j): r.logits for r in inf.run_pairs(pairs)}
+    chosen = {("b", "c"), ("a", "portrait")}
+    rows = []
+    hook = model.downstream_head1.register_forward_hook(lambda mod, args, out: rows.append(args[0][0].shape[0]))
+    seen = []
+
+    def decide(lg):
+        seen.append(lg)
+        return any(torch.equal(lg, logits[p]) for p in chosen)
+
+    try:
+        results = inf.run_pairs(pairs, geometry=decide)
+    finally:
+        hook.remove()
+    assert len(seen) == len(pairs)
+    assert {(r.i, r.j) for r in results if r.geometry is not None} == chosen
+    assert sorted(rows) == [1, 1, 2], "same-shape pair: its 2 rows in one head call; portrait pair: 1 + 1"
+    ref = inf.run_pairs([("b", "c")], geometry=True)[0].geometry
+    got = next(r for r in results if (r.i, r.j) == ("b", "c")).geometry
+    for view in VIEW_NAMES:
+        close(getattr(got, view).pts3d, getattr(ref, view).pts3d, f"b-c {view}")
+
+
 def test_batching_equals_one_by_one(model, images):
     pairs = [("a", "b"), ("portrait", "a"), ("b", "c"), ("c", "a"), ("odd", "a")]
     batched = engine(model, images, batch_size=3).run_pairs(pairs, geometry=True)
@@ -155,8 +182,8 @@ def test_errors(model, images, tiny_checkpoint):
         inf.run_pairs([("a", "b")])
     with pytest.raises(ValueError, match="itself"):
         inf.run_pairs([("a", "a")])
-    with pytest.raises(ValueError, match="only supported on CUDA"):
-        PairInference(model, device="cpu", autocast_dtype=torch.bfloat16)
+    with pytest.raises(ValueError, match="autocast_dtype"):
+        PairInference(model, device="cpu", autocast_dtype=torch.float64)
     with pytest.raises(ValueError, match="true_shape"):
         model.encode(images["a"], torch.tensor([[48, 32]]))
     plain = load_model(tiny_checkpoint, require_dg_heads=False)
@@ -165,3 +192,24 @@ def test_errors(model, images, tiny_checkpoint):
     with pytest.raises(UserError, match="no Doppelgangers"):
         plain.classify([], [])
     assert default_device().type in ("cuda", "mps", "cpu")
+
+
+def test_autocast_keeps_heads_in_float32(model, images):
+    """Under (CPU bf16) autocast the decoder runs in bf16 while every head sees float32 inputs."""
+    dtypes = {}
+    watched = {"decoder": model.dec_blocks[0].attn.qkv, "head3": model.head3.feat_proj,
+               "dpt": model.downstream_head1.dpt.act_postprocess[0][0],
+               "local": model.downstream_head2.head_local_features.fc1}
+    hooks = [m.register_forward_hook(lambda mod, args, out, n=n: dtypes.setdefault(n, (args[0].dtype, out.dtype)))
+             for n, m in watched.items()]
+    try:
+        low = engine(model, images, autocast_dtype=torch.bfloat16).run_pairs([("a", "b")], geometry=True)[0]
+    finally:
+        for h in hooks:
+            h.remove()
+    assert dtypes["decoder"][1] == torch.bfloat16, "autocast not active in the decoder"
+    for name in ("head3", "dpt", "local"):
+        assert dtypes[name] == (torch.float32, torch.float32), f"{name} ran in {dtypes[name]}"
+    ref = engine(model, images).run_pairs([("a", "b")])[0]
+    assert low.logits.dtype == torch.float32 and low.geometry.ii.pts3d.dtype == torch.float32
+    assert (low.logits - ref.logits).abs().max() < 0.1 * ref.logits.abs().max()
