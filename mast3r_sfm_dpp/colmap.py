@@ -152,7 +152,7 @@ class VerifiedPair:
     """A pair of a COLMAP database with a verified two-view geometry (at least one inlier match)."""
 
     image1: str
-    """Name of the image with the smaller image id."""
+    """The first name in sort order (image ids follow the names)."""
     image2: str
     image_id1: int
     image_id2: int
@@ -171,18 +171,33 @@ class DatabaseContents:
     names: dict[int, str]
     """Image id -> name (relative to the image folder)."""
     pairs: list[VerifiedPair]
-    """Verified pairs, sorted by image ids."""
+    """Verified pairs, sorted by names."""
+
+
+SIDECARS = ("-wal", "-journal")
+"""SQLite files beside a database that can hold committed or unfinished writes (COLMAP uses WAL mode)."""
 
 
 def _check_database(path: Path) -> Path:
     path = Path(path)
     if not path.is_file():
         raise UserError(f"{path}: COLMAP database not found")
-    for suffix in ("-wal", "-journal"):
-        if Path(f"{path}{suffix}").exists():
-            raise UserError(f"{path}: has an open or unfinished transaction ({path.name}{suffix} beside it); "
-                            "close the program that writes it (COLMAP) first")
     return path
+
+
+def copy_database(src: Path, dst: Path) -> None:
+    """Byte copy of a database and of its ``-wal`` / ``-journal`` files (SQLite replays them in the copy)."""
+    shutil.copyfile(src, dst)
+    for suffix in SIDECARS:
+        side = Path(f"{src}{suffix}")
+        if side.is_file():
+            log.warning("%s has a %s file (a program may still be writing it); copied along", src, suffix)
+            shutil.copyfile(side, f"{dst}{suffix}")
+
+
+def _remove_database(path: Path) -> None:
+    for suffix in ("", *SIDECARS, "-shm"):
+        Path(f"{path}{suffix}").unlink(missing_ok=True)
 
 
 @contextmanager
@@ -191,7 +206,7 @@ def scratch_copy(database: str | os.PathLike) -> Iterator[Path]:
     database = _check_database(Path(database))
     with tempfile.TemporaryDirectory(prefix="mast3r_colmap_") as tmp:
         copy = Path(tmp) / database.name
-        shutil.copyfile(database, copy)
+        copy_database(database, copy)
         yield copy
 
 
@@ -217,8 +232,10 @@ def _read_open(db) -> DatabaseContents:
         id1, id2 = (int(i) for i in pycolmap.pair_id_to_image_pair(pair_id))
         if geometry.config in unusable or len(geometry.inlier_matches) == 0:
             continue
+        if names[id1] > names[id2]:
+            id1, id2 = id2, id1
         pairs.append(VerifiedPair(names[id1], names[id2], id1, id2, len(geometry.inlier_matches)))
-    pairs.sort(key=lambda p: (p.image_id1, p.image_id2))
+    pairs.sort(key=lambda p: (p.image1, p.image2))
     return DatabaseContents(names, pairs)
 
 
@@ -252,19 +269,20 @@ def filter_database(database: str | os.PathLike, out: str | os.PathLike, drop: I
     out.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{out.name}.", suffix=".partial", dir=out.parent)
     os.close(fd)
+    tmp = Path(tmp)
     try:
-        shutil.copyfile(database, tmp)
-        with _open(Path(tmp)) as db:
+        copy_database(database, tmp)
+        with _open(tmp) as db:
             contents = _read_open(db)
             dropped = [p for p in contents.pairs if p.key in drop]
             with pycolmap.DatabaseTransaction(db):
                 for p in dropped:
                     db.delete_two_view_geometry(p.image_id1, p.image_id2)
                     db.delete_matches(p.image_id1, p.image_id2)
+        _remove_database(out)
         os.replace(tmp, out)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    finally:
+        _remove_database(tmp)
     unknown = len(drop) - len(dropped)
     if unknown:
         log.info("%d pair(s) to drop are not verified pairs of %s (nothing to remove)", unknown, database)
@@ -298,7 +316,7 @@ def build_database(images: str | os.PathLike, database: str | os.PathLike, names
     pycolmap = require_pycolmap()
     database = Path(database)
     partial = database.with_name(f".{database.name}.partial")
-    partial.unlink(missing_ok=True)
+    _remove_database(partial)
     extraction = pycolmap.FeatureExtractionOptions()
     extraction.max_image_size = config.max_image_size
     extraction.num_threads = config.num_threads
@@ -329,9 +347,8 @@ def build_database(images: str | os.PathLike, database: str | os.PathLike, names
             pycolmap.match_image_pairs(str(partial), pairing_options=pairing, **common)
         log.info("matching: %.1f s", time.perf_counter() - t0)
         os.replace(partial, database)
-    except BaseException:
-        partial.unlink(missing_ok=True)
-        raise
+    finally:
+        _remove_database(partial)
 
 
 def map_database(database: str | os.PathLike, images: str | os.PathLike, sparse: str | os.PathLike,

@@ -28,6 +28,7 @@ import shutil
 import tempfile
 import time
 from dataclasses import dataclass, field
+from html import escape
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -199,15 +200,6 @@ def _plotly():
     return go, make_subplots
 
 
-_HEX = np.array([f"{v:02x}" for v in range(256)])
-
-
-def hex_colours(rgb: np.ndarray) -> np.ndarray:
-    """(N,) '#rrggbb' strings of (N, 3) uint8 colours."""
-    rgb = np.asarray(rgb, np.uint8).reshape(-1, 3)
-    return np.char.add(np.char.add(np.char.add("#", _HEX[rgb[:, 0]]), _HEX[rgb[:, 1]]), _HEX[rgb[:, 2]])
-
-
 COLOUR_LEVELS = 6
 """Points are drawn in at most COLOUR_LEVELS**3 colours (one plotly trace each): per-point colours
 cost plotly.js a string parse per point, which makes large clouds several times slower to open."""
@@ -221,7 +213,7 @@ def colour_bins(rgb: np.ndarray, levels: int = COLOUR_LEVELS) -> list[tuple[np.n
     order = np.argsort(key, kind="stable")
     _, starts = np.unique(key[order], return_index=True)
     groups = np.split(order, starts[1:]) if len(order) else []
-    return [(np.sort(g), str(hex_colours(rgb[g].mean(0).round().astype(np.uint8))[0])) for g in groups]
+    return [(np.sort(g), "#{:02x}{:02x}{:02x}".format(*rgb[g].mean(0).round().astype(int))) for g in groups]
 
 
 def _robust_box(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -479,12 +471,8 @@ def viewer_html(scene: ViewerScene, max_points: int = DEFAULT_MAX_POINTS, seed: 
     html = fig.to_html(include_plotlyjs=True, full_html=True, include_mathjax=False, div_id="viewer",
                        config={"displaylogo": False, "responsive": True, "scrollZoom": True},
                        post_script=f"window.{READY_FLAG} = performance.now();")
-    title = f"<title>{_escape(scene.title)} - mast3r_sfm_dpp viewer</title>"
+    title = f"<title>{escape(scene.title)} - mast3r_sfm_dpp viewer</title>"
     return html.replace("<head>", f"<head>{title}", 1)
-
-
-def _escape(text: str) -> str:
-    return text.replace("&", "&amp;").replace("<", "&lt;").replace(">", "&gt;")
 
 
 def write_viewer(source: Path, html_path: Path | None = None, max_points: int = DEFAULT_MAX_POINTS,

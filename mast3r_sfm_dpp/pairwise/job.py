@@ -1,28 +1,45 @@
 """The pairwise job as one library call: images -> scene graph -> pair artefacts (+ scene-graph record).
 
-Used by the ``pairwise`` command and by ``run`` (:func:`mast3r_sfm_dpp.pipeline.reconstruct`).
+Used by the ``pairwise`` command and by ``run`` (:func:`mast3r_sfm_dpp.pipeline.reconstruct`). Under
+``torchrun`` every rank calls :func:`run_pairwise_job`: image validation and retrieval encodings are
+split across ranks, rank 0 fixes the pair list, each rank computes its locality-aware share of the
+pairs into the shared artefact store (content-keyed files: ranks never write the same file), and after
+all ranks are done rank 0 alone loads every artefact and returns; the other ranks return ``None``.
+A rank that dies loses only its unfinished pairs: the same command run again skips what is on disk.
 """
 from __future__ import annotations
 
 import logging
 import os
-from dataclasses import dataclass, field
+from collections import Counter
+from collections.abc import Sequence
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
+from tqdm.auto import tqdm
 
 from backbone.inference import PairInference
 from backbone.preprocess import PreprocessConfig, PreprocessedImage
+from backbone.weights import resolve_weights
+from mast3r_sfm_dpp.distributed import (DEFAULT_TIMEOUT_S, Session, assign_pairs, contiguous_shares,
+                                        distributed_session, images_of)
+from mast3r_sfm_dpp.errors import UserError
 from mast3r_sfm_dpp.export.layout import OutputLayout
+from mast3r_sfm_dpp.graph import DEFAULT_MIN_MATCHES, Edge, FilteredGraph, filter_graph
+from mast3r_sfm_dpp.errors import UserError
 from mast3r_sfm_dpp.images import ImageFile, scan_folder, validate_images
-from mast3r_sfm_dpp.network import load_network
+from mast3r_sfm_dpp.network import load_network, weights_id
 from mast3r_sfm_dpp.retrieval import global_descriptor, similarity_matrix
-from mast3r_sfm_dpp.scene_graph import default_graph, make_pairs, read_pairs_file
+from mast3r_sfm_dpp.scene_graph import default_graph, make_pairs, parse_graph, read_pairs_file, write_pairs_file
 
-from .artefact import ArtefactStore, PairArtefact
+from .artefact import ArtefactStore, PairArtefact, pair_key
 from .stage import PairwiseConfig, PairwiseStats, autocast_dtype, run_pairwise
 
 log = logging.getLogger(__name__)
+
+MIN_IMAGES = 2
+"""Fewest valid images a job needs (one pair)."""
 
 
 @dataclass
@@ -46,6 +63,9 @@ class PairwiseJob:
     seed: int = 0
     """Seed of the retrieval graph's key-image sampling."""
     progress: bool = True
+    """Progress bars (on rank 0 only under torchrun)."""
+    timeout_s: float = DEFAULT_TIMEOUT_S
+    """torchrun only: how long a rank waits for the others (seconds; default 12 h)."""
 
 
 @dataclass
@@ -62,42 +82,169 @@ class PairwiseOutput:
     skipped: dict[str, str]
     """Input files not used, with the reason (non-image files, unreadable images)."""
     stats: PairwiseStats
+    """Pairs loaded from the store / computed, summed over all ranks."""
     weights_id: str
     graph: str
     """The scene graph actually used ('pairs file' for an explicit list)."""
+    rank_stats: list[PairwiseStats] = field(default_factory=list)
+    """Under torchrun: what each rank did with its share (index = rank); empty in one process."""
 
 
-def collect_images(folder: str | os.PathLike, on_error: str = "skip") -> tuple[list[ImageFile], dict[str, str]]:
-    """Valid images of a folder and the files skipped (with reasons)."""
+class PreparedImages(Sequence):
+    """The images of a job, preprocessed on first access and kept (index -> :class:`PreprocessedImage`)."""
+
+    def __init__(self, files: Sequence[ImageFile], preprocess: PreprocessConfig):
+        self._files, self._preprocess = files, preprocess
+        self._cache: dict[int, PreprocessedImage] = {}
+
+    def __len__(self) -> int:
+        return len(self._files)
+
+    def __getitem__(self, i: int) -> PreprocessedImage:
+        if i not in self._cache:
+            self._cache[i] = self._preprocess.load(self._files[i].path)
+        return self._cache[i]
+
+
+def collect_images(folder: str | os.PathLike, on_error: str = "skip",
+                   session: Session | None = None) -> tuple[list[ImageFile], dict[str, str]]:
+    """Valid images of a folder and the files skipped (with reasons); validation split across ranks.
+
+    Raises:
+        UserError: see :func:`~mast3r_sfm_dpp.images.validate_images`.
+    """
     scan = scan_folder(folder)
     skipped = {name: "not an image file (by extension)" for name in scan.skipped}
     if scan.skipped:
         log.info("skipping %d non-image file(s): %s", len(scan.skipped), ", ".join(scan.skipped[:5]))
-    files, bad = validate_images(scan.images, on_error=on_error)
-    skipped.update(bad)
+
+    def check(indices: list[int]) -> list[ImageFile | str]:
+        files = [scan.images[k] for k in indices]
+        good, bad = validate_images(files, on_error=on_error, min_images=0)
+        by_name = {f.name: f for f in good}
+        return [by_name.get(f.name) or bad[f.name] for f in files]
+
+    session = session or _single_session()
+    world = session.info.world_size
+    checked = session.map_shards(contiguous_shares(range(len(scan.images)), world), check)
+    files = [c for c in checked if isinstance(c, ImageFile)]
+    skipped.update({f.name: c for f, c in zip(scan.images, checked) if isinstance(c, str)})
+    if len(files) < MIN_IMAGES:
+        raise UserError(f"{folder}: {len(files)} valid image(s) of {len(scan.images)} "
+                        f"({len(scan.images) - len(files)} unreadable); at least {MIN_IMAGES} needed")
     return files, skipped
 
 
-def run_pairwise_job(job: PairwiseJob) -> PairwiseOutput:
-    """Images of a folder -> pairs -> artefacts in ``out/artefacts`` (resuming from what is there)."""
-    files, skipped = collect_images(job.images, job.on_bad_image)
+def run_pairwise_job(job: PairwiseJob) -> PairwiseOutput | None:
+    """Images of a folder -> pairs -> artefacts in ``out/artefacts`` (resuming from what is there).
+
+    Returns ``None`` on the ranks other than 0 under ``torchrun`` (see the module docstring).
+    """
+    with distributed_session(job.pairwise.device, job.timeout_s) as session:
+        return _run(job, session)
+
+
+def _run(job: PairwiseJob, session: Session) -> PairwiseOutput | None:
+    files, skipped = collect_images(job.images, job.on_bad_image, session)
     names = [f.name for f in files]
-    model, weights_id = load_network(job.weights)
-    runner = PairInference(model, device=job.pairwise.device, batch_size=job.pairwise.batch_size,
-                           autocast_dtype=autocast_dtype(job.pairwise.autocast), progress=job.progress)
-    prepared = [job.preprocess.load(f.path) for f in files]
+    model, wid = _load_network(job.weights, session)
+    config = replace(job.pairwise, device=str(session.device))
+    progress = job.progress and session.is_main
+    runner = PairInference(model, device=session.device, batch_size=config.batch_size,
+                           autocast_dtype=autocast_dtype(config.autocast), progress=False)
+    prepared = PreparedImages(files, job.preprocess)
     if job.pairs_file is not None:
         pairs, graph = read_pairs_file(job.pairs_file, names), "pairs file"
     else:
         graph = job.graph or default_graph(len(files))
         sim = None
-        if graph.startswith("retrieval"):
-            runner.encode_images(dict(enumerate(prepared)))
-            sim = similarity_matrix(np.stack([global_descriptor(runner.encodings[i].tokens)
-                                              for i in range(len(files))]))
+        if parse_graph(graph)[0] == "retrieval":
+            sim = similarity_matrix(np.stack(session.map_shards(
+                contiguous_shares(range(len(files)), session.info.world_size),
+                lambda indices: _descriptors(runner, prepared, indices, progress))))
         pairs = make_pairs(len(files), graph, sim=sim, seed=job.seed)
+    pairs = session.broadcast(pairs)  # rank 0's list, even if floating-point ties differ on another machine
     log.info("%d images, graph %s: %d pairs", len(files), graph, len(pairs))
+    if not pairs:
+        raise UserError(f"{job.pairs_file or job.images}: no pair to compute (graph {graph})")
     store = ArtefactStore(OutputLayout(Path(job.out)).artefacts)
-    artefacts, stats = run_pairwise(files, pairs, model, weights_id, store, job.pairwise, job.preprocess,
-                                    progress=job.progress, inference=runner, prepared=prepared)
-    return PairwiseOutput(files, prepared, pairs, artefacts, skipped, stats, weights_id, graph)
+    rank_stats: list[PairwiseStats] = []
+    if session.info.is_distributed:
+        mine = _my_share(pairs, files, store, config.producer_id(wid, job.preprocess), session)
+        runner.forget(set(runner.encodings) - images_of(pairs, mine))
+        _, stats = run_pairwise(files, [pairs[k] for k in mine], model, wid, store, config, job.preprocess,
+                                progress=progress, inference=runner, prepared=prepared)
+        log.info("rank %d/%d: %d pairs, %d loaded, %d computed (%d with geometry)", session.info.rank,
+                 session.info.world_size, len(mine), stats.loaded, stats.computed, stats.with_geometry)
+        rank_stats = session.all_gather(stats)  # waits for every rank's share
+        if not session.is_main:
+            return None
+    artefacts, final = run_pairwise(files, pairs, model, wid, store, config, job.preprocess, progress=progress,
+                                    inference=runner, prepared=prepared)
+    # the merge pass reloads what the ranks wrote: only what it had to compute adds to their counts
+    stats = _merge_stats(rank_stats + [replace(final, loaded=0)]) if rank_stats else final
+    return PairwiseOutput(files, list(prepared), pairs, artefacts, skipped, stats, wid, graph, rank_stats)
+
+
+def _load_network(weights: str, session: Session):
+    """The model and its weights id; one process per machine downloads and hashes first, then the others."""
+    if session.info.local_rank == 0:
+        weights_id(resolve_weights(weights))
+    session.all_gather(None)
+    return load_network(weights)
+
+
+def _descriptors(runner: PairInference, prepared: PreparedImages, indices: list[int],
+                 progress: bool) -> list[np.ndarray]:
+    """Retrieval descriptors of images ``indices`` (encoding them into ``runner``, kept for the pairs)."""
+    with tqdm(total=len(indices), desc="encode for retrieval", unit="img", disable=not progress) as bar:
+        for start in range(0, len(indices), runner.batch_size):
+            chunk = indices[start:start + runner.batch_size]
+            runner.encode_images({i: prepared[i] for i in chunk})
+            bar.update(len(chunk))
+    return [global_descriptor(runner.encodings[i].tokens) for i in indices]
+
+
+def _my_share(pairs: list[tuple[int, int]], files: list[ImageFile], store: ArtefactStore, producer: str,
+              session: Session) -> list[int]:
+    """This rank's pair indices: pairs without a file and pairs with one are each split evenly.
+
+    Rank 0 lists the store once, before any rank writes, so that every rank splits the same way; files
+    that exist are still checked (and recomputed if corrupt, stale or lacking geometry) by their rank.
+    """
+    present = None
+    if session.is_main:
+        keys = set(store.keys())
+        present = [pair_key(files[i].sha256, files[j].sha256, producer) in keys for i, j in pairs]
+    present = session.broadcast(present)
+    world = session.info.world_size
+    missing = assign_pairs(pairs, world, [k for k, p in enumerate(present) if not p])
+    existing = assign_pairs(pairs, world, [k for k, p in enumerate(present) if p])
+    return missing[session.info.rank] + existing[session.info.rank]
+
+
+def _merge_stats(parts: Sequence[PairwiseStats]) -> PairwiseStats:
+    """Sum of several runs' statistics."""
+    return PairwiseStats(loaded=sum(s.loaded for s in parts), computed=sum(s.computed for s in parts),
+                         with_geometry=sum(s.with_geometry for s in parts),
+                         reasons=sum((s.reasons for s in parts), Counter()))
+
+
+# ---------------------------------------------------------------------- scene-graph outputs
+def pairwise_edges(artefacts: Sequence[PairArtefact]) -> list[Edge]:
+    """Edges of the scene-graph record; a score-only artefact has an unknown match count (not zero)."""
+    return [replace(Edge.of(a), num_matches=a.num_matches if a.has_geometry else None) for a in artefacts]
+
+
+def write_scene_graph(output: PairwiseOutput, out: str | os.PathLike, tau: float,
+                      min_matches: int = DEFAULT_MIN_MATCHES) -> FilteredGraph:
+    """Filter the pairs at ``tau`` and write ``scene_graph.json``, ``scene_graph.csv`` and ``pairs.txt``
+    (kept edges) into ``out``."""
+    layout = OutputLayout(Path(out))
+    names = [f.name for f in output.images]
+    graph = filter_graph(pairwise_edges(output.artefacts), tau, min_matches, images=names)
+    graph.record.write_json(layout.scene_graph_json)
+    graph.record.write_csv(layout.scene_graph_csv)
+    kept = [pair for pair, keep in zip(output.pairs, graph.kept) if keep]
+    write_pairs_file(layout.pairs, kept, names)
+    return graph

@@ -96,42 +96,36 @@ def nearest_neighbours(queries: torch.Tensor, database: torch.Tensor, block_size
     Returns:
         (Q,) int64 row of ``database`` maximising ``queries @ database.T`` (lowest row on ties).
 
-    Two passes per block of queries: the maxima of every ``_CHUNK`` database rows are found with a
-    cheap value-only reduction, then only the winning chunk of each query is re-scored for the index.
+    Two passes per block of queries: the maximum of every ``_CHUNK`` consecutive database rows is
+    found with a value-only reduction (few, large operations: cheap even on a loaded machine), then
+    only the winning chunk of each query is re-scored for the index.
     """
     n, dim = database.shape
     q_total = queries.shape[0]
     out = torch.empty(q_total, dtype=torch.int64, device=queries.device)
     if q_total == 0:
         return out
-    n_full = (n // _CHUNK) * _CHUNK
+    n_pad = -(-n // _CHUNK) * _CHUNK
+    padded = database if n_pad == n else torch.cat([database, database.new_zeros(n_pad - n, dim)])
     block = max(_CHUNK, (block_size // _CHUNK) * _CHUNK)
     q_block = max(1, _BLOCK_ELEMENTS // block)
-    padded = database if n_full == n else torch.cat([database, database.new_zeros(_CHUNK - n + n_full, dim)])
-    chunks = padded.view(-1, _CHUNK, dim)
+    sim_buffer = queries.new_empty(min(q_block, q_total) * min(block, n_pad))
+    chunk_max = queries.new_empty(min(q_block, q_total), n_pad // _CHUNK)
     offsets = torch.arange(_CHUNK, device=queries.device)
     for q0 in range(0, q_total, q_block):
         q = queries[q0:q0 + q_block]
-        best = torch.full((q.shape[0],), -math.inf, dtype=q.dtype, device=q.device)
-        best_chunk = torch.zeros(q.shape[0], dtype=torch.int64, device=q.device)
-        for d0 in range(0, n_full, block):
-            sim = q @ database[d0:min(d0 + block, n_full)].T
-            value, chunk = sim.view(q.shape[0], -1, _CHUNK).amax(dim=2).max(dim=1)
-            _keep_better(best, best_chunk, value, chunk + d0 // _CHUNK)
-        if n_full < n:
-            value = (q @ database[n_full:].T).amax(dim=1)
-            _keep_better(best, best_chunk, value, torch.full_like(best_chunk, n_full // _CHUNK))
-        sim = torch.bmm(chunks[best_chunk], q[:, :, None])[:, :, 0]
+        m = q.shape[0]
+        for d0 in range(0, n_pad, block):
+            d1 = min(d0 + block, n_pad)
+            sim = torch.mm(q, padded[d0:d1].T, out=sim_buffer[:m * (d1 - d0)].view(m, d1 - d0))
+            chunk_max[:m, d0 // _CHUNK:d1 // _CHUNK] = sim.view(m, -1, _CHUNK).amax(dim=2)
+        if n_pad > n:  # the last chunk holds padding rows: its maximum over the real rows only
+            chunk_max[:m, -1] = (q @ database[n_pad - _CHUNK:].T).amax(dim=1)
+        best_chunk = chunk_max[:m].argmax(dim=1)
         rows = best_chunk[:, None] * _CHUNK + offsets
-        out[q0:q0 + q_block] = rows.gather(1, sim.masked_fill(rows >= n, -math.inf).argmax(dim=1, keepdim=True))[:, 0]
+        sim = torch.bmm(padded.view(-1, _CHUNK, dim)[best_chunk], q[:, :, None])[:, :, 0]
+        out[q0:q0 + m] = rows.gather(1, sim.masked_fill(rows >= n, -math.inf).argmax(dim=1, keepdim=True))[:, 0]
     return out
-
-
-def _keep_better(best: torch.Tensor, best_chunk: torch.Tensor, value: torch.Tensor, chunk: torch.Tensor) -> None:
-    """In place: take ``(value, chunk)`` where strictly better (earlier blocks win ties)."""
-    better = value > best
-    best.copy_(torch.where(better, value, best))
-    best_chunk.copy_(torch.where(better, chunk, best_chunk))
 
 
 class _MemoNN:

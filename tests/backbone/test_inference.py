@@ -200,8 +200,13 @@ def test_autocast_keeps_heads_in_float32(model, images):
     watched = {"decoder": model.dec_blocks[0].attn.qkv, "head3": model.head3.feat_proj,
                "dpt": model.downstream_head1.dpt.act_postprocess[0][0],
                "local": model.downstream_head2.head_local_features.fc1}
-    hooks = [m.register_forward_hook(lambda mod, args, out, n=n: dtypes.setdefault(n, (args[0].dtype, out.dtype)))
-             for n, m in watched.items()]
+
+    def record(name):
+        def hook(mod, args, out):
+            dtypes.setdefault(name, (args[0].dtype, out.dtype))
+        return hook
+
+    hooks = [m.register_forward_hook(record(n)) for n, m in watched.items()]
     try:
         low = engine(model, images, autocast_dtype=torch.bfloat16).run_pairs([("a", "b")], geometry=True)[0]
     finally:

@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 import torch
 
-from backbone.checkpoint import load_model
+from backbone.checkpoint import load_model, read_checkpoint
 from backbone.model import MASt3R
 
 # Keys owned by other suites (checked first, in this order).
@@ -224,8 +224,6 @@ def _check(reports: dict[str, CaseReport], stage: str, path: str | None = None) 
 
 def test_every_key_has_an_owner(manifest, reference, tiny_checkpoint):
     """Each .npz key is compared here or by a named suite; an unknown key fails."""
-    from backbone.checkpoint import read_checkpoint
-
     dec_depth = read_checkpoint(tiny_checkpoint)[1].dec_depth
     unknown = []
     for case in manifest["cases"]:
