@@ -185,6 +185,13 @@ def _check_database(path: Path) -> Path:
     return path
 
 
+def _check_output(database: str | os.PathLike, out: str | os.PathLike) -> tuple[Path, Path]:
+    database, out = _check_database(Path(database)), Path(out)
+    if out.resolve() == database.resolve():
+        raise UserError(f"{out}: the filtered database must not overwrite the original")
+    return database, out
+
+
 def copy_database(src: Path, dst: Path) -> None:
     """Byte copy of a database and of its ``-wal`` / ``-journal`` files (SQLite replays them in the copy)."""
     shutil.copyfile(src, dst)
@@ -261,9 +268,7 @@ def filter_database(database: str | os.PathLike, out: str | os.PathLike, drop: I
     is only read as bytes. Pairs of ``drop`` that are not verified pairs of the database are ignored
     (logged).
     """
-    database, out = _check_database(Path(database)), Path(out)
-    if out.resolve() == database.resolve():
-        raise UserError(f"{out}: the filtered database must not overwrite the original")
+    database, out = _check_output(database, out)
     pycolmap = require_pycolmap()
     drop = set(drop)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -544,6 +549,9 @@ def run_colmap(images: str | os.PathLike, out: str | os.PathLike, model: MASt3R,
         build_database(images, database, names, cfg.colmap, _matching_pairs_file(layout.root, names, cfg.colmap))
     timings["colmap_features_matching"] = time.perf_counter() - t0
     contents = read_database(database)
+    if set(contents.names.values()) != set(names):
+        raise UserError(f"{database} holds {len(contents.names)} images, not the {len(names)} of {images}: "
+                        "delete it (or choose another --out) to extract and match again")
     if not contents.pairs:
         raise NothingToDo(f"{database}: no verified image pair (the images do not overlap, or are too few)")
 
@@ -596,6 +604,7 @@ def filter_db(database: str | os.PathLike, out: str | os.PathLike, scoring: Scor
     Newly computed scores are written beside ``out`` (``<out stem>.scores.csv``). Pairs without a score
     are kept (warned, counted); the ``keep`` column of a scores CSV is ignored (tau decides).
     """
+    _check_output(database, out)
     contents = read_database(database)
     if not contents.pairs:
         log.warning("%s has no verified pair: the copy is the same as the original", database)

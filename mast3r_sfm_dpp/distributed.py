@@ -6,8 +6,8 @@ environment. :func:`distributed_session` reads them, opens the process group (NC
 otherwise) and hands out a :class:`Session`; without those variables it is a one-process session
 and every collective is the identity, so the same code runs with and without ``torchrun``.
 
-Work is split with :func:`assign_pairs`: pairs are put in a locality order (breadth-first over the
-images, each image's remaining pairs together) and cut into contiguous, equally sized shares, so an
+Work is split with :func:`assign_pairs`: pairs are put in a locality order (greedy region growing over
+the images, each image's remaining pairs together) and cut into contiguous, equally sized shares, so an
 image's pairs mostly stay on one rank and each rank encodes few images beyond its share. The split
 depends only on the pair list and the world size: it is the same on every rank and on every rerun.
 Only picklable Python objects travel between ranks (lists of images, descriptors, statistics);
@@ -16,9 +16,10 @@ results that are large (pair artefacts) go through the shared artefact store ins
 from __future__ import annotations
 
 import contextlib
+import heapq
 import logging
 import os
-from collections import defaultdict, deque
+from collections import defaultdict
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from datetime import timedelta
@@ -156,6 +157,21 @@ class Session:
             out.update(zip(share, part))
         return [out[k] for k in range(len(out))]
 
+    def map_pairs(self, pairs: Sequence[tuple[int, int]], fn: Callable[[list[tuple[int, int]]], Sequence[T]]
+                  ) -> list[T]:
+        """``fn`` over this rank's :func:`assign_pairs` share of ``pairs``; every result, in pair order.
+
+        ``fn(share)`` returns one result per pair of ``share``; it is not called for an empty share.
+        E.g. ``session.map_pairs(pairs, lambda share: score_pairs(paths, share, model, ...))``.
+        """
+        return self.map_shards(assign_pairs(pairs, self.info.world_size),
+                               lambda indices: fn([pairs[k] for k in indices]) if indices else [])
+
+
+def single_process_session(device: str | None = None) -> Session:
+    """The session of a process that works alone (collectives are identities)."""
+    return Session(RankInfo(), rank_device(device, RankInfo()))
+
 
 @contextlib.contextmanager
 def distributed_session(device: str | None = None, timeout_s: float = DEFAULT_TIMEOUT_S,
@@ -201,11 +217,13 @@ def contiguous_shares(order: Sequence[int], parts: int) -> list[list[int]]:
 
 
 def locality_order(pairs: Sequence[tuple[int, int]]) -> list[int]:
-    """Pair indices in breadth-first order over the images.
+    """Pair indices in an order that keeps the pairs of an image together, whatever the image numbering.
 
-    Starting from the lowest image index of each connected component, each visited image emits all
-    its pairs not emitted yet (by partner index), then its partners are visited in that order. Pairs
-    that share images are therefore close in the order whatever the image numbering.
+    The images are visited by greedy region growing: from the lowest image index of each connected
+    component, the next image is always the unvisited one with the most pairs to the images visited so
+    far (ties: lowest index), and each visited image emits its pairs not emitted yet (by partner index).
+    A contiguous piece of this order is then a compact region of the pair graph (one arc of a sliding
+    window, one cluster of a retrieval graph), so its pairs need few images.
     """
     adjacency: dict[int, list[tuple[int, int]]] = defaultdict(list)
     for k, (i, j) in enumerate(pairs):
@@ -214,21 +232,23 @@ def locality_order(pairs: Sequence[tuple[int, int]]) -> list[int]:
     for partners in adjacency.values():
         partners.sort()
     emitted = [False] * len(pairs)
+    links: dict[int, int] = defaultdict(int)  # unvisited image -> its pairs to visited images
     visited: set[int] = set()
     order: list[int] = []
     for seed in sorted(adjacency):
-        if seed in visited:
-            continue
-        visited.add(seed)
-        queue = deque([seed])
-        while queue:
-            for partner, k in adjacency[queue.popleft()]:
+        heap = [] if seed in visited else [(0, seed)]
+        while heap:
+            negative_links, image = heapq.heappop(heap)
+            if image in visited or -negative_links != links[image]:  # visited, or an outdated entry
+                continue
+            visited.add(image)
+            for partner, k in adjacency[image]:
                 if not emitted[k]:
                     emitted[k] = True
                     order.append(k)
                 if partner not in visited:
-                    visited.add(partner)
-                    queue.append(partner)
+                    links[partner] += 1
+                    heapq.heappush(heap, (-links[partner], partner))
     return order
 
 

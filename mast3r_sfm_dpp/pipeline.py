@@ -133,10 +133,8 @@ def reconstruct_from_artefacts(artefacts: list[PairArtefact], images: dict[str, 
     for name, why in skipped.items():
         recon.unregistered.setdefault(name, why)
 
-    t0 = time.perf_counter()
     report = export_reconstruction(recon, layout.root, graph.record, conf_threshold=cfg.conf_threshold,
                                    sparse_only=cfg.sparse_only, glb=cfg.glb, viewer=cfg.viewer, timings=timings)
-    timings["export"] = time.perf_counter() - t0
     log.info("done: %d component(s), %d unregistered image(s); outputs in %s", len(recon.components),
              len(recon.unregistered), layout.root)
     return RunResult(recon, graph, list(artefacts), layout, report, skipped)

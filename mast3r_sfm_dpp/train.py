@@ -29,7 +29,6 @@ combined with augmentations (the features would change every epoch).
 """
 from __future__ import annotations
 
-import argparse
 import contextlib
 import csv
 import hashlib
@@ -473,11 +472,12 @@ def train(config: TrainConfig) -> Path:
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()
-            losses.append(float(loss))
-            log_rows.append({"epoch": epoch, "step": step, "loss": f"{float(loss):.6g}",
+            value = float(loss.detach())
+            losses.append(value)
+            log_rows.append({"epoch": epoch, "step": step, "loss": f"{value:.6g}",
                              "seconds": f"{time.perf_counter() - t0:.3f}"})
-            if not math.isfinite(float(loss)):
-                raise UserError(f"training diverged at epoch {epoch + 1}, step {step + 1} (loss {float(loss)})")
+            if not math.isfinite(value):
+                raise UserError(f"training diverged at epoch {epoch + 1}, step {step + 1} (loss {value})")
         history.append({"epoch": epoch, "mean_loss": sum(losses) / len(losses), "steps": len(losses),
                         "seconds": time.perf_counter() - t0, "pairs_through_backbone": computed})
         log.info("epoch %d/%d: mean loss %.4f (%.1f s, %d pairs through the backbone)", epoch + 1, config.epochs,
@@ -537,7 +537,3 @@ def _read_loss_log(path: Path) -> list[dict]:
     with open(path, newline="") as f:
         return list(csv.DictReader(f))
 
-
-def config_from_args(args: argparse.Namespace) -> TrainConfig:
-    """A :class:`TrainConfig` from parsed CLI arguments of the same names."""
-    return TrainConfig(**{f.name: getattr(args, f.name) for f in fields(TrainConfig) if hasattr(args, f.name)})

@@ -151,8 +151,11 @@ def _fine(prob: _Problem, cfg: AlignConfig, level: str) -> dict:
     depth_sigma = cfg.depth_prior if opt_depth else None
 
     def objective() -> torch.Tensor:
-        return (losses.fine_loss(model(), m, cfg.fine_gamma)
-                + losses.prior_loss(model, cfg.focal_prior, cfg.pp_prior, depth_sigma))
+        cams = model()
+        loss = losses.fine_loss(cams, m, cfg.fine_gamma)
+        if cfg.fine_consistency > 0:
+            loss = loss + cfg.fine_consistency * losses.consistency_loss(cams, m, cfg.coarse_ray_weight, cfg.fine_gamma)
+        return loss + losses.prior_loss(model, cfg.focal_prior, cfg.pp_prior, depth_sigma)
 
     with torch.no_grad():
         start = float(objective())

@@ -45,6 +45,8 @@ class AlignConfig:
     """Exponent of the fine stage's gamma loss on reprojection errors in px (official: rho_0.5)."""
     fine_outlier_factor: float = 10.0
     """Matches whose coarse 3D residual exceeds this many ``coarse_scale`` are left out of the fine stage."""
+    fine_consistency: float = 1.0
+    """Weight of the coarse 3D residuals (in px units) kept as a prior in the fine stage."""
     opt_pp: bool = True
     """Optimise the principal points in the fine stage."""
     shared_intrinsics: bool = False

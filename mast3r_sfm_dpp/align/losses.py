@@ -80,6 +80,14 @@ def fine_loss(cams: Cameras, m: MatchSet, gamma: float) -> torch.Tensor:
     return (m.conf * (gamma_loss(ea, gamma) + gamma_loss(eb, gamma))).sum() / (2 * m.conf.sum())
 
 
+def consistency_loss(cams: Cameras, m: MatchSet, ray_weight: float, gamma: float) -> torch.Tensor:
+    """The coarse 3D residuals in pixel-equivalent units (relative residual x focal) under ``rho_gamma``:
+    the fine stage keeps them as a prior, because the 2D reprojection error alone does not see depth
+    disagreements along the rays, and lets the depth / baseline ratio drift."""
+    r = coarse_residuals(cams, m, ray_weight) * (cams.focal[m.img_a] + cams.focal[m.img_b]) / 2
+    return (m.conf * gamma_loss(r, gamma)).sum() / m.conf.sum()
+
+
 def prior_loss(model: SceneModel, focal_sigma: float, pp_sigma: float, depth_sigma: float | None) -> torch.Tensor:
     """Gaussian priors of the fine stage: log focals and principal points around their initial values,
     and (when ``depth_sigma`` is given) relative anchor depths around the canonical ones; each term is a

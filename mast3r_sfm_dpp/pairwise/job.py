@@ -23,7 +23,7 @@ from backbone.inference import PairInference
 from backbone.preprocess import PreprocessConfig, PreprocessedImage
 from backbone.weights import resolve_weights
 from mast3r_sfm_dpp.distributed import (DEFAULT_TIMEOUT_S, Session, assign_pairs, contiguous_shares,
-                                        distributed_session, images_of)
+                                        distributed_session, images_of, single_process_session)
 from mast3r_sfm_dpp.errors import UserError
 from mast3r_sfm_dpp.export.layout import OutputLayout
 from mast3r_sfm_dpp.graph import DEFAULT_MIN_MATCHES, Edge, FilteredGraph, filter_graph
@@ -124,7 +124,7 @@ def collect_images(folder: str | os.PathLike, on_error: str = "skip",
         by_name = {f.name: f for f in good}
         return [by_name.get(f.name) or bad[f.name] for f in files]
 
-    session = session or _single_session()
+    session = session or single_process_session()
     world = session.info.world_size
     checked = session.map_shards(contiguous_shares(range(len(scan.images)), world), check)
     files = [c for c in checked if isinstance(c, ImageFile)]
@@ -146,27 +146,13 @@ def run_pairwise_job(job: PairwiseJob) -> PairwiseOutput | None:
 
 def _run(job: PairwiseJob, session: Session) -> PairwiseOutput | None:
     files, skipped = collect_images(job.images, job.on_bad_image, session)
-    names = [f.name for f in files]
     model, wid = _load_network(job.weights, session)
     config = replace(job.pairwise, device=str(session.device))
     progress = job.progress and session.is_main
     runner = PairInference(model, device=session.device, batch_size=config.batch_size,
                            autocast_dtype=autocast_dtype(config.autocast), progress=False)
     prepared = PreparedImages(files, job.preprocess)
-    if job.pairs_file is not None:
-        pairs, graph = read_pairs_file(job.pairs_file, names), "pairs file"
-    else:
-        graph = job.graph or default_graph(len(files))
-        sim = None
-        if parse_graph(graph)[0] == "retrieval":
-            sim = similarity_matrix(np.stack(session.map_shards(
-                contiguous_shares(range(len(files)), session.info.world_size),
-                lambda indices: _descriptors(runner, prepared, indices, progress))))
-        pairs = make_pairs(len(files), graph, sim=sim, seed=job.seed)
-    pairs = session.broadcast(pairs)  # rank 0's list, even if floating-point ties differ on another machine
-    log.info("%d images, graph %s: %d pairs", len(files), graph, len(pairs))
-    if not pairs:
-        raise UserError(f"{job.pairs_file or job.images}: no pair to compute (graph {graph})")
+    pairs, graph = build_pairs(files, job, runner, prepared, session, progress)
     store = ArtefactStore(OutputLayout(Path(job.out)).artefacts)
     rank_stats: list[PairwiseStats] = []
     if session.info.is_distributed:
@@ -186,6 +172,35 @@ def _run(job: PairwiseJob, session: Session) -> PairwiseOutput | None:
     return PairwiseOutput(files, list(prepared), pairs, artefacts, skipped, stats, wid, graph, rank_stats)
 
 
+def build_pairs(files: Sequence[ImageFile], job: PairwiseJob, runner: PairInference, prepared: Sequence,
+                session: Session | None = None, progress: bool = False) -> tuple[list[tuple[int, int]], str]:
+    """The pairs of a job (from its pairs file or graph string) and the name of the graph used.
+
+    A ``retrieval-*`` graph encodes every image into ``runner`` (under torchrun, each rank a contiguous
+    share) and compares :func:`~mast3r_sfm_dpp.retrieval.global_descriptor` of the encoder tokens; the
+    encodings stay in ``runner`` for the pairwise stage. Every rank returns rank 0's list.
+
+    Raises:
+        UserError: bad graph string or pairs file, or no pair at all.
+    """
+    session = session or single_process_session()
+    if job.pairs_file is not None:
+        pairs, graph = read_pairs_file(job.pairs_file, [f.name for f in files]), "pairs file"
+    else:
+        graph = job.graph or default_graph(len(files))
+        sim = None
+        if parse_graph(graph)[0] == "retrieval":
+            sim = similarity_matrix(np.stack(session.map_shards(
+                contiguous_shares(range(len(files)), session.info.world_size),
+                lambda indices: _descriptors(runner, prepared, indices, progress))))
+        pairs = make_pairs(len(files), graph, sim=sim, seed=job.seed)
+    pairs = session.broadcast(pairs)  # rank 0's list, even if floating-point ties differ on another machine
+    log.info("%d images, graph %s: %d pairs", len(files), graph, len(pairs))
+    if not pairs:
+        raise UserError(f"{job.pairs_file or job.images}: no pair to compute (graph {graph})")
+    return pairs, graph
+
+
 def _load_network(weights: str, session: Session):
     """The model and its weights id; one process per machine downloads and hashes first, then the others."""
     if session.info.local_rank == 0:
@@ -194,7 +209,7 @@ def _load_network(weights: str, session: Session):
     return load_network(weights)
 
 
-def _descriptors(runner: PairInference, prepared: PreparedImages, indices: list[int],
+def _descriptors(runner: PairInference, prepared: Sequence, indices: list[int],
                  progress: bool) -> list[np.ndarray]:
     """Retrieval descriptors of images ``indices`` (encoding them into ``runner``, kept for the pairs)."""
     with tqdm(total=len(indices), desc="encode for retrieval", unit="img", disable=not progress) as bar:

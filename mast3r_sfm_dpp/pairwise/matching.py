@@ -9,8 +9,8 @@ Pure functions on tensors, on whatever device the descriptors live. Conventions:
 * Start grids are the pixels ``subsample // 2 + k * subsample`` along both axes (rows and columns
   4, 12, 20, ... for ``subsample=8``).
 
-Speed: the similarity is evaluated in matrix-multiply blocks of at most
-``block_size x _BLOCK_ELEMENTS / block_size`` entries, so no ``HW x HW`` matrix is ever formed;
+Speed: the similarity is evaluated in matrix-multiply blocks of ``block_size`` database rows by
+``_BLOCK_ELEMENTS // block_size`` queries, so no ``HW x HW`` matrix is ever formed;
 every nearest neighbour is computed once and memoised per direction (duplicated queries and the
 several runs of a symmetric pair share it), and only the points that have not converged are
 tracked from one iteration to the next.
@@ -143,10 +143,20 @@ class _MemoNN:
         return self.table[index]
 
 
-def _flatten(desc: torch.Tensor, name: str) -> torch.Tensor:
-    if desc.ndim != 3:
-        raise ValueError(f"{name} must be (H, W, D), got shape {tuple(desc.shape)}")
-    return desc.reshape(-1, desc.shape[-1]).float()
+def _memo_pair(desc_a: torch.Tensor, desc_b: torch.Tensor, block_size: int) -> tuple[_MemoNN, _MemoNN]:
+    """Memoised nearest neighbours a -> b and b -> a of two (H, W, D) descriptor maps."""
+    for name, desc in (("desc_a", desc_a), ("desc_b", desc_b)):
+        if desc.ndim != 3:
+            raise ValueError(f"{name} must be (H, W, D), got shape {tuple(desc.shape)}")
+    if desc_a.shape[-1] != desc_b.shape[-1]:
+        raise ValueError(f"descriptor dimensions differ: {desc_a.shape[-1]} vs {desc_b.shape[-1]}")
+    fa, fb = desc_a.reshape(-1, desc_a.shape[-1]).float(), desc_b.reshape(-1, desc_b.shape[-1]).float()
+    return _MemoNN(fa, fb, block_size), _MemoNN(fb, fa, block_size)
+
+
+def _check_conf(desc: torch.Tensor, conf: torch.Tensor, name: str) -> None:
+    if tuple(conf.shape) != tuple(desc.shape[:2]):
+        raise ValueError(f"{name} must be (H, W) = {tuple(desc.shape[:2])}, got shape {tuple(conf.shape)}")
 
 
 def _reciprocal_fixed_points(start: torch.Tensor, nn12: _MemoNN, nn21: _MemoNN, max_iter: int
@@ -192,12 +202,9 @@ def _both_ways(desc_a: torch.Tensor, desc_b: torch.Tensor, subsample: int, max_i
                pixel_tol: float) -> list[tuple[torch.Tensor, torch.Tensor]]:
     """The runs started from the grid of image a and from the grid of image b, as flat (idx_a, idx_b)."""
     (ha, wa), (hb, wb) = desc_a.shape[:2], desc_b.shape[:2]
-    fa, fb = _flatten(desc_a, "desc_a"), _flatten(desc_b, "desc_b")
-    if fa.shape[1] != fb.shape[1]:
-        raise ValueError(f"descriptor dimensions differ: {fa.shape[1]} vs {fb.shape[1]}")
-    ab, ba = _MemoNN(fa, fb, block_size), _MemoNN(fb, fa, block_size)
-    from_a = _one_way(subsample_grid(ha, wa, subsample, fa.device), ab, ba, wa, max_iter, pixel_tol)
-    idx_b, idx_a = _one_way(subsample_grid(hb, wb, subsample, fa.device), ba, ab, wb, max_iter, pixel_tol)
+    ab, ba = _memo_pair(desc_a, desc_b, block_size)
+    from_a = _one_way(subsample_grid(ha, wa, subsample, desc_a.device), ab, ba, wa, max_iter, pixel_tol)
+    idx_b, idx_a = _one_way(subsample_grid(hb, wb, subsample, desc_a.device), ba, ab, wb, max_iter, pixel_tol)
     return [from_a, (idx_a, idx_b)]
 
 
@@ -232,12 +239,9 @@ def fast_reciprocal_nn(desc1: torch.Tensor, desc2: torch.Tensor, subsample: int 
         xy1 (M, 2) int64 and xy2 (M, 2) int64, columns ``(x, y)``, one row per reciprocal pair, sorted by the
         flat pixel index of image 1 (each pixel of image 1 at most once).
     """
-    f1, f2 = _flatten(desc1, "desc1"), _flatten(desc2, "desc2")
-    if f1.shape[1] != f2.shape[1]:
-        raise ValueError(f"descriptor dimensions differ: {f1.shape[1]} vs {f2.shape[1]}")
     h1, w1 = desc1.shape[:2]
-    idx1, idx2 = _reciprocal_fixed_points(subsample_grid(h1, w1, subsample, f1.device), _MemoNN(f1, f2, block_size),
-                                          _MemoNN(f2, f1, block_size), max_iter)
+    idx1, idx2 = _reciprocal_fixed_points(subsample_grid(h1, w1, subsample, desc1.device),
+                                          *_memo_pair(desc1, desc2, block_size), max_iter)
     return flat_to_xy(idx1, w1), flat_to_xy(idx2, desc2.shape[1])
 
 
@@ -250,7 +254,8 @@ def extract_correspondences(desc1: torch.Tensor, desc2: torch.Tensor, desc_conf1
     From the grid of each image, one round trip to the other image and back; a start pixel is kept
     when it comes back strictly closer than ``pixel_tol`` pixels (Euclidean; a 5 px return is dropped
     for ``pixel_tol=5``), paired with the pixel it reached. Both directions are merged and de-duplicated.
-    ``pixel_tol=0`` iterates to reciprocal fixed points instead (:func:`fast_reciprocal_nn` from both grids).
+    ``pixel_tol=0`` (no tolerance) keeps exact reciprocal pairs only, reached by iterating as
+    :func:`fast_reciprocal_nn` does from both grids.
 
     Args:
         desc1, desc2: (H1, W1, D), (H2, W2, D) descriptors.
@@ -259,6 +264,8 @@ def extract_correspondences(desc1: torch.Tensor, desc2: torch.Tensor, desc_conf1
         xy1 (K, 2) int64, xy2 (K, 2) int64 ``(x, y)`` and conf (K,) float32 = ``min(desc_conf1, desc_conf2)``
         at the two pixels; sorted by (pixel index in image 1, pixel index in image 2).
     """
+    _check_conf(desc1, desc_conf1, "desc_conf1")
+    _check_conf(desc2, desc_conf2, "desc_conf2")
     runs = _both_ways(desc1, desc2, subsample, max_iter, block_size, pixel_tol)
     n2 = desc2.shape[0] * desc2.shape[1]
     idx1, idx2, _ = _merge(runs, n2)
@@ -291,6 +298,8 @@ def match_pair_symmetric(passes: Sequence[PassDescriptors], config: MatchingConf
     for p in passes:
         if p.desc_i.shape[:2] != (hi, wi) or p.desc_j.shape[:2] != (hj, wj):
             raise ValueError("all passes must have the same image shapes")
+        _check_conf(p.desc_i, p.conf_i, "conf_i")
+        _check_conf(p.desc_j, p.conf_j, "conf_j")
         for idx_i, idx_j in _both_ways(p.desc_i, p.desc_j, config.subsample, config.max_iter, config.block_size,
                                        config.pixel_tol):
             runs.append((idx_i, idx_j))

@@ -150,3 +150,11 @@ def test_bad_configs_are_user_errors():
         colmap.ColmapConfig(matcher="vocabtree")
     with pytest.raises(UserError, match="pairs file"):
         colmap.ColmapConfig(matcher="pairs")
+
+
+def test_rerun_with_other_images_refuses_the_old_database(cup_run, tmp_path):
+    images, out = cup_run
+    for path in sorted(images.iterdir())[:3]:
+        (tmp_path / path.name).write_bytes(path.read_bytes())
+    with pytest.raises(UserError, match="holds 4 images, not the 3"):
+        colmap.run_colmap(tmp_path, out, None, colmap.ColmapRunConfig())

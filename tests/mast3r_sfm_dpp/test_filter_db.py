@@ -79,12 +79,12 @@ def test_hand_made_doppelgangers_are_removed_exactly(database, tmp_path, caplog)
 def test_tau_from_the_command_line_decides(database, tmp_path):
     _, db = database
     verified = sorted(table_pairs(db, "two_view_geometries"), key=sorted)
-    scores = {p: 0.1 * (k + 1) for k, p in enumerate(verified)}
+    scores = {p: (0.25, 0.5, 0.75)[k % 3] for k, p in enumerate(verified)}
     write_scores(tmp_path / "scores.csv", scores)
-    tau = 0.1 * 2.5
+    tau = 0.5  # a score equal to tau is kept
     assert main(["filter-db", str(db), "--scores", str(tmp_path / "scores.csv"), "--tau", str(tau),
                  "--out", str(tmp_path / "f.db")]) == 0
-    assert table_pairs(tmp_path / "f.db", "two_view_geometries") == {p for p, s in scores.items() if s >= tau}
+    assert table_pairs(tmp_path / "f.db", "two_view_geometries") == {p for p, s in scores.items() if s != 0.25}
 
 
 def test_network_scores_are_written_and_applied(database, tiny_checkpoint, tmp_path, monkeypatch):

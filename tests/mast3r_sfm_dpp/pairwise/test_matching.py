@@ -210,10 +210,17 @@ def test_symmetric_single_pass_and_pixel_tol():
     assert as_set(xy_i, xy_j) == set().union(*expected_shift_pairs())
 
 
-def test_config_rejects_bad_values():
+def test_bad_values_and_shapes_rejected():
     with pytest.raises(ValueError):
         MatchingConfig(subsample=0)
     with pytest.raises(ValueError):
         MatchingConfig(pixel_tol=-1)
     with pytest.raises(ValueError):
         match_pair_symmetric([])
+    d1, d2 = shifted_pair()
+    with pytest.raises(ValueError, match="dimensions differ"):
+        fast_reciprocal_nn(d1, d2[..., :8])
+    with pytest.raises(ValueError, match=r"\(H, W, D\)"):
+        fast_reciprocal_nn(d1.reshape(-1, D), d2)
+    with pytest.raises(ValueError, match="desc_conf2"):
+        extract_correspondences(d1, d2, torch.ones(H, W), torch.ones(W, H))
