@@ -2,7 +2,8 @@
 
 All LayerNorms use ``eps = 1e-6``; GELU is the exact (erf) form; attention goes through
 :func:`torch.nn.functional.scaled_dot_product_attention` (scale ``1/sqrt(head size)``) with 2D
-RoPE on queries and keys. Attribute names are those of the official state dict.
+RoPE on queries and keys (tables precomputed per forward, :func:`backbone.rope.rope_tables`).
+Attribute names are those of the official state dict.
 """
 from __future__ import annotations
 
@@ -10,7 +11,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .rope import RoPE2D
+from .rope import RopeTables, apply_rope
 
 LN_EPS = 1e-6
 
@@ -60,39 +61,37 @@ def _merge_heads(x: torch.Tensor) -> torch.Tensor:
 class Attention(nn.Module):
     """Self-attention with a fused ``qkv`` projection and 2D RoPE."""
 
-    def __init__(self, dim: int, num_heads: int, rope: RoPE2D):
+    def __init__(self, dim: int, num_heads: int):
         super().__init__()
         self.num_heads = num_heads
         self.qkv = nn.Linear(dim, dim * 3)
         self.proj = nn.Linear(dim, dim)
-        self.rope = rope
 
-    def forward(self, x: torch.Tensor, pos: torch.Tensor) -> torch.Tensor:
-        """``x`` (B, N, C), ``pos`` (B, N, 2) -> (B, N, C)."""
+    def forward(self, x: torch.Tensor, rope: RopeTables) -> torch.Tensor:
+        """``x`` (B, N, C) with the RoPE tables of its positions -> (B, N, C)."""
         B, N, C = x.shape
         q, k, v = self.qkv(x).reshape(B, N, 3, self.num_heads, C // self.num_heads).permute(2, 0, 3, 1, 4)
-        q, k = self.rope(q, pos), self.rope(k, pos)
+        q, k = apply_rope(q, rope), apply_rope(k, rope)
         return self.proj(_merge_heads(F.scaled_dot_product_attention(q, k, v)))
 
 
 class CrossAttention(nn.Module):
     """Cross-attention with separate ``projq``/``projk``/``projv`` and 2D RoPE on both sides."""
 
-    def __init__(self, dim: int, num_heads: int, rope: RoPE2D):
+    def __init__(self, dim: int, num_heads: int):
         super().__init__()
         self.num_heads = num_heads
         self.projq = nn.Linear(dim, dim)
         self.projk = nn.Linear(dim, dim)
         self.projv = nn.Linear(dim, dim)
         self.proj = nn.Linear(dim, dim)
-        self.rope = rope
 
     def forward(self, query: torch.Tensor, key: torch.Tensor, value: torch.Tensor,
-                qpos: torch.Tensor, kpos: torch.Tensor) -> torch.Tensor:
-        """``query`` (B, Nq, C), ``key``/``value`` (B, Nk, C), ``qpos`` (B, Nq, 2), ``kpos`` (B, Nk, 2)
-        -> (B, Nq, C)."""
-        q = self.rope(_split_heads(self.projq(query), self.num_heads), qpos)
-        k = self.rope(_split_heads(self.projk(key), self.num_heads), kpos)
+                qrope: RopeTables, krope: RopeTables) -> torch.Tensor:
+        """``query`` (B, Nq, C), ``key``/``value`` (B, Nk, C) with the RoPE tables of the query and key
+        positions -> (B, Nq, C)."""
+        q = apply_rope(_split_heads(self.projq(query), self.num_heads), qrope)
+        k = apply_rope(_split_heads(self.projk(key), self.num_heads), krope)
         v = _split_heads(self.projv(value), self.num_heads)
         return self.proj(_merge_heads(F.scaled_dot_product_attention(q, k, v)))
 
@@ -114,36 +113,36 @@ class Mlp(nn.Module):
 class EncoderBlock(nn.Module):
     """Pre-LN ViT block: ``x + attn(norm1(x))``, then ``x + mlp(norm2(x))``."""
 
-    def __init__(self, dim: int, num_heads: int, mlp_ratio: float, rope: RoPE2D):
+    def __init__(self, dim: int, num_heads: int, mlp_ratio: float):
         super().__init__()
         self.norm1 = layer_norm(dim)
-        self.attn = Attention(dim, num_heads, rope)
+        self.attn = Attention(dim, num_heads)
         self.norm2 = layer_norm(dim)
         self.mlp = Mlp(dim, int(dim * mlp_ratio))
 
-    def forward(self, x: torch.Tensor, pos: torch.Tensor) -> torch.Tensor:
-        """``x`` (B, N, C), ``pos`` (B, N, 2) -> (B, N, C)."""
-        x = x + self.attn(self.norm1(x), pos)
+    def forward(self, x: torch.Tensor, rope: RopeTables) -> torch.Tensor:
+        """``x`` (B, N, C) with the RoPE tables of its positions -> (B, N, C)."""
+        x = x + self.attn(self.norm1(x), rope)
         return x + self.mlp(self.norm2(x))
 
 
 class DecoderBlock(nn.Module):
     """Decoder block: self-attention, cross-attention to the other branch (``norm_y`` on its tokens), MLP."""
 
-    def __init__(self, dim: int, num_heads: int, mlp_ratio: float, rope: RoPE2D, norm_mem: bool = True):
+    def __init__(self, dim: int, num_heads: int, mlp_ratio: float, norm_mem: bool = True):
         super().__init__()
         self.norm1 = layer_norm(dim)
-        self.attn = Attention(dim, num_heads, rope)
-        self.cross_attn = CrossAttention(dim, num_heads, rope)
+        self.attn = Attention(dim, num_heads)
+        self.cross_attn = CrossAttention(dim, num_heads)
         self.norm2 = layer_norm(dim)
         self.norm3 = layer_norm(dim)
         self.mlp = Mlp(dim, int(dim * mlp_ratio))
         self.norm_y = layer_norm(dim) if norm_mem else nn.Identity()
 
-    def forward(self, x: torch.Tensor, y: torch.Tensor, xpos: torch.Tensor, ypos: torch.Tensor) -> torch.Tensor:
-        """Own tokens ``x`` (B, N, C) at ``xpos`` (B, N, 2), other branch ``y`` (B, M, C) at ``ypos``
-        (B, M, 2) -> updated ``x`` (B, N, C)."""
-        x = x + self.attn(self.norm1(x), xpos)
+    def forward(self, x: torch.Tensor, y: torch.Tensor, xrope: RopeTables, yrope: RopeTables) -> torch.Tensor:
+        """Own tokens ``x`` (B, N, C), other branch ``y`` (B, M, C), with the RoPE tables of their
+        positions -> updated ``x`` (B, N, C)."""
+        x = x + self.attn(self.norm1(x), xrope)
         y = self.norm_y(y)
-        x = x + self.cross_attn(self.norm2(x), y, y, xpos, ypos)
+        x = x + self.cross_attn(self.norm2(x), y, y, xrope, yrope)
         return x + self.mlp(self.norm3(x))

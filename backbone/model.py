@@ -58,26 +58,26 @@ class MASt3R(nn.Module):
     def __init__(self, config: ModelConfig = MAST3R_VITL_512):
         super().__init__()
         self.config = c = config
-        rope = RoPE2D(c.rope_base)
+        self.rope = RoPE2D(c.rope_base)
         self.mask_token = nn.Parameter(torch.zeros(1, 1, c.dec_embed_dim))
         self.patch_embed = PatchEmbed(c.patch_size, c.enc_embed_dim)
         self.enc_blocks = nn.ModuleList(
-            EncoderBlock(c.enc_embed_dim, c.enc_num_heads, c.mlp_ratio, rope) for _ in range(c.enc_depth))
+            EncoderBlock(c.enc_embed_dim, c.enc_num_heads, c.mlp_ratio) for _ in range(c.enc_depth))
         self.enc_norm = layer_norm(c.enc_embed_dim)
         self.decoder_embed = nn.Linear(c.enc_embed_dim, c.dec_embed_dim)
-        self.dec_blocks = self._decoder(rope)
+        self.dec_blocks = self._decoder()
         self.dec_norm = layer_norm(c.dec_embed_dim)
-        self.dec_blocks2 = self._decoder(rope)
+        self.dec_blocks2 = self._decoder()
         self.downstream_head1 = PointDescHead(c)
         self.downstream_head2 = PointDescHead(c)
         if c.add_dg_pred_head:
             self.head3 = DoppelgangerHead(c.dec_embed_dim, c.dec_depth, c.enc_embed_dim)
             self.head4 = DoppelgangerHead(c.dec_embed_dim, c.dec_depth, c.enc_embed_dim)
 
-    def _decoder(self, rope: RoPE2D) -> nn.ModuleList:
+    def _decoder(self) -> nn.ModuleList:
         c = self.config
         return nn.ModuleList(
-            DecoderBlock(c.dec_embed_dim, c.dec_num_heads, c.mlp_ratio, rope, c.norm_im2_in_dec)
+            DecoderBlock(c.dec_embed_dim, c.dec_num_heads, c.mlp_ratio, c.norm_im2_in_dec)
             for _ in range(c.dec_depth))
 
     @property
@@ -102,8 +102,9 @@ class MASt3R(nn.Module):
             raise ValueError(f"true_shape {shapes.tolist()} does not match the image batch {tuple(img.shape)}: "
                              "images are processed in their natural layout and a batch shares one shape")
         tokens, pos = self.patch_embed(img)
+        rope = self.rope.tables(pos, self.config.enc_embed_dim // self.config.enc_num_heads)
         for block in self.enc_blocks:
-            tokens = block(tokens, pos)
+            tokens = block(tokens, rope)
         return self.enc_norm(tokens), pos
 
     def decoder_states(self, tok1: torch.Tensor, pos1: torch.Tensor, tok2: torch.Tensor, pos2: torch.Tensor
@@ -113,10 +114,12 @@ class MASt3R(nn.Module):
         ``tok1`` (B, N1, E) at ``pos1`` (B, N1, 2) is view 1, ``tok2`` (B, N2, E) at ``pos2`` view 2;
         entries are (B, N1, D) / (B, N2, D), without ``dec_norm``.
         """
+        head_dim = self.config.dec_embed_dim // self.config.dec_num_heads
+        rope1, rope2 = self.rope.tables(pos1, head_dim), self.rope.tables(pos2, head_dim)
         a, b = self.decoder_embed(tok1), self.decoder_embed(tok2)
         states1, states2 = [a], [b]
         for block1, block2 in zip(self.dec_blocks, self.dec_blocks2):
-            a, b = block1(a, b, pos1, pos2), block2(b, a, pos2, pos1)
+            a, b = block1(a, b, rope1, rope2), block2(b, a, rope2, rope1)
             states1.append(a)
             states2.append(b)
         return states1, states2

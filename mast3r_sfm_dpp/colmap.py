@@ -277,6 +277,7 @@ def filter_database(database: str | os.PathLike, out: str | os.PathLike, drop: I
     tmp = Path(tmp)
     try:
         copy_database(database, tmp)
+        shutil.copymode(database, tmp)  # mkstemp made it private
         with _open(tmp) as db:
             contents = _read_open(db)
             dropped = [p for p in contents.pairs if p.key in drop]
@@ -366,12 +367,12 @@ def map_database(database: str | os.PathLike, images: str | os.PathLike, sparse:
     pycolmap = require_pycolmap()
     sparse = Path(sparse)
     sparse.parent.mkdir(parents=True, exist_ok=True)
+    if config.mapper == "global" and not hasattr(pycolmap, "global_mapping"):
+        raise UserError(f"this pycolmap ({pycolmap.__version__}) has no global mapping: upgrade it "
+                        "(pip install -U pycolmap) or use the incremental mapper")
     pycolmap.set_random_seed(config.seed)
     with scratch_copy(database) as copy, tempfile.TemporaryDirectory(prefix=".mapping-", dir=sparse.parent) as raw:
         log.info("COLMAP %s mapping of %s", config.mapper, database)
-        if config.mapper == "global" and not hasattr(pycolmap, "global_mapping"):
-            raise UserError(f"this pycolmap ({pycolmap.__version__}) has no global mapping: upgrade it "
-                            "(pip install -U pycolmap) or use the incremental mapper")
         incremental = config.mapper == "incremental"
         options = pycolmap.IncrementalPipelineOptions() if incremental else pycolmap.GlobalPipelineOptions()
         options.min_model_size = config.min_model_size
@@ -542,12 +543,12 @@ def run_colmap(images: str | os.PathLike, out: str | os.PathLike, model: MASt3R,
     names = [f.name for f in files]
     database = layout.root / DATABASE
 
-    t0 = time.perf_counter()
     if database.is_file():
         log.info("reusing %s (delete it to extract and match again)", database)
     else:
+        t0 = time.perf_counter()
         build_database(images, database, names, cfg.colmap, _matching_pairs_file(layout.root, names, cfg.colmap))
-    timings["colmap_features_matching"] = time.perf_counter() - t0
+        timings["colmap_features_matching"] = time.perf_counter() - t0
     contents = read_database(database)
     if set(contents.names.values()) != set(names):
         raise UserError(f"{database} holds {len(contents.names)} images, not the {len(names)} of {images}: "

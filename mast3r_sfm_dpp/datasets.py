@@ -8,7 +8,8 @@ columns such as the published number of matches are ignored):
 
 * ``.npy`` -- the Doppelgangers ``pairs_metadata`` files (``train_pairs_flip.npy``,
   ``train_pairs_noflip.npy``, ``train_pairs_megadepth.npy``, ``test_pairs.npy``) and the VisymScenes
-  train/test files. The published files are NumPy *object* arrays, which NumPy can only read with
+  train/test files (same row layout as far as documented; the released files could not be fetched
+  here, so this reader is tested on files written in that layout). The published files are NumPy *object* arrays, which NumPy can only read with
   ``allow_pickle=True`` -- a full, code-executing unpickler. We do not do that: the pickle stream
   is read with an unpickler that only resolves the globals NumPy itself needs to rebuild an array
   (``_reconstruct``, ``ndarray``, ``dtype``, ``scalar``); anything else is refused before it is
@@ -348,8 +349,8 @@ class PairDataset(torch.utils.data.Dataset):
         rng = np.random.default_rng([self.seed, self.epoch, index])
         target = None
         if self.augment.random_crop:
-            targets = sfm_target_shapes(self.preprocess.size)
-            target = targets[int(rng.integers(len(targets)))][1]
+            targets = [shape for _, shape in sfm_target_shapes(self.preprocess.size) if min(shape) > 0]
+            target = targets[int(rng.integers(len(targets)))]
         imgs = [self._augmented(path, target, rng) for path in (pair.image1, pair.image2)]
         return PairSample(index, imgs[0], imgs[1], pair.label)
 

@@ -184,6 +184,8 @@ def distributed_session(device: str | None = None, timeout_s: float = DEFAULT_TI
     """
     info = rank_info(environ)
     resolved = rank_device(device, info)
+    if info.is_distributed and not dist.is_available():
+        raise UserError(f"WORLD_SIZE={info.world_size} but this PyTorch build has no torch.distributed")
     if not info.is_distributed or dist.is_initialized():
         yield Session(info, resolved)
         return

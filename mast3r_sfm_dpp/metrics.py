@@ -189,7 +189,8 @@ def plot_curves(curves: dict[str, tuple[np.ndarray, np.ndarray]], out_dir: Path)
             c = operating_points(labels, scores)
             try:
                 if kind == "pr":
-                    ax.step(np.r_[0.0, c.recall], np.r_[1.0, c.precision], where="post",
+                    # precision P_n holds on (R_{n-1}, R_n]: the area under the steps is the AP
+                    ax.step(np.r_[0.0, c.recall], np.r_[c.precision[:1], c.precision], where="pre",
                             label=f"{name} (AP {average_precision(labels, scores):.3f})")
                 else:
                     ax.plot(np.r_[0.0, c.fpr], np.r_[0.0, c.recall],

@@ -182,7 +182,8 @@ class PairFeatures:
         return PairFeatures(**{f.name: getattr(self, f.name).to(device, dtype) for f in fields(self)})
 
     def to_dict(self) -> dict[str, torch.Tensor]:
-        return {f.name: getattr(self, f.name).contiguous() for f in fields(self)}
+        """Compact copies (a view would make ``torch.save`` write its whole batch's storage)."""
+        return {f.name: getattr(self, f.name).clone(memory_format=torch.contiguous_format) for f in fields(self)}
 
 
 def backbone_fingerprint(model: MASt3R) -> str:
@@ -239,14 +240,16 @@ def compute_features(model: MASt3R, samples: list[PairSample], device: torch.dev
                 tok2, pos2 = model.encode(img2, torch.tensor([shape2] * n))
                 b1, b2 = model.decode(tok1, pos1, tok2, pos2), model.decode(tok2, pos2, tok1, pos1)
 
-        def dec(branch: list[torch.Tensor]) -> torch.Tensor:
-            return torch.stack([branch[h].float() for h in hooks[1:]], dim=1)  # (n, 3, N, D)
-
         enc1, enc2 = tok1.float(), tok2.float()
-        d12_1, d12_2, d21_1, d21_2 = dec(b1[0]), dec(b1[1]), dec(b2[0]), dec(b2[1])
+        d12_1, d12_2, d21_1, d21_2 = (_decoder_hooks(branch, hooks) for branch in (*b1, *b2))
         for r, k in enumerate(members):
             out[k] = PairFeatures(enc1[r], enc2[r], d12_1[r], d12_2[r], d21_1[r], d21_2[r])
     return out  # type: ignore[return-value]
+
+
+def _decoder_hooks(branch: list[torch.Tensor], hooks: tuple[int, ...]) -> torch.Tensor:
+    """(n, 3, N, D) float32 decoder tokens of one branch's head-input list at the hooks after the first."""
+    return torch.stack([branch[h].float() for h in hooks[1:]], dim=1)
 
 
 def head_logits(model: MASt3R, features: list[PairFeatures]) -> torch.Tensor:

@@ -14,6 +14,7 @@ with an unrelated region, L2-normalised.
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import time
 
@@ -72,13 +73,15 @@ def naive_reciprocal_nn(desc1: torch.Tensor, desc2: torch.Tensor, subsample: int
     return cur[keep], partner[keep]
 
 
-def timed(fn, repeats: int) -> tuple[float, object]:
-    times, out = [], None
+def timed(fn, repeats: int) -> tuple[float, float, object]:
+    """Median wall and CPU seconds of ``fn()`` over ``repeats`` calls, and its last result."""
+    wall, cpu, out = [], [], None
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        w0, c0 = time.perf_counter(), time.process_time()
         out = fn()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times), out
+        wall.append(time.perf_counter() - w0)
+        cpu.append(time.process_time() - c0)
+    return statistics.median(wall), statistics.median(cpu), out
 
 
 def main() -> None:
@@ -91,20 +94,21 @@ def main() -> None:
     d1b, d2b, c1b, c2b = synthetic_pair(seed=1)
     fast_reciprocal_nn(d1, d2)  # warm-up (thread pool, allocator)
 
-    t_fast, (xy1, xy2) = timed(lambda: fast_reciprocal_nn(d1, d2), args.repeats)
-    t_naive, (n1, n2) = timed(lambda: naive_reciprocal_nn(d1, d2), args.repeats)
+    t_fast, c_fast, (xy1, xy2) = timed(lambda: fast_reciprocal_nn(d1, d2), args.repeats)
+    t_naive, c_naive, (n1, n2) = timed(lambda: naive_reciprocal_nn(d1, d2), args.repeats)
     w = d1.shape[1]
     ours = set(zip((xy1[:, 1] * w + xy1[:, 0]).tolist(), (xy2[:, 1] * w + xy2[:, 0]).tolist()))
     theirs = set(zip(n1.tolist(), n2.tolist()))
     passes = [PassDescriptors(d1, d2, c1, c2), PassDescriptors(d1b, d2b, c1b, c2b)]
-    t_sym, (xi, _, _) = timed(lambda: match_pair_symmetric(passes), args.repeats)
+    t_sym, c_sym, (xi, _, _) = timed(lambda: match_pair_symmetric(passes), args.repeats)
 
-    print(f"512x384, d=24, CPU, {torch.get_num_threads()} threads, median of {args.repeats}")
-    print(f"fast_reciprocal_nn, one run:        {t_fast:7.3f} s  ({len(xy1)} matches)")
-    print(f"naive full-row baseline, one run:   {t_naive:7.3f} s  ({len(theirs)} matches, "
+    print(f"512x384, d=24, CPU, {torch.get_num_threads()} threads, median of {args.repeats} (wall / CPU seconds; "
+          f"load average {os.getloadavg()[0]:.1f})")
+    print(f"fast_reciprocal_nn, one run:        {t_fast:7.3f} / {c_fast:7.3f} s  ({len(xy1)} matches)")
+    print(f"naive full-row baseline, one run:   {t_naive:7.3f} / {c_naive:7.3f} s  ({len(theirs)} matches, "
           f"{len(ours & theirs) / max(len(ours), len(theirs), 1):.4f} overlap)")
-    print(f"speed-up vs naive:                  {t_naive / t_fast:7.1f} x")
-    print(f"match_pair_symmetric (4 runs):      {t_sym:7.3f} s  ({len(xi)} matches)")
+    print(f"speed-up vs naive (wall / CPU):     {t_naive / t_fast:7.1f} / {c_naive / c_fast:7.1f} x")
+    print(f"match_pair_symmetric (4 runs):      {t_sym:7.3f} / {c_sym:7.3f} s  ({len(xi)} matches)")
     for name, seconds in FORWARD_SECONDS.items():
         print(f"{name:55s} {seconds:5.1f} s -> symmetric matching = {t_sym / seconds:6.1%} of it")
 

@@ -152,9 +152,10 @@ def _fine(prob: _Problem, cfg: AlignConfig, level: str) -> dict:
 
     def objective() -> torch.Tensor:
         cams = model()
-        loss = losses.fine_loss(cams, m, cfg.fine_gamma)
+        loss = cfg.fine_2d_weight * losses.fine_loss(cams, m, cfg.fine_loss, cfg.fine_scale)
         if cfg.fine_consistency > 0:
-            loss = loss + cfg.fine_consistency * losses.consistency_loss(cams, m, cfg.coarse_ray_weight, cfg.fine_gamma)
+            loss = loss + cfg.fine_consistency * losses.consistency_loss(cams, m, cfg.coarse_ray_weight,
+                                                                         cfg.fine_loss, cfg.fine_scale)
         return loss + losses.prior_loss(model, cfg.focal_prior, cfg.pp_prior, depth_sigma)
 
     with torch.no_grad():

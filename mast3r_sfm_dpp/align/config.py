@@ -41,10 +41,14 @@ class AlignConfig:
     """Fine learning rate (official: 0.01)."""
     niter2: int = 300
     """Fine iterations (official: 300); 0 skips the fine stage."""
-    fine_gamma: float = 0.5
-    """Exponent of the fine stage's gamma loss on reprojection errors in px (official: rho_0.5)."""
+    fine_loss: str = "gamma-0.5"
+    """Robust kernel of the reprojection errors in px (official: 'gamma-0.5'); same choices as coarse."""
+    fine_scale: float = 2.0
+    """Scale (px) of the fine kernel when it is 'cauchy' or 'geman-mcclure'."""
     fine_outlier_factor: float = 10.0
     """Matches whose coarse 3D residual exceeds this many ``coarse_scale`` are left out of the fine stage."""
+    fine_2d_weight: float = 1.0
+    """Weight of the 2D reprojection term of the fine stage."""
     fine_consistency: float = 1.0
     """Weight of the coarse 3D residuals (in px units) kept as a prior in the fine stage."""
     opt_pp: bool = True

@@ -74,18 +74,18 @@ def reprojection_residuals(cams: Cameras, m: MatchSet) -> tuple[torch.Tensor, to
     return ea, eb
 
 
-def fine_loss(cams: Cameras, m: MatchSet, gamma: float) -> torch.Tensor:
-    """Confidence-weighted mean of ``rho_gamma`` of both reprojection errors of every match (px)."""
+def fine_loss(cams: Cameras, m: MatchSet, kind: str, scale: float) -> torch.Tensor:
+    """Confidence-weighted mean of the robust kernel of both reprojection errors of every match (px)."""
     ea, eb = reprojection_residuals(cams, m)
-    return (m.conf * (gamma_loss(ea, gamma) + gamma_loss(eb, gamma))).sum() / (2 * m.conf.sum())
+    return (m.conf * (robust(ea, kind, scale) + robust(eb, kind, scale))).sum() / (2 * m.conf.sum())
 
 
-def consistency_loss(cams: Cameras, m: MatchSet, ray_weight: float, gamma: float) -> torch.Tensor:
-    """The coarse 3D residuals in pixel-equivalent units (relative residual x focal) under ``rho_gamma``:
+def consistency_loss(cams: Cameras, m: MatchSet, ray_weight: float, kind: str, scale: float) -> torch.Tensor:
+    """The coarse 3D residuals in pixel-equivalent units (relative residual x focal) under a robust kernel:
     the fine stage keeps them as a prior, because the 2D reprojection error alone does not see depth
     disagreements along the rays, and lets the depth / baseline ratio drift."""
     r = coarse_residuals(cams, m, ray_weight) * (cams.focal[m.img_a] + cams.focal[m.img_b]) / 2
-    return (m.conf * gamma_loss(r, gamma)).sum() / m.conf.sum()
+    return (m.conf * robust(r, kind, scale)).sum() / m.conf.sum()
 
 
 def prior_loss(model: SceneModel, focal_sigma: float, pp_sigma: float, depth_sigma: float | None) -> torch.Tensor:

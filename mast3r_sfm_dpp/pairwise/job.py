@@ -27,7 +27,6 @@ from mast3r_sfm_dpp.distributed import (DEFAULT_TIMEOUT_S, Session, assign_pairs
 from mast3r_sfm_dpp.errors import UserError
 from mast3r_sfm_dpp.export.layout import OutputLayout
 from mast3r_sfm_dpp.graph import DEFAULT_MIN_MATCHES, Edge, FilteredGraph, filter_graph
-from mast3r_sfm_dpp.errors import UserError
 from mast3r_sfm_dpp.images import ImageFile, scan_folder, validate_images
 from mast3r_sfm_dpp.network import load_network, weights_id
 from mast3r_sfm_dpp.retrieval import global_descriptor, similarity_matrix
@@ -146,6 +145,8 @@ def run_pairwise_job(job: PairwiseJob) -> PairwiseOutput | None:
 
 def _run(job: PairwiseJob, session: Session) -> PairwiseOutput | None:
     files, skipped = collect_images(job.images, job.on_bad_image, session)
+    if job.pairs_file is None:
+        parse_graph(job.graph or default_graph(len(files)))  # a bad string fails before the network loads
     model, wid = _load_network(job.weights, session)
     config = replace(job.pairwise, device=str(session.device))
     progress = job.progress and session.is_main

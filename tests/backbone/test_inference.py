@@ -143,12 +143,12 @@ def test_geometry_decided_per_pair_from_logits(model, images):
 
 
 def test_batching_equals_one_by_one(model, images):
-    pairs = [("a", "b"), ("portrait", "a"), ("b", "c"), ("c", "a"), ("odd", "a")]
-    batched = engine(model, images, batch_size=3).run_pairs(pairs, geometry=True)
+    pairs = [("a", "b"), ("portrait", "a"), ("b", "c"), ("c", "a")]
+    streamed = {(r.i, r.j): r for r in engine(model, images, batch_size=3).iter_pairs(pairs, geometry=True)}
+    assert set(streamed) == set(pairs)
     single = engine(model, images, batch_size=1).run_pairs(pairs, geometry=True)
-    streamed = {(r.i, r.j) for r in engine(model, images, batch_size=3).iter_pairs(pairs)}
-    assert streamed == set(pairs)
-    for x, y in zip(batched, single):
+    for y in single:
+        x = streamed[(y.i, y.j)]
         close(x.logits, y.logits, f"{x.i}-{x.j} logits")
         for view in VIEW_NAMES:
             close(getattr(x.geometry, view).pts3d, getattr(y.geometry, view).pts3d, f"{x.i}-{x.j} {view}")

@@ -131,12 +131,15 @@ def test_exported_cameras_match_the_colmap_model(cup_run):
                 np.testing.assert_allclose(np.array(cam["K"]), [[f, 0, cx - 0.5], [0, f, cy - 0.5], [0, 0, 1]])
 
 
-def test_mapping_works_on_a_copy_and_leaves_the_database_byte_identical(cup_run, tmp_path):
+@pytest.mark.parametrize("mapper", colmap.MAPPERS)
+def test_mapping_works_on_a_copy_and_leaves_the_database_byte_identical(cup_run, tmp_path, mapper):
     images, out = cup_run
     before = sha256(out / "database.db")
-    models = colmap.map_database(out / "database.db", images, tmp_path / "sparse", colmap.ColmapConfig())
+    models = colmap.map_database(out / "database.db", images, tmp_path / "sparse", colmap.ColmapConfig(mapper=mapper))
     assert sha256(out / "database.db") == before  # pycolmap's mapper alone would write into it
     assert len(models) == len(list((tmp_path / "sparse").iterdir())) >= 1
+    assert sorted(im.name for im in read_model(tmp_path / "sparse" / "0").images.values()) == sorted(
+        p.name for p in images.iterdir())  # 4 overlapping photos: one model of all four
 
 
 def test_missing_pycolmap_names_the_install_command(monkeypatch):

@@ -3,9 +3,12 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import torch
 from PIL import Image
 
-from mast3r_sfm_dpp.datasets import load_pair_set, load_pair_sets, read_pairs, read_pairs_csv, read_pairs_npy
+from backbone.preprocess import PreprocessConfig, sfm_target_shapes
+from mast3r_sfm_dpp.datasets import (AugmentConfig, PairDataset, color_jitter, load_pair_set, load_pair_sets,
+                                     random_resized_crop, read_pairs, read_pairs_csv, read_pairs_npy)
 from mast3r_sfm_dpp.errors import UserError
 
 SIDE_EFFECT_FILE = "side_effect_happened"
@@ -134,3 +137,73 @@ def test_load_pair_sets_image_roots_and_unique_names(tmp_path):
     assert sets[1].pairs[0].image1 == (tmp_path / "two" / "x.jpg").absolute()
     with pytest.raises(UserError, match="2 image folders for 3 pair files"):
         load_pair_sets([tmp_path / "one" / "test.csv"] * 3, [tmp_path, tmp_path])
+
+
+# ---------------------------------------------------------------------- PairDataset and augmentations
+def _rgb_image(path, w, h, seed=0):
+    rgb = np.random.default_rng(seed).integers(0, 256, (h, w, 3), dtype=np.uint8)
+    Image.fromarray(rgb).save(path)
+    return rgb
+
+
+def test_pair_dataset_without_augmentation(tmp_path):
+    a, b = _rgb_image(tmp_path / "a.png", 64, 48), _rgb_image(tmp_path / "b.png", 64, 48, seed=1)
+    (tmp_path / "p.csv").write_text("a.png,b.png,0\n")
+    ds = PairDataset(load_pair_set(tmp_path / "p.csv").pairs, PreprocessConfig(size=64))
+    sample = ds[0]
+    assert sample.label == 0 and sample.index == 0 and len(ds) == 1
+    # 64 x 48 at size 64 needs neither resize nor crop: the tensors are the normalised pixels
+    for img, rgb in ((sample.img1, a), (sample.img2, b)):
+        expected = torch.from_numpy((rgb / 255.0 - 0.5) / 0.5).permute(2, 0, 1)[None].float()
+        torch.testing.assert_close(img, expected, atol=1e-6, rtol=0)
+
+
+def test_random_crop_draws_training_shapes_deterministically(tmp_path):
+    _rgb_image(tmp_path / "land.png", 90, 60)
+    _rgb_image(tmp_path / "port.png", 60, 90)
+    (tmp_path / "p.csv").write_text("".join("land.png,land.png,1\nport.png,port.png,1\n" for _ in range(6)))
+    pairs = load_pair_set(tmp_path / "p.csv").pairs
+    ds = PairDataset(pairs, PreprocessConfig(size=64), AugmentConfig(random_crop=True), seed=3)
+    allowed = {shape for _, shape in sfm_target_shapes(64)}
+    assert allowed == {(48, 64), (32, 64), (16, 64)}
+    drawn, first_epoch = set(), []
+    for i in range(len(ds)):
+        s = ds[i]
+        shape = tuple(s.img1.shape[-2:])
+        assert tuple(s.img2.shape[-2:]) == shape  # one resolution per pair
+        landscape = shape if i % 2 == 0 else shape[::-1]
+        assert landscape in allowed
+        drawn.add(landscape)
+        again = ds[i]
+        assert torch.equal(again.img1, s.img1) and torch.equal(again.img2, s.img2)
+        first_epoch.append(s.img1)
+    assert len(drawn) > 1
+    ds.set_epoch(1)
+    assert any(ds[i].img1.shape != img.shape or not torch.equal(ds[i].img1, img) for i, img in enumerate(first_epoch))
+
+
+def test_random_resized_crop_geometry():
+    # x-ramp image: each column holds its own column index
+    img = torch.arange(64.0).repeat(1, 3, 48, 1)
+    rng = np.random.default_rng(0)
+    same = random_resized_crop(img, (48, 64), (1.0, 1.0), rng)
+    torch.testing.assert_close(same, img, atol=1e-4, rtol=0)  # whole image, same size: identity
+    for _ in range(5):
+        out = random_resized_crop(img, (16, 64), (0.5, 0.5), rng)  # a 32 x 8 window
+        assert out.shape == (1, 3, 16, 64)
+        span = out.amax() - out.amin()
+        assert 30 <= span <= 32  # the 32-column window's ramp, stretched to 64 columns
+
+
+def test_color_jitter_factors():
+    rng = np.random.default_rng(0)
+    img = torch.from_numpy(rng.uniform(-1, 1, (1, 3, 8, 8))).float()
+    torch.testing.assert_close(color_jitter(img, 1.0, 1.0, 1.0, 0.0), img, atol=1e-6, rtol=0)
+    assert torch.all(color_jitter(img, 0.0, 1.0, 1.0, 0.0) == -1)  # brightness 0: black
+    grey = color_jitter(img, 1.0, 1.0, 0.0, 0.0)  # saturation 0: R = G = B
+    torch.testing.assert_close(grey[:, 0], grey[:, 1], atol=1e-6, rtol=0)
+    flat = color_jitter(img, 1.0, 0.0, 1.0, 0.0)  # contrast 0: one grey level everywhere
+    assert float(flat.amax() - flat.amin()) < 1e-6
+    red = torch.tensor([1.0, -1.0, -1.0]).reshape(1, 3, 1, 1).expand(1, 3, 2, 2)
+    green = torch.tensor([-1.0, 1.0, -1.0]).reshape(1, 3, 1, 1).expand(1, 3, 2, 2)
+    torch.testing.assert_close(color_jitter(red, 1.0, 1.0, 1.0, 1 / 3), green, atol=1e-5, rtol=0)

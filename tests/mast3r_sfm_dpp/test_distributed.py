@@ -3,7 +3,8 @@
 The multi-process tests launch ``python -m torch.distributed.run --nproc_per_node 2`` on a small launcher
 that runs the ordinary CLI with ``ArtefactStore.save`` wrapped to log every saved key per rank (and, when
 asked, to kill rank 1 right after its first pair). Every launch is bounded in time and killed as a process
-group if it overruns.
+group if it overruns. Workers are forked from the launcher (``--start-method fork``) only to save the
+second torch import per process on a slow machine; the code under test does not depend on it.
 """
 from __future__ import annotations
 
@@ -54,6 +55,7 @@ LAUNCHER = textwrap.dedent('''\
         return path
 
     ArtefactStore.save = logged_save
+    cli.COMMANDS = {"pairwise": "pairwise"}  # import only this command: faster start
     sys.exit(cli.main(sys.argv[1:]))
 ''')
 
@@ -164,7 +166,8 @@ def torchrun(job_inputs, out: Path, save_log: Path, crash_rank: int | None = Non
         env["CRASH_RANK"] = str(crash_rank)
     cmd = [sys.executable, "-m", "torch.distributed.run", "--nnodes", "1", "--nproc_per_node", "2",
            "--master_addr", "127.0.0.1", "--master_port", str(free_port()), "--max_restarts", "0",
-           "--monitor_interval", "0.5", str(root / "launch.py"), *args, "--out", str(out), "--dist-timeout", "0.1"]
+           "--monitor_interval", "0.5", "--start-method", "fork", str(root / "launch.py"), *args,
+           "--out", str(out), "--dist-timeout", "0.1"]
     proc = subprocess.Popen(cmd, env=env, cwd=root, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                             start_new_session=True)
     try:

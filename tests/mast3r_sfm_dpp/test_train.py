@@ -98,7 +98,7 @@ def runs(tmp_path_factory, tiny_checkpoint, one_thread):
                 common=common)
 
 
-def test_training_reduces_the_loss_and_learns(runs, monkeypatch):
+def test_training_reduces_the_loss_and_learns(runs, monkeypatch, record_property):
     history = json.loads((runs["a"].parent / HISTORY_NAME).read_text())
     assert [h["epoch"] for h in history] == list(range(EPOCHS))
     assert history[-1]["mean_loss"] < history[0]["mean_loss"] - 0.05
@@ -106,11 +106,19 @@ def test_training_reduces_the_loss_and_learns(runs, monkeypatch):
     assert log_rows[0] == "epoch,step,loss,seconds" and len(log_rows) == 1 + EPOCHS * TRAIN_PAIRS // 8
     # features went through the backbone in the first epoch only; later epochs read the cache
     assert [h["pairs_through_backbone"] for h in history] == [TRAIN_PAIRS] + [0] * (EPOCHS - 1)
+    entries = list((runs["root"] / "cache").glob("*/*.pt"))
+    assert len(entries) == TRAIN_PAIRS
+    n, e, d = (H // 16) * (W // 16), 1024, 64  # tokens per image, encoder and decoder widths of the tiny model
+    assert all(p.stat().st_size < 4 * 2 * n * (e + 6 * d) + 8192 for p in entries)  # no stray batch storage
 
     monkeypatch.setenv("MAST3R_SFM_DPP_CACHE", str(runs["root"] / "weights_cache"))
     report = evaluate(EvalConfig(data=[runs["test_csv"]], out_dir=str(runs["root"] / "eval"), weights=str(runs["a"]),
                                  size=W))
     test = report["subsets"]["test"]
+    record_property("held_out_ap", test["ap"])
+    record_property("mean_loss_per_epoch", [h["mean_loss"] for h in history])
+    print(f"held-out AP {test['ap']:.4f}, ROC AUC {test['roc_auc']:.4f}; mean loss per epoch",
+          [round(h["mean_loss"], 4) for h in history])
     assert test["num_pairs"] == TEST_PAIRS
     assert test["ap"] >= 0.9, test
 

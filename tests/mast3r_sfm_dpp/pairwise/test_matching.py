@@ -224,3 +224,13 @@ def test_bad_values_and_shapes_rejected():
         fast_reciprocal_nn(d1.reshape(-1, D), d2)
     with pytest.raises(ValueError, match="desc_conf2"):
         extract_correspondences(d1, d2, torch.ones(H, W), torch.ones(W, H))
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
+def test_same_matches_on_cuda():
+    passes = symmetric_passes(shift_b=(1, 1))
+    cpu = match_pair_symmetric(passes)
+    gpu = match_pair_symmetric([PassDescriptors(*(t.cuda() for t in p)) for p in passes])
+    assert all(g.device.type == "cuda" for g in gpu)
+    for c, g in zip(cpu, gpu):
+        np.testing.assert_allclose(g.cpu().numpy(), c.numpy(), rtol=1e-6)
