@@ -32,9 +32,12 @@ COMMANDS: dict[str, str] = {
 log = logging.getLogger("mast3r_sfm_dpp")
 
 
-def _available_commands() -> dict[str, object]:
+def _available_commands(only: str | None = None) -> dict[str, object]:
+    """Command modules by name; with ``only``, just that one (keeps start-up cheap, e.g. per torchrun rank)."""
     mods = {}
     for name, module in COMMANDS.items():
+        if only is not None and name != only:
+            continue
         try:
             mods[name] = importlib.import_module(f"mast3r_sfm_dpp.commands.{module}")
         except ModuleNotFoundError as exc:
@@ -43,7 +46,7 @@ def _available_commands() -> dict[str, object]:
     return mods
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(only: str | None = None) -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="python -m mast3r_sfm_dpp",
         description="Doppelganger-robust 3D reconstruction: MASt3R-SfM with the Doppelgangers++ edge filter. "
@@ -54,7 +57,7 @@ def build_parser() -> argparse.ArgumentParser:
     common = argparse.ArgumentParser(add_help=False)
     _add_verbosity(common, default=argparse.SUPPRESS)  # also accepted after the command name
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    for name, mod in _available_commands().items():
+    for name, mod in _available_commands(only).items():
         p = sub.add_parser(name, help=mod.HELP, description=mod.HELP, parents=[common])
         mod.add_arguments(p)
         p.set_defaults(_run=mod.run)
@@ -78,7 +81,9 @@ def configure_logging(verbose: bool, quiet: bool) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
+    argv = sys.argv[1:] if argv is None else list(argv)
+    chosen = next((a for a in argv if not a.startswith("-")), None)
+    parser = build_parser(chosen if chosen in COMMANDS else None)
     args = parser.parse_args(argv)
     if not args.command:
         parser.print_help()

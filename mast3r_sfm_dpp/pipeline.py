@@ -86,8 +86,12 @@ class RunResult:
 
 
 def reconstruct(images: str | os.PathLike, out: str | os.PathLike, config: RunConfig | None = None,
-                progress: bool = True) -> RunResult:
-    """Reconstruct the images of a folder into ``out`` (see :class:`RunConfig`)."""
+                progress: bool = True) -> RunResult | None:
+    """Reconstruct the images of a folder into ``out`` (see :class:`RunConfig`).
+
+    Under ``torchrun`` every rank computes its share of the pairs; rank 0 then filters, aligns and
+    exports alone and returns the result, the other ranks return ``None``.
+    """
     cfg = config or RunConfig()
     cfg.pairwise.tau = cfg.tau
     layout = OutputLayout(Path(out))
@@ -99,6 +103,8 @@ def reconstruct(images: str | os.PathLike, out: str | os.PathLike, config: RunCo
                       pairs_file=cfg.pairs_file, preprocess=cfg.preprocess, pairwise=cfg.pairwise,
                       on_bad_image=cfg.on_bad_image, progress=progress)
     pw = run_pairwise_job(job)
+    if pw is None:  # a torchrun rank other than 0: its share of the pairs is on disk, rank 0 goes on
+        return None
     timings["pairwise"] = time.perf_counter() - t0
 
     metas = _image_metas(pw)

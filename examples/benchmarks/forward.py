@@ -68,6 +68,16 @@ def measure(fn: Callable[[], object], repeats: int) -> tuple[float, float]:
     return statistics.median(times), counter.get_total_flops() / 1e9
 
 
+def matmul_gflops(n: int = 2048, repeats: int = 5) -> float:
+    """This process's float32 matrix-multiply rate (the machine yardstick of performance.md)."""
+    a, b = torch.randn(n, n), torch.randn(n, n)
+    a @ b
+    start = time.perf_counter()
+    for _ in range(repeats):
+        a @ b
+    return 2 * n**3 * repeats / (time.perf_counter() - start) / 1e9
+
+
 def peak_rss_gb() -> float:
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     return rss / 1e9 if sys.platform == "darwin" else rss / 1e6
@@ -88,6 +98,8 @@ def main() -> None:
     model = random_model()
     print(f"model: DGPP_VITL_512, {sum(p.numel() for p in model.parameters()) / 1e6:.1f} M parameters, "
           f"random init {time.perf_counter() - start:.1f} s, {args.threads} threads, {args.height}x{args.width}")
+    rate = matmul_gflops()
+    print(f"matmul rate in this process: {rate:.0f} GFLOP/s (idle machine: about 238)")
     H, W = args.height, args.width
     img = torch.rand(2, 1, 3, H, W) * 2 - 1
     shape = torch.tensor([[H, W]])
@@ -103,11 +115,12 @@ def main() -> None:
             "dg_head": ("Doppelgangers++ head, per call", lambda: model.head3(list1)),
         }
         seconds = {}
-        print(f"{'stage':34s} {'seconds':>8s} {'GFLOP':>8s} {'GFLOP/s':>8s} {'authors s':>9s}")
+        print(f"{'stage':34s} {'seconds':>8s} {'GFLOP':>8s} {'GFLOP/s':>8s} {'of matmul':>9s} {'authors s':>9s}")
         for key, (label, fn) in stages.items():
             sec, gflop = measure(fn, args.repeats)
             seconds[key] = sec
-            print(f"{label:34s} {sec:8.2f} {gflop:8.0f} {gflop / sec:8.0f} {AUTHORS_SECONDS[key]:9.2f}")
+            print(f"{label:34s} {sec:8.2f} {gflop:8.0f} {gflop / sec:8.0f} {gflop / sec / rate:9.0%} "
+                  f"{AUTHORS_SECONDS[key]:9.2f}")
 
     k, enc, dec = args.k, seconds["encode"], seconds["decode"]
     naive = 2 * enc + dec  # both images re-encoded for every ordered pair

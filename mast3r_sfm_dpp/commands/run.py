@@ -52,6 +52,8 @@ def config_from_args(args: argparse.Namespace) -> RunConfig:
 
 def run(args: argparse.Namespace) -> int:
     result = reconstruct(args.images, args.out, config_from_args(args), progress=not args.quiet)
+    if result is None:  # torchrun rank other than 0
+        return 0
     recon = result.reconstruction
     sizes = ", ".join(str(len(c.images)) for c in recon.components)
     print(f"{len(recon.components)} component(s) ({sizes} images), {len(recon.unregistered)} unregistered; "

@@ -7,6 +7,7 @@ from itertools import combinations
 
 from mast3r_sfm_dpp.commands.common import (add_device_options, add_preprocess_options, add_tau_option,
                                             add_vote_option, add_weights_option, preprocess_from_args)
+from mast3r_sfm_dpp.distributed import distributed_session
 from mast3r_sfm_dpp.errors import UserError
 from mast3r_sfm_dpp.images import discover_images, validate_images
 from mast3r_sfm_dpp.network import load_network
@@ -45,10 +46,15 @@ def run(args: argparse.Namespace) -> int:
         pairs = list(combinations(range(len(files)), 2))
     used = sorted({i for p in pairs for i in p})
     validate_images([files[i] for i in used], on_error="fail")
-    model, _ = load_network(args.weights)
-    scores = score_pairs([files[i].path for i in range(len(files))], pairs, model, names=names, tau=args.tau,
-                         vote=args.vote, batch_size=args.batch_size, device=args.device, autocast=args.autocast,
-                         preprocess=preprocess_from_args(args))
+    paths = [f.path for f in files]
+    with distributed_session(args.device) as session:  # one process unless started by torchrun
+        model, _ = load_network(args.weights)
+        scores = session.map_pairs(pairs, lambda share: score_pairs(
+            paths, share, model, names=names, tau=args.tau, vote=args.vote, batch_size=args.batch_size,
+            device=str(session.device), autocast=args.autocast, preprocess=preprocess_from_args(args),
+            progress=session.is_main))
+    if not session.is_main:
+        return 0
     write_scores_csv(args.out, scores)
     kept = sum(s.keep for s in scores)
     log.info("wrote %s: %d pairs, %d kept at tau=%.3g", args.out, len(scores), kept, args.tau)
