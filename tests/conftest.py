@@ -58,3 +58,12 @@ def photo_sets() -> Path:
     if not root.is_dir():
         pytest.skip(f"photo sets not found at {root} (set MAST3R_DATA_DIR)")
     return root
+
+
+@pytest.fixture(scope="module")
+def one_thread():
+    """One torch thread for modules of many small ops (much faster than two on a loaded 2-core machine)."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)

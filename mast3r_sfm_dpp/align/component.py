@@ -152,7 +152,7 @@ def _fine(prob: _Problem, cfg: AlignConfig, level: str) -> dict:
 
     def objective() -> torch.Tensor:
         cams = model()
-        loss = cfg.fine_2d_weight * losses.fine_loss(cams, m, cfg.fine_loss, cfg.fine_scale)
+        loss = cfg.fine_2d_weight * losses.fine_loss(cams, m, cfg.fine_loss, cfg.fine_scale, cfg.fine_ray_weight)
         if cfg.fine_consistency > 0:
             loss = loss + cfg.fine_consistency * losses.consistency_loss(cams, m, cfg.coarse_ray_weight,
                                                                          cfg.fine_loss, cfg.fine_scale)

@@ -47,6 +47,8 @@ class AlignConfig:
     """Scale (px) of the fine kernel when it is 'cauchy' or 'geman-mcclure'."""
     fine_outlier_factor: float = 10.0
     """Matches whose coarse 3D residual exceeds this many ``coarse_scale`` are left out of the fine stage."""
+    fine_ray_weight: float = 1.0
+    """Weight of the reprojection-error component along the epipolar line (1 = plain distance)."""
     fine_2d_weight: float = 1.0
     """Weight of the 2D reprojection term of the fine stage."""
     fine_consistency: float = 1.0

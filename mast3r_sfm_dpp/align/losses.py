@@ -4,7 +4,7 @@ from __future__ import annotations
 import torch
 
 from mast3r_sfm_dpp.align.matches import MatchSet
-from mast3r_sfm_dpp.align.model import MIN_DEPTH, Cameras, SceneModel, lift, project
+from mast3r_sfm_dpp.align.model import MIN_DEPTH, Cameras, SceneModel, lift, project, project_along
 
 
 def gamma_loss(r: torch.Tensor, gamma: float) -> torch.Tensor:
@@ -66,17 +66,29 @@ def coarse_loss(cams: Cameras, m: MatchSet, kind: str, scale: float, ray_weight:
     return (m.conf * robust(coarse_residuals(cams, m, ray_weight), kind, scale)).sum() / m.conf.sum()
 
 
-def reprojection_residuals(cams: Cameras, m: MatchSet) -> tuple[torch.Tensor, torch.Tensor]:
-    """(M,) pixel distances: b's lift reprojected into a against ``uv_a``, and a's into b against ``uv_b``."""
+def reprojection_residuals(cams: Cameras, m: MatchSet, ray_weight: float = 1.0) -> tuple[torch.Tensor, torch.Tensor]:
+    """(M,) pixel distances: b's lift reprojected into a against ``uv_a``, and a's into b against ``uv_b``.
+
+    The error component along the epipolar line -- where an error of the lifted point's depth moves its
+    projection -- is multiplied by ``ray_weight`` (the 2D counterpart of :func:`coarse_residuals`).
+    """
     xa, xb, _, _ = _lifts(cams, m)
-    ea = torch.linalg.vector_norm(project(cams, m.img_a, xb) - m.uv_a, dim=-1)
-    eb = torch.linalg.vector_norm(project(cams, m.img_b, xa) - m.uv_b, dim=-1)
-    return ea, eb
+    out = []
+    for img, uv, pts, other in ((m.img_a, m.uv_a, xb, m.img_b), (m.img_b, m.uv_b, xa, m.img_a)):
+        if ray_weight == 1.0:
+            err = project(cams, img, pts) - uv
+        else:
+            proj, along = project_along(cams, img, pts, pts - cams.center[other])
+            err = proj - uv
+            along = torch.nn.functional.normalize(along, dim=-1)
+            err = err - (1.0 - ray_weight) * (err * along).sum(-1, keepdim=True) * along
+        out.append(torch.linalg.vector_norm(err, dim=-1))
+    return out[0], out[1]
 
 
-def fine_loss(cams: Cameras, m: MatchSet, kind: str, scale: float) -> torch.Tensor:
+def fine_loss(cams: Cameras, m: MatchSet, kind: str, scale: float, ray_weight: float = 1.0) -> torch.Tensor:
     """Confidence-weighted mean of the robust kernel of both reprojection errors of every match (px)."""
-    ea, eb = reprojection_residuals(cams, m)
+    ea, eb = reprojection_residuals(cams, m, ray_weight)
     return (m.conf * (robust(ea, kind, scale) + robust(eb, kind, scale))).sum() / (2 * m.conf.sum())
 
 

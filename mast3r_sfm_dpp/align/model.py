@@ -128,6 +128,20 @@ def lift(cams: Cameras, img: torch.Tensor, anchor: torch.Tensor, offset: torch.T
 
 def project(cams: Cameras, img: torch.Tensor, pts: torch.Tensor) -> torch.Tensor:
     """(M, 2) pixels of world points ``pts`` (M, 3) in images ``img`` (M,), depth clipped at :data:`MIN_DEPTH`."""
-    cam = torch.einsum("mji,mj->mi", cams.rotation[img], pts - cams.center[img])
+    return project_along(cams, img, pts, None)[0]
+
+
+def project_along(cams: Cameras, img: torch.Tensor, pts: torch.Tensor, direction: torch.Tensor | None
+                  ) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """:func:`project`, plus the image-plane derivative (M, 2) of moving each point along the world
+    ``direction`` (M, 3) -- for a point lifted from another camera and its ray, the local direction of the
+    epipolar line (``None`` if no direction is given)."""
+    rot = cams.rotation[img]
+    cam = torch.einsum("mji,mj->mi", rot, pts - cams.center[img])
     z = cam[:, 2:3].clamp_min(MIN_DEPTH)
-    return cams.focal[img, None] * cam[:, :2] / z + cams.pp[img]
+    f = cams.focal[img, None]
+    uv = f * cam[:, :2] / z + cams.pp[img]
+    if direction is None:
+        return uv, None
+    dcam = torch.einsum("mji,mj->mi", rot, direction)
+    return uv, f * (dcam[:, :2] * z - cam[:, :2] * dcam[:, 2:3]) / z**2

@@ -40,3 +40,16 @@ def add_preprocess_options(p: argparse.ArgumentParser) -> None:
 
 def preprocess_from_args(args: argparse.Namespace) -> PreprocessConfig:
     return PreprocessConfig(frontend=args.frontend, size=args.size)
+
+
+def add_graph_options(p: argparse.ArgumentParser) -> None:
+    which = p.add_mutually_exclusive_group()
+    which.add_argument("--graph", default=None,
+                       help="scene graph: complete, swin-N[-noncyclic], logwin-N[-noncyclic], oneref-K, "
+                            "retrieval-Na-k (default: complete up to 30 images, retrieval-20-10 beyond)")
+    which.add_argument("--pairs", default=None, help="explicit pair list ('name1 name2' per line) instead of --graph")
+
+
+def add_bad_image_option(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--on-bad-image", choices=("skip", "fail"), default="skip",
+                   help="unreadable/corrupt images: skip them (listed in the report; default) or stop")

@@ -10,8 +10,8 @@ from __future__ import annotations
 import argparse
 import logging
 
-from mast3r_sfm_dpp.commands.common import (add_device_options, add_preprocess_options, add_tau_option,
-                                            add_vote_option, add_weights_option, preprocess_from_args)
+from mast3r_sfm_dpp.commands.common import (
+    add_bad_image_option, add_device_options, add_graph_options, add_preprocess_options, add_tau_option, add_vote_option, add_weights_option, preprocess_from_args)
 from mast3r_sfm_dpp.distributed import DEFAULT_TIMEOUT_S
 from mast3r_sfm_dpp.graph import DEFAULT_MIN_MATCHES
 from mast3r_sfm_dpp.pairwise.job import PairwiseJob, run_pairwise_job, write_scene_graph
@@ -26,11 +26,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("images", help="folder of images")
     p.add_argument("--out", required=True,
                    help="output folder: artefacts/, scene_graph.json/.csv, pairs.txt (kept edges); a rerun resumes")
-    which = p.add_mutually_exclusive_group()
-    which.add_argument("--graph", default=None,
-                       help="scene graph: complete, swin-N[-noncyclic], logwin-N[-noncyclic], oneref-K, "
-                            "retrieval-Na-k (default: complete up to 30 images, retrieval-20-10 beyond)")
-    which.add_argument("--pairs", default=None, help="explicit pair list ('name1 name2' per line) instead of --graph")
+    add_graph_options(p)
     add_weights_option(p)
     add_tau_option(p)
     add_vote_option(p)
@@ -39,8 +35,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--min-matches", type=int, default=DEFAULT_MIN_MATCHES,
                    help=f"the record drops kept pairs with fewer matches (default {DEFAULT_MIN_MATCHES})")
     p.add_argument("--seed", type=int, default=0, help="seed of the retrieval graph's first key image (default 0)")
-    p.add_argument("--on-bad-image", choices=("skip", "fail"), default="skip",
-                   help="unreadable/corrupt images: skip them (default) or stop")
+    add_bad_image_option(p)
     add_preprocess_options(p)
     add_device_options(p)
     p.add_argument("--dist-timeout", type=float, default=DEFAULT_TIMEOUT_S / 3600, metavar="HOURS",

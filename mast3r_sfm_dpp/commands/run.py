@@ -5,8 +5,8 @@ import argparse
 import logging
 
 from mast3r_sfm_dpp.align.config import LEVELS, AlignConfig
-from mast3r_sfm_dpp.commands.common import (add_device_options, add_preprocess_options, add_tau_option,
-                                            add_vote_option, add_weights_option, preprocess_from_args)
+from mast3r_sfm_dpp.commands.common import (
+    add_bad_image_option, add_device_options, add_graph_options, add_preprocess_options, add_tau_option, add_vote_option, add_weights_option, preprocess_from_args)
 from mast3r_sfm_dpp.export.writer import DEFAULT_CONF_THRESHOLD
 from mast3r_sfm_dpp.pairwise.stage import PairwiseConfig
 from mast3r_sfm_dpp.pipeline import RunConfig, reconstruct
@@ -22,10 +22,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_weights_option(p)
     add_tau_option(p)
     p.add_argument("--no-filter", action="store_true", help="keep every pair whatever its score (plain MASt3R-SfM)")
-    p.add_argument("--graph", default=None,
-                   help="scene graph: complete, swin-N[-noncyclic], logwin-N[-noncyclic], oneref-K, retrieval-Na-k "
-                        "(default: complete up to 30 images, retrieval-20-10 beyond)")
-    p.add_argument("--pairs", default=None, help="explicit pair list ('name1 name2' per line), instead of --graph")
+    add_graph_options(p)
     add_preprocess_options(p)
     add_vote_option(p)
     add_device_options(p)
@@ -36,8 +33,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help=f"export dense points with confidence > this (default {DEFAULT_CONF_THRESHOLD})")
     p.add_argument("--sparse-only", action="store_true", help="export sparse points only")
     p.add_argument("--glb", action="store_true", help="also write a GLB scene (points + camera frusta)")
-    p.add_argument("--on-bad-image", choices=("skip", "fail"), default="skip",
-                   help="unreadable/corrupt images: skip them (listed in the report; default) or stop")
+    add_bad_image_option(p)
 
 
 def config_from_args(args: argparse.Namespace) -> RunConfig:

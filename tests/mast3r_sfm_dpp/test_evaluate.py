@@ -14,14 +14,7 @@ from mast3r_sfm_dpp.evaluate import REPORT_NAME, SCORES_NAME, EvalConfig, evalua
 
 TOL = 1e-5  # manifest['tolerance']['logits_scores_abs'] is read below; this is only its fallback
 
-
-@pytest.fixture(scope="module", autouse=True)
-def _one_thread():
-    # small ops run much faster on one thread on a shared, loaded machine
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def _pooled(pos: float, neg: float) -> tuple[float, float]:

@@ -60,15 +60,6 @@ def _make_pairs(root, name: str, n: int, seed: int, sources: list[np.ndarray]) -
 
 
 @pytest.fixture(scope="module")
-def one_thread():
-    # the heads' many small ops are much faster on one thread on a shared, loaded machine
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
-@pytest.fixture(scope="module")
 def runs(tmp_path_factory, tiny_checkpoint, one_thread):
     root = tmp_path_factory.mktemp("train")
     data = root / "pairs"

@@ -26,14 +26,7 @@ PRE = PreprocessConfig(size=64)
 SHAPE = (48, 64)  # network (H, W) of a 64x48 image at size 64
 PAIRS = list(combinations(range(5), 2))
 
-
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    """Tiny tensors: one thread is faster, and much faster on a loaded machine."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 @pytest.fixture(scope="module")
