@@ -11,7 +11,7 @@ from __future__ import annotations
 import ast
 import math
 import re
-from dataclasses import asdict, dataclass, field, fields, replace
+from dataclasses import asdict, dataclass, fields, replace
 from typing import Any
 
 CONSTRUCTOR_NAMES = ("AsymmetricMASt3R", "AsymmetricCroCo3DStereo")

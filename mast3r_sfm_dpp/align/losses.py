@@ -44,11 +44,11 @@ def _lifts(cams: Cameras, m: MatchSet) -> tuple[torch.Tensor, ...]:
 def coarse_residuals(cams: Cameras, m: MatchSet, ray_weight: float = 1.0) -> torch.Tensor:
     """(M,) 3D distance between the two lifts of every match, divided by their mean current depth.
 
-    The component of the difference along the (mean) viewing ray is multiplied by ``ray_weight``: point
-    maps are much less accurate in depth than in direction, so with ``ray_weight < 1`` the distance is
-    closer to a Mahalanobis distance of that anisotropic error. Dividing by the *current* depths makes
-    every residual invariant to scaling the cameras' depths: a plain 3D distance can always be lowered by
-    shrinking the non-fixed cameras, which biases the optimum towards a smaller scene when matches are noisy.
+    The component of the difference along the mean viewing ray of the two lifts is multiplied by
+    ``ray_weight``: point maps are far less accurate in depth than in direction, so this is closer to
+    the Mahalanobis distance of the actual error. Dividing by the *current* depths keeps every residual
+    invariant to scaling the cameras' depths: a plain 3D distance can always be lowered by shrinking the
+    non-fixed cameras, which biases the optimum towards a smaller scene when matches are noisy.
     """
     xa, xb, da, db = _lifts(cams, m)
     diff = xa - xb
@@ -56,8 +56,7 @@ def coarse_residuals(cams: Cameras, m: MatchSet, ray_weight: float = 1.0) -> tor
         ray = torch.nn.functional.normalize(xa - cams.center[m.img_a], dim=-1) + \
             torch.nn.functional.normalize(xb - cams.center[m.img_b], dim=-1)
         ray = torch.nn.functional.normalize(ray, dim=-1)
-        along = (diff * ray).sum(-1, keepdim=True)
-        diff = diff - (1.0 - ray_weight) * along * ray
+        diff = diff - (1.0 - ray_weight) * (diff * ray).sum(-1, keepdim=True) * ray
     return 2.0 * torch.linalg.vector_norm(diff, dim=-1) / (da + db).clamp_min(MIN_DEPTH)
 
 
@@ -67,7 +66,7 @@ def coarse_loss(cams: Cameras, m: MatchSet, kind: str, scale: float, ray_weight:
 
 
 def reprojection_residuals(cams: Cameras, m: MatchSet, ray_weight: float = 1.0) -> tuple[torch.Tensor, torch.Tensor]:
-    """(M,) pixel distances: b's lift reprojected into a against ``uv_a``, and a's into b against ``uv_b``.
+    """(M,) pixel errors: b's lift reprojected into a against ``uv_a``, and a's into b against ``uv_b``.
 
     The error component along the epipolar line -- where an error of the lifted point's depth moves its
     projection -- is multiplied by ``ray_weight`` (the 2D counterpart of :func:`coarse_residuals`).
@@ -75,11 +74,9 @@ def reprojection_residuals(cams: Cameras, m: MatchSet, ray_weight: float = 1.0) 
     xa, xb, _, _ = _lifts(cams, m)
     out = []
     for img, uv, pts, other in ((m.img_a, m.uv_a, xb, m.img_b), (m.img_b, m.uv_b, xa, m.img_a)):
-        if ray_weight == 1.0:
-            err = project(cams, img, pts) - uv
-        else:
-            proj, along = project_along(cams, img, pts, pts - cams.center[other])
-            err = proj - uv
+        proj, along = project_along(cams, img, pts, None if ray_weight == 1.0 else pts - cams.center[other])
+        err = proj - uv
+        if along is not None:
             along = torch.nn.functional.normalize(along, dim=-1)
             err = err - (1.0 - ray_weight) * (err * along).sum(-1, keepdim=True) * along
         out.append(torch.linalg.vector_norm(err, dim=-1))

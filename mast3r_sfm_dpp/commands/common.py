@@ -24,7 +24,7 @@ def add_device_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--device", default=None, help="cuda, mps or cpu (default: the best available)")
     p.add_argument("--batch-size", type=int, default=4, help="pairs per decoder call (default 4)")
     p.add_argument("--autocast", choices=("bf16", "fp16"), default=None,
-                   help="CUDA only: reduced-precision encoder/decoder; classifier heads stay float32")
+                   help="reduced-precision encoder/decoder (for CUDA; bf16 also on CPU); the heads stay float32")
 
 
 def add_vote_option(p: argparse.ArgumentParser) -> None:

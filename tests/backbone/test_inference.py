@@ -14,6 +14,8 @@ from backbone.checkpoint import load_model
 from backbone.inference import PairInference, default_device
 from mast3r_sfm_dpp.errors import UserError
 
+pytestmark = pytest.mark.usefixtures("one_thread")  # many small ops: one thread is faster
+
 SHAPES = {"a": (32, 48), "b": (32, 48), "c": (32, 48), "portrait": (48, 32), "odd": (48, 80)}
 VIEW_NAMES = {"ii": ("ij", 0, "pts3d"), "ji": ("ij", 1, "pts3d_in_other_view"),
               "jj": ("ji", 0, "pts3d"), "ij": ("ji", 1, "pts3d_in_other_view")}

@@ -207,7 +207,7 @@ def model(tiny_checkpoint) -> MASt3R:
 
 
 @pytest.fixture(scope="module")
-def reports(manifest, reference, model) -> dict[str, CaseReport]:
+def reports(manifest, reference, model, one_thread) -> dict[str, CaseReport]:
     tol = manifest["tolerance"]["dense_rel_to_max"]
     return {case["name"]: run_case(model, reference, case, tol) for case in manifest["cases"]}
 
