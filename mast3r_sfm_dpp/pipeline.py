@@ -136,6 +136,11 @@ def reconstruct_from_artefacts(artefacts: list[PairArtefact], images: dict[str, 
     t0 = time.perf_counter()
     recon = align_scene(artefacts, images, graph=graph, config=cfg.align)
     timings["align"] = time.perf_counter() - t0
+    if not recon.components:
+        graph.record.write_json(layout.scene_graph_json)
+        graph.record.write_csv(layout.scene_graph_csv)
+        reasons = sorted(set(recon.unregistered.values()))
+        raise NothingToDo("no component could be aligned: " + "; ".join(reasons[:3]))
     for name, why in skipped.items():
         recon.unregistered.setdefault(name, why)
 

@@ -258,9 +258,13 @@ def align_scene(source: ArtefactStore | Iterable[PairArtefact], images: Mapping[
     artefacts = load_artefacts(source) if isinstance(source, ArtefactStore) else list(source)
     all_names = list(dict.fromkeys([*(names or []), *(images or {})]))
     graph = graph or filter_graph(artefacts, tau, min_matches, filter_enabled, images=all_names)
-    components = []
+    components, unregistered = [], dict(graph.isolated)
     for k, comp in enumerate(graph.components):
         log.info("aligning component %d: %d images", k, len(comp))
         arts = [artefacts[e] for e in graph.component_edges(k)]
-        components.append(align_component(arts, images, config))
-    return Reconstruction(components=components, unregistered=dict(graph.isolated))
+        try:
+            components.append(align_component(arts, images, config))
+        except ValueError as exc:  # unusable network output for this component: report it, align the others
+            log.warning("component %d (%d images) not aligned: %s", k, len(comp), exc)
+            unregistered.update({name: f"alignment of its component failed: {exc}" for name in comp})
+    return Reconstruction(components=components, unregistered=unregistered)

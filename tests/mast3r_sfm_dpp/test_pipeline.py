@@ -47,3 +47,17 @@ def test_filter_off_folds_the_scene(scene, tmp_path):
     print(f"ATE_rel filter on {good['ate_rel']:.2e}, off {bad['ate_rel']:.2e}; "
           f"RRE max on {good['rre_max']:.2f} deg, off {bad['rre_max']:.2f} deg")
     assert bad["ate_rel"] > 100 * max(good["ate_rel"], 1e-4) and bad["ate_rel"] > 0.05
+
+
+def test_a_component_that_cannot_be_aligned_is_reported_not_fatal(tmp_path):
+    scene = make_scene(SyntheticConfig(n_images=4, width=128, height=96, components=2, seed=5))
+    second = {n for n, g in zip(scene.names, scene.group) if g == 1}
+    for art in scene.artefacts:  # point maps behind the cameras, as an untrained network predicts
+        if art.image_i in second:
+            art.geometry = {k: -v if k.startswith("pts_") else v for k, v in art.geometry.items()}
+    result = _run(scene, tmp_path / "out", filter_enabled=True)
+    assert [sorted(c.names) for c in result.reconstruction.components] == [sorted(set(scene.names) - second)]
+    for name in second:
+        assert "alignment of its component failed" in result.reconstruction.unregistered[name]
+    report = json.loads((tmp_path / "out" / "report.json").read_text())
+    assert set(report["unregistered"]) == second
