@@ -7,16 +7,18 @@ pairwise predictor would deliver can be produced exactly and then corrupted by t
 
 Noise (per decoder pass, i.e. per ordered pair): a global scale ``exp(N(0, scale_sigma))`` of both point
 maps of the pass, a rigid error on the partner map ``X_ji`` (rotation ``N(0, rot_deg)`` about a random axis,
-translation ``N(0, trans_frac) x`` median depth), a multiplicative depth error (bicubic low-frequency field
-plus white noise) on both maps; matches are the stride-``s`` grids of each image projected into the other
+translation ``N(0, trans_frac) x`` median depth), a multiplicative depth error (a unit-std bicubic
+upsampling of a 6 x 8 Gaussian grid times ``depth_smooth``, plus white noise) on both maps; confidences are
+``1 + exp(0.5 x`` a smooth field``)``, match confidences ``1 + exp(N(0, 0.5))``; matches are the stride-``s`` grids of each image projected into the other
 (both directions), perturbed by Gaussian pixel noise and rounded, then a fraction is replaced by uniformly
 random pixels with the same confidence distribution. Pairs with fewer than ``min_matches`` overlapping grid
 points are not produced.
 
 Doppelganger edges: pairs (i, j) not in the graph whose partner map and matches are produced as if camera j
 stood at ``G @ cam2world_j``, with ``G`` a rotation by a multiple of 90 degrees about the vertical axis.
-That is a symmetry of the room, so the false pair is geometrically self-consistent (j really does see
-a room like that), exactly what a doppelganger is; true edges get ``true_score``, false ones
+That is a symmetry of the room (a moved copy of it), so the false pair is geometrically self-consistent
+(j really does see a room like that), exactly what a doppelganger is; a mirrored copy is not generated (a
+mirror is no rigid motion, no camera pose sees it). True edges get ``true_score``, false ones
 ``doppelganger_score``.
 
 Every random draw comes from a generator seeded by ``(seed, what, i, j)``, so adding or removing a pair
@@ -37,6 +39,7 @@ from mast3r_sfm_dpp.align.inputs import ImageMeta
 from mast3r_sfm_dpp.align.metrics import pose_metrics
 from mast3r_sfm_dpp.pairwise.artefact import ArtefactStore, PairArtefact, pair_key
 from mast3r_sfm_dpp.scene import AlignedComponent
+from mast3r_sfm_dpp.scene_graph import make_pairs
 
 BASE_FOCAL = 443.4
 """Focal (px) of a 60 degree horizontal field of view at width 512."""
@@ -86,7 +89,8 @@ class SyntheticConfig:
     span_deg: float = 120.0
     """Angular span of each arc; >= 360 gives a full ring (cameras 360/n apart)."""
     graph: str = "swin-2-noncyclic"
-    """Pair graph within each component: 'complete', 'swin-N' (cyclic) or 'swin-N-noncyclic'."""
+    """Pair graph within each component, any :func:`mast3r_sfm_dpp.scene_graph.make_pairs` string without
+    retrieval (e.g. 'complete', 'swin-N' (cyclic), 'swin-N-noncyclic', 'logwin-N')."""
     preset: str | NoisePreset = "clean"
     """Noise preset name (:data:`PRESETS`) or a :class:`NoisePreset`."""
     outlier_frac: float | None = None
@@ -164,23 +168,6 @@ class SyntheticScene:
         for key, art in zip(keys, self.artefacts):
             store.save(key, art)
         return keys
-
-
-def graph_pairs(n: int, graph: str) -> list[tuple[int, int]]:
-    """Unordered pairs (i < j), sorted, for 'complete', 'swin-N' and 'swin-N-noncyclic'."""
-    if graph == "complete":
-        return [(i, j) for i in range(n) for j in range(i + 1, n)]
-    parts = graph.split("-")
-    if parts[0] != "swin" or len(parts) not in (2, 3) or not parts[1].isdigit():
-        raise ValueError(f"unsupported synthetic graph {graph!r} (complete, swin-N, swin-N-noncyclic)")
-    cyclic = len(parts) == 2
-    pairs = set()
-    for i in range(n):
-        for d in range(1, int(parts[1]) + 1):
-            j = (i + d) % n if cyclic else i + d
-            if j < n and j != i:
-                pairs.add((min(i, j), max(i, j)))
-    return sorted(pairs)
 
 
 # ---------------------------------------------------------------------------- geometry
@@ -388,7 +375,7 @@ def make_scene(cfg: SyntheticConfig | None = None) -> SyntheticScene:
         colours.append(_texture(hits / cfg.scale, half / cfg.scale))
     pairs = [(g0 + a, g0 + b) for g in range(cfg.components)
              for g0 in [int(np.flatnonzero(groups == g)[0])]
-             for a, b in graph_pairs(cfg.n_images, cfg.graph)]
+             for a, b in make_pairs(cfg.n_images, cfg.graph)]
     producer = {"name": "synthetic", "config": {k: v for k, v in asdict(cfg).items() if k != "preset"},
                 "noise": asdict(noise)}
     artefacts, dg_pairs, zero_pairs = [], [], []
@@ -412,8 +399,8 @@ def make_scene(cfg: SyntheticConfig | None = None) -> SyntheticScene:
         artefacts.append(_artefact(names, i, j, geo, cfg.doppelganger_score, s, producer))
         dg_pairs.append((names[i], names[j]))
         used.update((i, j))
-    to_orig = np.array([[cfg.orig_factor, 0, (cfg.orig_factor - 1) / 2], [0, cfg.orig_factor, (cfg.orig_factor - 1) / 2],
-                        [0, 0, 1.0]])
+    k, off = cfg.orig_factor, (cfg.orig_factor - 1) / 2  # pixel centres: u1 = (u + 0.5) k - 0.5
+    to_orig = np.array([[k, 0, off], [0, k, off], [0, 0, 1.0]])
     orig_size = (int(round(W * cfg.orig_factor)), int(round(H * cfg.orig_factor)))
     images = {n: ImageMeta(name=n, size=(W, H), orig_size=orig_size, to_orig=to_orig, colors=col, K=K.copy())
               for n, col in zip(names, colours)}

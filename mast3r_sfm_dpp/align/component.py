@@ -24,7 +24,7 @@ from mast3r_sfm_dpp.align.init import edge_weight, initial_poses, spanning_tree,
 from mast3r_sfm_dpp.align.inputs import ImageMeta, metas_for
 from mast3r_sfm_dpp.align.matches import MatchSet, anchor_starts, condense
 from mast3r_sfm_dpp.align.model import SceneModel
-from mast3r_sfm_dpp.align.optimize import minimize
+from mast3r_sfm_dpp.align.optimize import minimize, torch_threads
 from mast3r_sfm_dpp.errors import UserError
 from mast3r_sfm_dpp.graph import DEFAULT_MIN_MATCHES, DEFAULT_TAU, FilteredGraph, filter_graph
 from mast3r_sfm_dpp.pairwise.artefact import ArtefactStore, PairArtefact
@@ -46,6 +46,8 @@ class _Problem:
     unit: float
     """Length of one normalised unit in the input's units."""
     subsample: int
+    known_intrinsics: bool
+    """Report the given ``K`` of every image unchanged."""
     model: SceneModel
     matches: MatchSet
     setup_seconds: float
@@ -80,6 +82,12 @@ def _intrinsics(views: list[CanonicalView], metas: list[ImageMeta], cfg: AlignCo
     return focal, pp
 
 
+def _anchor_depths(view: CanonicalView, subsample: int) -> np.ndarray:
+    """(A,) canonical depths at the anchor pixels, cell-major (the order of :func:`cell_index`)."""
+    grid = pixel_grid(*view.conf.shape, subsample)
+    return view.depth[grid[..., 1], grid[..., 0]].ravel()
+
+
 def _prepare(artefacts: Iterable[PairArtefact], images: Mapping[str, ImageMeta] | None, cfg: AlignConfig) -> _Problem:
     t0 = time.perf_counter()
     arts = _oriented_pairs(artefacts)
@@ -91,6 +99,9 @@ def _prepare(artefacts: Iterable[PairArtefact], images: Mapping[str, ImageMeta] 
     metas = [all_metas[n] for n in names]
     canon = canonical_views(arts, cfg.subsample)
     views = [canon[n] for n in names]
+    for name, view in zip(names, views):
+        if not np.mean(view.depth > 0) > 0.5:
+            raise ValueError(f"{name}: its point map is mostly behind the camera")
     pairs = [(index[a.image_i], index[a.image_j], a) for a in arts]
     focal0, pp0 = _intrinsics(views, metas, cfg)
     tree = spanning_tree(len(names), [(i, j) for i, j, _ in pairs], [edge_weight(a) for _, _, a in pairs])
@@ -100,8 +111,7 @@ def _prepare(artefacts: Iterable[PairArtefact], images: Mapping[str, ImageMeta] 
     init = initial_poses(len(names), tree, oriented, views)
     sizes = np.array([m.size for m in metas], np.float64)
     s = cfg.subsample
-    anchors = [v.depth[pixel_grid(*v.conf.shape, s)[..., 1], pixel_grid(*v.conf.shape, s)[..., 0]].ravel()
-               for v in views]
+    anchors = [_anchor_depths(v, s) for v in views]
     med = np.array([np.median(a) for a in anchors])
     unit = float(np.median(init.scale * med))
     if not np.isfinite(unit) or unit <= 0:
@@ -113,7 +123,8 @@ def _prepare(artefacts: Iterable[PairArtefact], images: Mapping[str, ImageMeta] 
                        np.repeat(np.arange(len(names)), np.diff(starts)), init.root,
                        cfg.shared_intrinsics and not cfg.known_intrinsics, dtype, cfg.device)
     matches = condense(pairs, views, starts, s, dtype, cfg.device)
-    return _Problem(names, pairs, views, metas, sizes, starts, unit, s, model, matches, time.perf_counter() - t0)
+    return _Problem(names, pairs, views, metas, sizes, starts, unit, s, cfg.known_intrinsics, model, matches,
+                    time.perf_counter() - t0)
 
 
 def _set_trainable(model: SceneModel, params: list[torch.nn.Parameter]) -> None:
@@ -130,7 +141,7 @@ def _coarse(prob: _Problem, cfg: AlignConfig) -> dict:
 
     def loss_fn(it: int) -> torch.Tensor:
         scale = cfg.coarse_scale * cfg.coarse_anneal ** max(0.0, 1.0 - it / half)
-        return losses.coarse_loss(model(), m, cfg.coarse_loss, scale, cfg.coarse_ray_weight)
+        return losses.coarse_loss(model(), m, cfg.coarse_loss, scale, cfg.pixel_sigma, cfg.depth_sigma)
 
     t0 = time.perf_counter()
     hist = minimize(params, loss_fn, cfg.lr1, cfg.niter1, model.freeze_gauge, desc="coarse")
@@ -142,7 +153,7 @@ def _coarse(prob: _Problem, cfg: AlignConfig) -> dict:
 def _fine(prob: _Problem, cfg: AlignConfig, level: str) -> dict:
     model = prob.model
     with torch.no_grad():
-        r = losses.coarse_residuals(model(), prob.matches, cfg.coarse_ray_weight)
+        r = losses.coarse_residuals(model(), prob.matches, cfg.pixel_sigma, cfg.depth_sigma)
     inliers = r <= cfg.fine_outlier_factor * cfg.coarse_scale
     m = prob.matches.select(inliers)
     opt_depth = level == "refine+depth"
@@ -152,11 +163,8 @@ def _fine(prob: _Problem, cfg: AlignConfig, level: str) -> dict:
 
     def objective() -> torch.Tensor:
         cams = model()
-        loss = cfg.fine_2d_weight * losses.fine_loss(cams, m, cfg.fine_loss, cfg.fine_scale, cfg.fine_ray_weight)
-        if cfg.fine_consistency > 0:
-            loss = loss + cfg.fine_consistency * losses.consistency_loss(cams, m, cfg.coarse_ray_weight,
-                                                                         cfg.fine_loss, cfg.fine_scale)
-        return loss + losses.prior_loss(model, cfg.focal_prior, cfg.pp_prior, depth_sigma)
+        return (losses.fine_loss(cams, m, cfg.fine_loss, cfg.fine_scale, cfg.pixel_sigma, cfg.depth_sigma)
+                + losses.prior_loss(model, cfg.focal_prior, cfg.pp_prior, depth_sigma))
 
     with torch.no_grad():
         start = float(objective())
@@ -187,7 +195,7 @@ def _outputs(prob: _Problem, stats: dict) -> AlignedComponent:
     for i, meta in enumerate(prob.metas):
         c2w = np.eye(4)
         c2w[:3, :3], c2w[:3, 3] = rot[i], center[i]
-        K = intrinsics_matrix(focal[i], pp[i, 0], pp[i, 1])
+        K = np.array(meta.K, np.float64) if prob.known_intrinsics else intrinsics_matrix(focal[i], pp[i, 0], pp[i, 1])
         images.append(RegisteredImage(
             name=meta.name, cam2world=c2w, K=K, size=tuple(meta.size),
             K_orig=None if meta.to_orig is None else meta.to_orig @ K, orig_size=meta.orig_size,
@@ -211,19 +219,19 @@ def align_component_levels(artefacts: Iterable[PairArtefact], images: Mapping[st
     unknown = [lv for lv in levels if lv not in LEVELS]
     if unknown:
         raise ValueError(f"unknown levels {unknown}; choose from {LEVELS}")
-    torch.manual_seed(cfg.seed)
-    prob = _prepare(artefacts, images, cfg)
-    base = {"images": len(prob.names), "pairs": len(prob.pairs), "matches": len(prob.matches),
-            "unit": prob.unit, "setup_seconds": prob.setup_seconds}
-    base.update(_coarse(prob, cfg))
-    coarse_state = copy.deepcopy(prob.model.state_dict())
-    out = {}
-    for level in levels:
-        prob.model.load_state_dict(coarse_state)
-        stats = dict(base, level=level)
-        if level != "coarse" and cfg.niter2 > 0:
-            stats.update(_fine(prob, cfg, level))
-        out[level] = _outputs(prob, stats)
+    with torch_threads(cfg.num_threads):
+        prob = _prepare(artefacts, images, cfg)
+        base = {"images": len(prob.names), "pairs": len(prob.pairs), "matches": len(prob.matches),
+                "unit": prob.unit, "setup_seconds": prob.setup_seconds}
+        base.update(_coarse(prob, cfg))
+        coarse_state = copy.deepcopy(prob.model.state_dict())
+        out = {}
+        for level in levels:
+            prob.model.load_state_dict(coarse_state)
+            stats = dict(base, level=level)
+            if level != "coarse" and cfg.niter2 > 0:
+                stats.update(_fine(prob, cfg, level))
+            out[level] = _outputs(prob, stats)
     return out
 
 

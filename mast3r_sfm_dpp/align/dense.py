@@ -45,7 +45,7 @@ def sparse_points(cams: Cameras, m: MatchSet, sizes: np.ndarray, colors: list[np
     widths = sizes[:, 0].astype(np.int64)
     key = img_np * int((sizes[:, 0] * sizes[:, 1]).max()) + uv_np[:, 1] * widths[img_np] + uv_np[:, 0]
     uniq, first, node = np.unique(key, return_index=True, return_inverse=True)
-    xyz = lift(cams, img[first], anchor[first], offset[first], uv[first])[0].cpu().numpy() * unit
+    xyz = lift(cams, img[first], anchor[first], offset[first], uv[first]).cpu().numpy() * unit
     rgb = np.full((len(uniq), 3), GREY, np.uint8)
     for i, col in enumerate(colors):
         sel = np.flatnonzero(img_np[first] == i)

@@ -34,11 +34,13 @@ def weiszfeld_focal(points: np.ndarray, pp: tuple[float, float], iters: int = 10
     a = (pixel_grid(H, W) - np.asarray(pp)).reshape(-1, 2)
     pts = points.reshape(-1, 3)
     ok = np.isfinite(pts).all(1) & (pts[:, 2] > 0)
-    a, b = a[ok], pts[ok, :2] / pts[ok, 2:3]
-    w = np.ones(len(a))
-    for _ in range(iters + 1):
-        f = float((w * (a * b).sum(1)).sum() / (w * (b * b).sum(1)).sum())
-        w = 1.0 / np.maximum(np.linalg.norm(a - f * b, axis=1), 1e-8)
+    ax, ay = a[ok, 0], a[ok, 1]
+    bx, by = pts[ok, 0] / pts[ok, 2], pts[ok, 1] / pts[ok, 2]
+    ab, bb = ax * bx + ay * by, bx * bx + by * by
+    f = float(ab.sum() / bb.sum())
+    for _ in range(iters):
+        w = 1.0 / np.maximum(np.hypot(ax - f * bx, ay - f * by), 1e-8)
+        f = float((w * ab).sum() / (w * bb).sum())
     f60 = max(H, W) / (2 * np.tan(np.radians(30)))
     return float(np.clip(f, FOCAL_CLIP[0] * f60, FOCAL_CLIP[1] * f60))
 
@@ -117,7 +119,8 @@ def relative_pose(art: PairArtefact, child_view: CanonicalView, parent_view: Can
     grid = pixel_grid(*child_view.conf.shape, stride)
     src = child_view.points[grid[..., 1], grid[..., 0]].reshape(-1, 3)
     dst = g["pts_ji"].reshape(-1, 3).astype(np.float64)
-    w = (g["conf_ji"].reshape(-1).astype(np.float64) - CONF_OFFSET) * child_view.conf[grid[..., 1], grid[..., 0]].ravel()
+    child_conf = child_view.conf[grid[..., 1], grid[..., 0]].ravel()
+    w = (g["conf_ji"].reshape(-1).astype(np.float64) - CONF_OFFSET) * child_conf
     ok = np.isfinite(src).all(1) & np.isfinite(dst).all(1) & (w > 0)
     s, R, t = umeyama(src[ok], dst[ok], w[ok])
     self_z = g["pts_ii"][..., 2].astype(np.float64)

@@ -38,13 +38,16 @@ class MatchSet:
     """(M,) match confidence (loss weight)."""
     pair: torch.Tensor
     """(M,) long: index of the pair the match comes from."""
+    pair_images: torch.Tensor
+    """(P, 2) long: images ``(a, b)`` of every pair (not indexed by match)."""
 
     def __len__(self) -> int:
         return len(self.conf)
 
     def select(self, mask: torch.Tensor) -> "MatchSet":
         """The matches where ``mask`` (M,) is true."""
-        return MatchSet(**{f.name: getattr(self, f.name)[mask] for f in fields(self)})
+        return MatchSet(**{f.name: getattr(self, f.name) if f.name == "pair_images" else getattr(self, f.name)[mask]
+                           for f in fields(self)})
 
 
 def anchor_starts(sizes: list[tuple[int, int]], subsample: int) -> np.ndarray:
@@ -73,7 +76,8 @@ def condense(pairs: list[tuple[int, int, PairArtefact]], views: list[CanonicalVi
             cols[f"offset_{side}"].append(views[img].rel_depth[xy[:, 1], xy[:, 0]])
         cols["conf"].append(g["match_conf"][ok].astype(np.float64))
         cols["pair"].append(np.full(m, k))
-    out = {}
+    out = {"pair_images": torch.as_tensor(np.array([(i, j) for i, j, _ in pairs], np.int64).reshape(-1, 2),
+                                          device=device)}
     for key, parts in cols.items():
         arr = np.concatenate(parts) if parts else np.zeros((0, 2) if key.startswith("uv") else (0,))
         integer = key.startswith(("img", "anchor", "pair"))

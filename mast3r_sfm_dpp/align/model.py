@@ -116,32 +116,43 @@ def pixel_depth(cams: Cameras, img: torch.Tensor, anchor: torch.Tensor, offset: 
     return cams.anchor_depth[anchor] * (1.0 + (offset - 1.0) * cams.focal_ratio[img])
 
 
-def lift(cams: Cameras, img: torch.Tensor, anchor: torch.Tensor, offset: torch.Tensor, uv: torch.Tensor
-         ) -> tuple[torch.Tensor, torch.Tensor]:
-    """World points (M, 3) and depths (M,) of pixels ``uv`` (M, 2) of images ``img`` (M,) with anchors and
-    offsets (M,)."""
+def camera_points(cams: Cameras, img: torch.Tensor, anchor: torch.Tensor, offset: torch.Tensor,
+                  uv: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Camera-frame points (M, 3) and depths (M,) of pixels ``uv`` (M, 2) of images ``img`` (M,) with
+    anchors and offsets (M,)."""
     depth = pixel_depth(cams, img, anchor, offset)
     xy = (uv - cams.pp[img]) / cams.focal[img, None]
-    cam = depth[:, None] * torch.cat([xy, torch.ones_like(depth)[:, None]], -1)
-    return torch.einsum("mij,mj->mi", cams.rotation[img], cam) + cams.center[img], depth
+    return depth[:, None] * torch.cat([xy, torch.ones_like(depth)[:, None]], -1), depth
 
 
-def project(cams: Cameras, img: torch.Tensor, pts: torch.Tensor) -> torch.Tensor:
-    """(M, 2) pixels of world points ``pts`` (M, 3) in images ``img`` (M,), depth clipped at :data:`MIN_DEPTH`."""
-    return project_along(cams, img, pts, None)[0]
+def lift(cams: Cameras, img: torch.Tensor, anchor: torch.Tensor, offset: torch.Tensor, uv: torch.Tensor
+         ) -> torch.Tensor:
+    """(M, 3) world points of pixels (see :func:`camera_points`)."""
+    cam, _ = camera_points(cams, img, anchor, offset, uv)
+    return torch.einsum("mij,mj->mi", cams.rotation[img], cam) + cams.center[img]
 
 
-def project_along(cams: Cameras, img: torch.Tensor, pts: torch.Tensor, direction: torch.Tensor | None
-                  ) -> tuple[torch.Tensor, torch.Tensor | None]:
-    """:func:`project`, plus the image-plane derivative (M, 2) of moving each point along the world
-    ``direction`` (M, 3) -- for a point lifted from another camera and its ray, the local direction of the
-    epipolar line (``None`` if no direction is given)."""
-    rot = cams.rotation[img]
-    cam = torch.einsum("mji,mj->mi", rot, pts - cams.center[img])
+def relative_poses(cams: Cameras, pairs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(R (P, 3, 3), t (P, 3))`` mapping camera ``b`` coordinates into camera ``a`` ones,
+    ``X_a = R X_b + t``, for ``pairs`` (P, 2) of image indices ``(a, b)``.
+
+    Losses transform points pair-wise with these instead of going through world coordinates: one
+    per-match 3x3 product per direction instead of two.
+    """
+    ra, rb = cams.rotation[pairs[:, 0]], cams.rotation[pairs[:, 1]]
+    rot = ra.transpose(1, 2) @ rb
+    return rot, torch.einsum("pji,pj->pi", ra, cams.center[pairs[:, 1]] - cams.center[pairs[:, 0]])
+
+
+def to_pixels(cams: Cameras, img: torch.Tensor, cam: torch.Tensor, direction: torch.Tensor | None = None
+              ) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """Pixels (M, 2) of camera-frame points ``cam`` (M, 3) of images ``img`` (M,), depth clipped at
+    :data:`MIN_DEPTH`; and the image-plane derivative (M, 2) of moving each point along ``direction``
+    (M, 3, camera frame) -- for a point lifted from another camera along that camera's ray, the local
+    direction of the epipolar line (``None`` without a direction)."""
     z = cam[:, 2:3].clamp_min(MIN_DEPTH)
     f = cams.focal[img, None]
     uv = f * cam[:, :2] / z + cams.pp[img]
     if direction is None:
         return uv, None
-    dcam = torch.einsum("mji,mj->mi", rot, direction)
-    return uv, f * (dcam[:, :2] * z - cam[:, :2] * dcam[:, 2:3]) / z**2
+    return uv, f * (direction[:, :2] * z - cam[:, :2] * direction[:, 2:3]) / z**2

@@ -1,9 +1,10 @@
 """Adam with a cosine schedule, the optimiser of both stages (method notes §4.7)."""
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
-from typing import Callable
+from typing import Callable, Iterator
 
 import torch
 from tqdm.auto import tqdm
@@ -12,6 +13,20 @@ log = logging.getLogger(__name__)
 
 BETAS = (0.9, 0.9)
 """Adam betas (official)."""
+
+
+@contextlib.contextmanager
+def torch_threads(n: int | None) -> Iterator[None]:
+    """Run the block with ``n`` intra-op torch threads (unchanged if ``None``), then restore the setting."""
+    if n is None:
+        yield
+        return
+    before = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
 
 
 def cosine_lr(base: float, it: int, niter: int) -> float:
