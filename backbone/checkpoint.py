@@ -169,7 +169,7 @@ def load_model(
     device: str | torch.device = "cpu",
     require_dg_heads: bool | None = None,
 ) -> MASt3R:
-    """Build a :class:`backbone.model.MASt3R` from a checkpoint, strictly, in ``eval()`` mode.
+    """Build a :class:`backbone.model.MASt3R` from a checkpoint, strictly, in evaluation mode (``model.eval()``).
 
     ``path_or_state`` is a checkpoint file or an in-memory state dict / checkpoint dict.
     ``config`` overrides the file's constructor string and is required when the file has none.

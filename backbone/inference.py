@@ -128,7 +128,7 @@ class PairInference:
     """Batched "encode once, decode many" inference over image pairs.
 
     Args:
-        model: the network; moved to ``device`` and put in ``eval()`` mode (in place).
+        model: the network; moved to ``device`` and put in evaluation mode (``model.eval()``) (in place).
         device: compute device; ``None`` picks :func:`default_device`.
         batch_size: images per encoder call and unordered pairs per decoder call (each pair gives
             two rows, one per order). Default 4.

@@ -32,7 +32,7 @@ class DoppelgangerHead(nn.Module):
 
     State-dict names (``feat_proj``, ``transformer_encoder.layers.k.*``, ``proj``) match the
     official checkpoint. Dropout (p=0.1) is active in training mode only; keep the model in
-    ``eval()`` for reproducible scores.
+    evaluation mode (``model.eval()``) for reproducible scores.
     """
 
     def __init__(self, dec_embed_dim: int, dec_depth: int, enc_embed_dim: int = 1024):

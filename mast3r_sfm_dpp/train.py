@@ -1,7 +1,7 @@
 """Training of the Doppelgangers++ classifier heads on a frozen MASt3R backbone.
 
 Recipe (the paper's, as defaults): the backbone (encoder, decoders, 3D heads) is frozen and in
-``eval()`` mode; only ``head3``/``head4`` are trained (in training mode, so their dropout is
+evaluation mode (``model.eval()``); only ``head3``/``head4`` are trained (in training mode, so their dropout is
 active). Every pair is used in both orders (i->j and j->i), giving four predictions (head3 and head4
 per order), each trained against the pair's label with cross-entropy (or the focal loss of the
 authors' code, as an option). Adam, lr 1e-4, batch 8 pairs, 5 epochs, constant learning rate.
