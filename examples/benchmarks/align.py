@@ -2,14 +2,15 @@
 
 Prints, for the official setup (8 images, swin-2-noncyclic) and then per image count, the number of
 pairs and matches, seconds per coarse and fine iteration, the total alignment time and the peak-RSS
-growth of the alignment, and the ratio of the coarse seconds per iteration to the official figure (about 0.15 s per coarse iteration for 8 images / 13 pairs / 33k matches
-on these 2-core CPUs, method notes §8.2 and docs/performance.md).
+growth of the alignment, and the ratio of the coarse seconds per iteration to the official figure
+(about 0.15 s per coarse iteration for 8 images / 13 pairs / 33k matches on these 2-core CPUs, method
+notes §8.2 and docs/performance.md), also per match.
 
-    python examples/benchmarks/align.py                    # 8, 32, 128 images, default iterations
+    python examples/benchmarks/align.py                    # 8, 32, 128 images, default iterations (300 + 150)
     python examples/benchmarks/align.py --sizes 8 32 --threads 1 --device cuda
 
 With ``--iters N`` both stages run N iterations (seconds per iteration stay comparable; the total is then
-also extrapolated to the default 300 + 300).
+also extrapolated to the default iterations).
 """
 from __future__ import annotations
 
@@ -25,6 +26,8 @@ from mast3r_sfm_dpp.synthetic import SyntheticConfig, make_scene
 
 OFFICIAL_S_PER_ITER = 0.15
 """Official coarse seconds per iteration, 8 images / 13 pairs (about 33k matches), idle 2-core CPU."""
+OFFICIAL_MATCHES = 33e3
+"""Unique matches of that official run."""
 
 
 def _rss_mb() -> float:
@@ -56,7 +59,7 @@ def run(n: int, iters: int | None, threads: int | None, device: str, graph: str 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sizes", type=int, nargs="+", default=[8, 32, 128], help="image counts")
-    parser.add_argument("--iters", type=int, default=None, help="iterations per stage (default 300 + 300)")
+    parser.add_argument("--iters", type=int, default=None, help="iterations per stage (default: AlignConfig's)")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
     parser.add_argument("--device", default="cpu", help="torch device")
     args = parser.parse_args()
@@ -72,9 +75,13 @@ def main() -> None:
         print(" ".join(f"{row[h]:15.4g}" for h in header), flush=True)
     for row in [baseline] + rows:
         per_match = row["coarse_s_it"] / row["matches"] * 1e6
-        print(f"{row['images']:4d} images {row['graph']:16s}: coarse {row['coarse_s_it']:.4f} s/iter = "
-              f"{OFFICIAL_S_PER_ITER / row['coarse_s_it']:.1f}x faster than the official 8-image figure "
-              f"({per_match:.2f} us per match per iteration; official {OFFICIAL_S_PER_ITER / 33e3 * 1e6:.2f})")
+        official = OFFICIAL_S_PER_ITER / OFFICIAL_MATCHES * 1e6
+        ratio = OFFICIAL_S_PER_ITER / row["coarse_s_it"]
+        print(f"{row['images']:4d} images {row['graph']:16s}: coarse {row['coarse_s_it']:.4f} s/iter "
+              f"(official 8 images: {OFFICIAL_S_PER_ITER} s/iter, ratio {ratio:.2f}); "
+              f"{per_match:.2f} us per match and iteration vs official {official:.2f} "
+              f"(ratio {official / per_match:.1f}); RSS growth {row['rss_growth_mb'] / row['matches'] * 1e3:.2f} "
+              "kB per match")
     if len(rows) > 1:
         growth = np.polyfit(np.log([r["matches"] for r in rows]), np.log([r["coarse_s_it"] for r in rows]), 1)[0]
         print(f"coarse time per iteration grows as matches^{growth:.2f}")

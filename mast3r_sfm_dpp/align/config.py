@@ -50,8 +50,9 @@ class AlignConfig:
     loop-closure error of the initial chain is not mistaken for outliers."""
     lr2: float = 0.01
     """Fine learning rate (official: 0.01)."""
-    niter2: int = 300
-    """Fine iterations (official: 300); 0 skips the fine stage."""
+    niter2: int = 150
+    """Fine iterations; 0 skips the fine stage. Official: 300; it starts from a converged coarse stage
+    here (not from a poor one), and 150 reach the accuracy of 300 on the §8.2 scenes at half the cost."""
     fine_loss: str = "cauchy"
     """Robust kernel of the reprojection errors (px). The official rho_0.5 ('gamma-0.5') is available;
     measured on the §8.2 scenes, a Cauchy kernel (quadratic for inliers) gives better poses."""

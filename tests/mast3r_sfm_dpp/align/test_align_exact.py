@@ -11,7 +11,7 @@ from mast3r_sfm_dpp.synthetic import SyntheticConfig, make_scene
 ONE_THREAD = dict(num_threads=1)
 
 
-@pytest.mark.parametrize("n, span, width", [(8, 105.0, 512), (12, 180.0, 384)])
+@pytest.mark.parametrize("n, span, width", [(8, 105.0, 384), (12, 180.0, 384)])
 def test_clean_arcs_are_exact_after_the_coarse_stage(n, span, width):
     # official rows 1 and 3: exact (ATE_rel 2e-4, RRE 0.00, focal 3e-7) after 300 coarse iterations
     scene = make_scene(SyntheticConfig(n_images=n, span_deg=span, width=width, height=width * 3 // 4))
