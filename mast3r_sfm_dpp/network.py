@@ -1,7 +1,6 @@
 """Loading the network for the pipeline: weights by name or path, and a content id for cache keys."""
 from __future__ import annotations
 
-import hashlib
 import json
 import logging
 import os

@@ -109,14 +109,14 @@ def reconstruct(images: str | os.PathLike, out: str | os.PathLike, config: RunCo
 
     metas = _image_metas(pw)
     result = reconstruct_from_artefacts(pw.artefacts, metas, layout.root, cfg, names=[f.name for f in pw.images],
-                                        skipped=pw.skipped, timings=timings, _prepared=True)
+                                        skipped=pw.skipped, timings=timings)
     return result
 
 
 def reconstruct_from_artefacts(artefacts: list[PairArtefact], images: dict[str, ImageMeta] | None,
                                out: str | os.PathLike, config: RunConfig | None = None,
                                names: list[str] | None = None, skipped: dict[str, str] | None = None,
-                               timings: dict[str, float] | None = None, _prepared: bool = False) -> RunResult:
+                               timings: dict[str, float] | None = None) -> RunResult:
     """Filtering, alignment and export from pair artefacts of any pairwise predictor.
 
     ``images``: per-image metadata (sizes, ``to_orig``, colours) by name, or None (derived from the
@@ -124,23 +124,18 @@ def reconstruct_from_artefacts(artefacts: list[PairArtefact], images: dict[str, 
     """
     cfg = config or RunConfig()
     layout = OutputLayout(Path(out))
-    if not _prepared:
-        _prepare_output(layout, cfg)
+    _prepare_output(layout, cfg)  # idempotent: reconstruct() already checked it before the network ran
     timings = dict(timings or {})
     skipped = dict(skipped or {})
     graph = filter_graph(artefacts, cfg.tau, cfg.min_matches, cfg.filter_enabled, images=names)
     if not graph.components:
-        graph.record.write_json(layout.scene_graph_json)
-        graph.record.write_csv(layout.scene_graph_csv)
-        raise NothingToDo(_nothing_kept_message(graph, cfg))
+        _stop(layout, graph, _nothing_kept_message(graph, cfg))
     t0 = time.perf_counter()
     recon = align_scene(artefacts, images, graph=graph, config=cfg.align)
     timings["align"] = time.perf_counter() - t0
     if not recon.components:
-        graph.record.write_json(layout.scene_graph_json)
-        graph.record.write_csv(layout.scene_graph_csv)
         reasons = sorted(set(recon.unregistered.values()))
-        raise NothingToDo("no component could be aligned: " + "; ".join(reasons[:3]))
+        _stop(layout, graph, "no component could be aligned: " + "; ".join(reasons[:3]))
     for name, why in skipped.items():
         recon.unregistered.setdefault(name, why)
 
@@ -149,6 +144,13 @@ def reconstruct_from_artefacts(artefacts: list[PairArtefact], images: dict[str, 
     log.info("done: %d component(s), %d unregistered image(s); outputs in %s", len(recon.components),
              len(recon.unregistered), layout.root)
     return RunResult(recon, graph, list(artefacts), layout, report, skipped)
+
+
+def _stop(layout: OutputLayout, graph: FilteredGraph, message: str) -> None:
+    """Keep the scene-graph record for inspection, then stop with :class:`NothingToDo`."""
+    graph.record.write_json(layout.scene_graph_json)
+    graph.record.write_csv(layout.scene_graph_csv)
+    raise NothingToDo(message)
 
 
 def _prepare_output(layout: OutputLayout, cfg: RunConfig) -> None:

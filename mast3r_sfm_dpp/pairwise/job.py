@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import logging
 import os
-from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -242,8 +241,7 @@ def _my_share(pairs: list[tuple[int, int]], files: list[ImageFile], store: Artef
 def _merge_stats(parts: Sequence[PairwiseStats]) -> PairwiseStats:
     """Sum of several runs' statistics."""
     return PairwiseStats(loaded=sum(s.loaded for s in parts), computed=sum(s.computed for s in parts),
-                         with_geometry=sum(s.with_geometry for s in parts),
-                         reasons=sum((s.reasons for s in parts), Counter()))
+                         with_geometry=sum(s.with_geometry for s in parts))
 
 
 # ---------------------------------------------------------------------- scene-graph outputs

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import hashlib
 import logging
-from collections import Counter
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 
@@ -96,7 +95,6 @@ class PairwiseStats:
     loaded: int = 0
     computed: int = 0
     with_geometry: int = 0
-    reasons: Counter = field(default_factory=Counter)
 
 
 def run_pairwise(images: Sequence[ImageFile], pairs: Sequence[tuple[int, int]], model: MASt3R,
