@@ -27,9 +27,9 @@ import numpy as np
 import torch
 
 from backbone.config import ConfigError, ModelConfig
+from backbone.errors import UserError
+from backbone.files import atomic_write_bytes
 from backbone.model import MASt3R
-from mast3r_sfm_dpp.errors import UserError
-from mast3r_sfm_dpp.pairwise.artefact import atomic_write_bytes
 
 try:  # NumPy >= 2
     from numpy._core.multiarray import scalar as _numpy_scalar

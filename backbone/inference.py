@@ -70,7 +70,7 @@ class ViewGeometry:
 class PairGeometry:
     """The four views of an unordered pair ``(i, j)``; names read "pixels of ..., frame of ...".
 
-    Same naming as the pair artefacts (:mod:`mast3r_sfm_dpp.pairwise.artefact`).
+    Same naming as the pair artefacts (:mod:`mast3r_sfm_dpp.sfm.pairwise.artefact`).
     """
 
     ii: ViewGeometry

@@ -16,8 +16,8 @@ from collections.abc import Sequence
 import torch
 from torch import nn
 
+from backbone.errors import UserError
 from heads.doppelganger import DoppelgangerHead
-from mast3r_sfm_dpp.errors import UserError
 
 from .blocks import DecoderBlock, EncoderBlock, PatchEmbed, layer_norm
 from .config import MAST3R_VITL_512, ModelConfig

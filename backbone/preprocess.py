@@ -10,7 +10,7 @@
 
 Both keep portrait images portrait (natural layout, ``landscape_only=False``) and return a
 :class:`PreprocessedImage` whose ``to_orig`` maps network pixel centres to original pixel centres
-(integer pixel-centre convention, :mod:`mast3r_sfm_dpp.scene`).
+(integer pixel-centre convention, :mod:`mast3r_sfm_dpp.core.types`).
 """
 from __future__ import annotations
 
@@ -23,7 +23,7 @@ import torch
 import torch.nn.functional as F
 from PIL import Image, ImageOps
 
-from mast3r_sfm_dpp.errors import UserError
+from backbone.errors import UserError
 
 PATCH = 16
 """Network patch size: crops are multiples of it."""

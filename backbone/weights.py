@@ -10,6 +10,7 @@ replaced for a mirror with ``MAST3R_SFM_DPP_URL_<NAME>`` (``-`` written as ``_``
 from __future__ import annotations
 
 import http.client
+import importlib.metadata
 import logging
 import os
 import re
@@ -22,9 +23,8 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from mast3r_sfm_dpp import __version__
-from mast3r_sfm_dpp.errors import UserError
-from mast3r_sfm_dpp.pairwise.artefact import file_sha256
+from backbone.errors import UserError
+from backbone.files import file_sha256
 
 log = logging.getLogger(__name__)
 
@@ -173,7 +173,7 @@ def _transfer(url: str, out, target: Path, size: int | None, tries: int, timeout
             log.warning("download of %s interrupted (%s); retry %d of %d", url, failure, attempt - 1, tries - 1)
             time.sleep(backoff * (attempt - 1))
         have = out.tell()
-        headers = {"User-Agent": f"mast3r_sfm_dpp/{__version__}"}
+        headers = {"User-Agent": f"mast3r_sfm_dpp/{_package_version()}"}
         if have:
             headers["Range"] = f"bytes={have}-"
         try:
@@ -231,3 +231,11 @@ def _copy_body(resp, out, start: int, total: int | None, label: str) -> None:
         while chunk := resp.read(_CHUNK):
             out.write(chunk)
             bar.update(len(chunk))
+
+
+def _package_version() -> str:
+    """The installed distribution's version (read from its metadata: this package imports no pipeline code)."""
+    try:
+        return importlib.metadata.version("mast3r_sfm_dpp")
+    except importlib.metadata.PackageNotFoundError:
+        return "unknown"

@@ -1,7 +1,7 @@
 """The protocol of Table 1 of Doppelgangers++ (CVPR 2025): pair classification on the public test sets.
 
 Every model is evaluated on every test set with the paper's test-time rule and the metrics of
-:mod:`mast3r_sfm_dpp.metrics` (AP, ROC AUC, precision at recall 0.85, recall at precision 0.99;
+:mod:`mast3r_sfm_dpp.classifier.metrics` (AP, ROC AUC, precision at recall 0.85, recall at precision 0.99;
 positive = true match). Protocol fixed here:
 
 * scores: the symmetrised 4-prediction vote (both pair orders x head3/head4), network in eval mode,
@@ -30,8 +30,8 @@ import json
 import re
 from pathlib import Path
 
-from mast3r_sfm_dpp.evaluate import EvalConfig, evaluate
-from mast3r_sfm_dpp.metrics import METRICS
+from mast3r_sfm_dpp.classifier.evaluate import EvalConfig, evaluate
+from mast3r_sfm_dpp.classifier.metrics import METRICS
 
 DEFAULT_MODELS = [("DG++ (DG)", "dgpp-dg"), ("DG++ (DG+Visym)", "dgpp")]
 

@@ -29,7 +29,7 @@ import torch
 import torch.distributed as dist
 
 from backbone.inference import default_device
-from mast3r_sfm_dpp.errors import UserError
+from mast3r_sfm_dpp.core.errors import UserError
 
 log = logging.getLogger(__name__)
 

@@ -9,7 +9,7 @@ from pathlib import Path
 from backbone.checkpoint import load_model
 from backbone.model import MASt3R
 from backbone.weights import default_cache_dir, resolve_weights
-from mast3r_sfm_dpp.pairwise.artefact import atomic_write_bytes, file_sha256
+from mast3r_sfm_dpp.core.files import atomic_write_bytes, file_sha256
 
 log = logging.getLogger(__name__)
 

@@ -33,13 +33,18 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 import torch
 
-from mast3r_sfm_dpp.align.geometry import (intrinsics_matrix, pixel_grid, pixel_rays, rotation_about_axis,
-                                           transform_points)
-from mast3r_sfm_dpp.align.inputs import ImageMeta
-from mast3r_sfm_dpp.align.metrics import pose_metrics
-from mast3r_sfm_dpp.pairwise.artefact import ArtefactStore, PairArtefact, pair_key
-from mast3r_sfm_dpp.scene import AlignedComponent
-from mast3r_sfm_dpp.scene_graph import make_pairs
+from mast3r_sfm_dpp.core.types import AlignedComponent
+from mast3r_sfm_dpp.sfm.align.geometry import (
+    intrinsics_matrix,
+    pixel_grid,
+    pixel_rays,
+    rotation_about_axis,
+    transform_points,
+)
+from mast3r_sfm_dpp.sfm.align.inputs import ImageMeta
+from mast3r_sfm_dpp.sfm.align.metrics import pose_metrics
+from mast3r_sfm_dpp.sfm.pairwise.artefact import ArtefactStore, PairArtefact, pair_key
+from mast3r_sfm_dpp.sfm.scene_graph.graphs import make_pairs
 
 BASE_FOCAL = 443.4
 """Focal (px) of a 60 degree horizontal field of view at width 512."""
@@ -89,7 +94,7 @@ class SyntheticConfig:
     span_deg: float = 120.0
     """Angular span of each arc; >= 360 gives a full ring (cameras 360/n apart)."""
     graph: str = "swin-2-noncyclic"
-    """Pair graph within each component, any :func:`mast3r_sfm_dpp.scene_graph.make_pairs` string without
+    """Pair graph within each component, any :func:`mast3r_sfm_dpp.sfm.scene_graph.graphs.make_pairs` string without
     retrieval (e.g. 'complete', 'swin-N' (cyclic), 'swin-N-noncyclic', 'logwin-N')."""
     preset: str | NoisePreset = "clean"
     """Noise preset name (:data:`PRESETS`) or a :class:`NoisePreset`."""
@@ -155,7 +160,7 @@ class SyntheticScene:
         return np.array([pos[n] for n in names])
 
     def evaluate(self, component: AlignedComponent) -> dict[str, float]:
-        """:func:`mast3r_sfm_dpp.align.metrics.pose_metrics` of a component against the truth."""
+        """:func:`mast3r_sfm_dpp.sfm.align.metrics.pose_metrics` of a component against the truth."""
         idx = self.index(component.names)
         est_depth = [im.depth for im in component.images] if component.images[0].depth is not None else None
         return pose_metrics(np.stack([im.cam2world for im in component.images]), self.cam2world[idx],

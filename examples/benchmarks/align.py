@@ -20,8 +20,8 @@ import time
 
 import numpy as np
 
-from mast3r_sfm_dpp.align.component import align_component
-from mast3r_sfm_dpp.align.config import AlignConfig
+from mast3r_sfm_dpp.sfm.align.component import align_component
+from mast3r_sfm_dpp.sfm.align.config import AlignConfig
 from mast3r_sfm_dpp.synthetic import SyntheticConfig, make_scene
 
 OFFICIAL_S_PER_ITER = 0.15

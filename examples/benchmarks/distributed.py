@@ -30,7 +30,7 @@ from pathlib import Path
 
 from PIL import Image
 
-from mast3r_sfm_dpp.scene_graph import make_pairs
+from mast3r_sfm_dpp.sfm.scene_graph.graphs import make_pairs
 
 REPO = Path(__file__).resolve().parents[2]
 SHARED = REPO.parent / "shared"

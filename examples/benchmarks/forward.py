@@ -20,7 +20,11 @@ import time
 from collections.abc import Callable
 
 import torch
-from torch.utils.flop_counter import FlopCounterMode, register_flop_formula, sdpa_flop_count
+from torch.utils.flop_counter import (
+    FlopCounterMode,
+    register_flop_formula,
+    sdpa_flop_count,
+)
 
 from backbone.config import DGPP_VITL_512
 from backbone.model import MASt3R

@@ -20,8 +20,12 @@ import time
 
 import torch
 
-from mast3r_sfm_dpp.pairwise.matching import (PassDescriptors, fast_reciprocal_nn, match_pair_symmetric,
-                                              subsample_grid)
+from mast3r_sfm_dpp.sfm.pairwise.matching import (
+    PassDescriptors,
+    fast_reciprocal_nn,
+    match_pair_symmetric,
+    subsample_grid,
+)
 
 FORWARD_SECONDS = {"authors, full forward of a symmetric pair (performance.md)": 17.3,
                    "  of which encoder (both images once)": 4.8,

@@ -2,7 +2,7 @@
 
 Naive baseline = what the authors' COLMAP-side script does: for every ordered pair a full forward
 with both images encoded again (and the 3D/descriptor heads run although only the score is used).
-Ours (:func:`mast3r_sfm_dpp.scoring.score_pairs`): every image encoded once, both orders of a pair
+Ours (:func:`mast3r_sfm_dpp.classifier.scoring.score_pairs`): every image encoded once, both orders of a pair
 in one decoder call, classifier heads only. Full-size Doppelgangers++ architecture with random
 weights (the timing does not depend on the weight values), synthetic images.
 
@@ -23,8 +23,8 @@ import torch
 from forward import random_model  # same folder
 
 from backbone.preprocess import PreprocessedImage
-from mast3r_sfm_dpp.scene_graph import make_pairs
-from mast3r_sfm_dpp.scoring import score_pairs
+from mast3r_sfm_dpp.classifier.scoring import score_pairs
+from mast3r_sfm_dpp.sfm.scene_graph.graphs import make_pairs
 
 
 def synthetic_images(n: int, size: int, seed: int = 0) -> list[PreprocessedImage]:

@@ -1,1 +1,1 @@
-"""Pairwise stage: batched inference, doppelganger scores, reciprocal-NN matching, artefact store."""
+"""Compatibility path: the pairwise stage lives in :mod:`mast3r_sfm_dpp.sfm.pairwise`."""

@@ -11,9 +11,14 @@ import numpy as np
 import pytest
 import torch
 
-from backbone.checkpoint import CheckpointError, load_model, read_checkpoint, save_checkpoint
+from backbone.checkpoint import (
+    CheckpointError,
+    load_model,
+    read_checkpoint,
+    save_checkpoint,
+)
 from backbone.config import ModelConfig
-from mast3r_sfm_dpp.errors import UserError
+from mast3r_sfm_dpp.core.errors import UserError
 
 HEADS = ("head3.", "head4.")
 

@@ -12,7 +12,7 @@ import torch
 
 from backbone.checkpoint import load_model
 from backbone.inference import PairInference, default_device
-from mast3r_sfm_dpp.errors import UserError
+from mast3r_sfm_dpp.core.errors import UserError
 
 pytestmark = pytest.mark.usefixtures("one_thread")  # many small ops: one thread is faster
 

@@ -28,7 +28,7 @@ from backbone.model import MASt3R
 OTHER_OWNERS = (
     (re.compile(r".*_head[34]_.*|.*dg_.*|score_.*"), "tests/heads/test_dg_fidelity.py"),
     (re.compile(r"img_.*|true_shape_.*|map_.*"), "tests/backbone/test_preprocess.py"),
-    (re.compile(r"nn_.*"), "tests/mast3r_sfm_dpp/pairwise/test_matching_fidelity.py"),
+    (re.compile(r"nn_.*"), "tests/mast3r_sfm_dpp/sfm/pairwise/test_matching_fidelity.py"),
 )
 # Keys owned here: stage name -> pattern.
 ORDER = r"(?P<order>pq|qp)"

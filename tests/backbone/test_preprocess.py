@@ -7,7 +7,7 @@ import torch
 from PIL import Image
 
 from backbone.preprocess import PreprocessConfig, load_image, load_image_sfm, sfm_crop
-from mast3r_sfm_dpp.errors import UserError
+from mast3r_sfm_dpp.core.errors import UserError
 
 
 def _cases(manifest):

@@ -16,10 +16,16 @@ import torch
 
 from backbone import weights
 from backbone.checkpoint import read_checkpoint
-from backbone.weights import (KNOWN_WEIGHTS, DownloadError, cached_path, default_cache_dir, download_file,
-                              resolve_weights)
+from backbone.weights import (
+    KNOWN_WEIGHTS,
+    DownloadError,
+    cached_path,
+    default_cache_dir,
+    download_file,
+    resolve_weights,
+)
 from mast3r_sfm_dpp import cli
-from mast3r_sfm_dpp.errors import UserError
+from mast3r_sfm_dpp.core.errors import UserError
 
 FILENAME = "checkpoint-dg+visym.pth"
 

@@ -25,11 +25,18 @@ import torch.distributed as dist
 from PIL import Image
 
 from mast3r_sfm_dpp.cli import main
-from mast3r_sfm_dpp.distributed import (RankInfo, assign_pairs, contiguous_shares, distributed_session,
-                                        images_of, is_main_process, rank_info)
-from mast3r_sfm_dpp.errors import UserError
-from mast3r_sfm_dpp.pairwise.artefact import ArtefactStore
-from mast3r_sfm_dpp.scene_graph import make_pairs
+from mast3r_sfm_dpp.core.errors import UserError
+from mast3r_sfm_dpp.distributed import (
+    RankInfo,
+    assign_pairs,
+    contiguous_shares,
+    distributed_session,
+    images_of,
+    is_main_process,
+    rank_info,
+)
+from mast3r_sfm_dpp.sfm.pairwise.artefact import ArtefactStore
+from mast3r_sfm_dpp.sfm.scene_graph.graphs import make_pairs
 
 REPO = Path(__file__).resolve().parents[2]
 LAUNCH_TIMEOUT_S = 300
@@ -40,7 +47,7 @@ LAUNCHER = textwrap.dedent('''\
     import sys
 
     from mast3r_sfm_dpp import cli
-    from mast3r_sfm_dpp.pairwise.artefact import ArtefactStore
+    from mast3r_sfm_dpp.sfm.pairwise.artefact import ArtefactStore
 
     rank = os.environ["RANK"]
     log_path = os.environ["SAVE_LOG"] + ".rank" + rank

@@ -1,0 +1,548 @@
+"""Training of the Doppelgangers++ classifier heads on a frozen MASt3R backbone.
+
+Recipe (the paper's, as defaults): the backbone (encoder, decoders, 3D heads) is frozen and in
+evaluation mode (``model.eval()``); only ``head3``/``head4`` are trained (in training mode, so their dropout is
+active). Every pair is used in both orders (i->j and j->i), giving four predictions (head3 and head4
+per order), each trained against the pair's label with cross-entropy (or the focal loss of the
+authors' code, as an option). Adam, lr 1e-4, batch 8 pairs, 5 epochs, constant learning rate.
+
+Outputs in ``out_dir``:
+
+* ``train_config.json`` -- the resolved :class:`TrainConfig`;
+* ``checkpoint-last.pth`` -- after every epoch, in the official layout (full state dict + ``args``
+  with the constructor string and the training options, ``optimizer``, ``epoch`` = index of the last
+  completed epoch, plus ``rng_state``), so both the authors' loader and
+  :func:`backbone.checkpoint.load_model` read it;
+* ``loss_log.csv`` (one row per step) and ``history.json`` (one entry per epoch).
+
+Resume (``resume=True``) continues from ``checkpoint-last.pth``: heads, optimizer, epoch and the
+global RNG state (dropout) are restored, and the per-epoch shuffles and augmentation draws depend
+only on (seed, epoch), so a resumed run ends with the same weights as an uninterrupted one.
+
+Feature cache (``cache_dir``): the frozen backbone's outputs that the heads read (encoder tokens
+and the decoder tokens at the heads' hooks, both orders) are stored per pair, keyed by the content
+hash of both images, a fingerprint of the backbone tensors and the preprocessing id, so later
+epochs (and later runs) cost only the heads. Per pair it takes
+``4 * (N1 + N2) * (E + 6 * D)`` bytes in float32 (N tokens per image, E = 1024, D the decoder width;
+about 35 MB at 512x384 for the released model, half with ``cache_dtype='float16'``). It cannot be
+combined with augmentations (the features would change every epoch).
+"""
+from __future__ import annotations
+
+import contextlib
+import csv
+import hashlib
+import io
+import json
+import logging
+import math
+import time
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+from tqdm.auto import tqdm
+
+from backbone.checkpoint import SAFE_GLOBALS, load_model, save_checkpoint
+from backbone.inference import default_device
+from backbone.model import MASt3R
+from backbone.preprocess import PreprocessConfig
+from backbone.weights import resolve_weights
+from heads.doppelganger import DoppelgangerHead
+from mast3r_sfm_dpp.classifier.datasets import (
+    AugmentConfig,
+    LabelledPair,
+    PairDataset,
+    PairSample,
+    load_pair_sets,
+)
+from mast3r_sfm_dpp.core.errors import UserError
+from mast3r_sfm_dpp.core.files import atomic_write_bytes, file_sha256
+
+log = logging.getLogger(__name__)
+
+CHECKPOINT_NAME = "checkpoint-last.pth"
+CONFIG_NAME = "train_config.json"
+LOSS_LOG_NAME = "loss_log.csv"
+HISTORY_NAME = "history.json"
+CACHE_VERSION = 1
+LOSSES = ("ce", "focal")
+BACKBONE_GROUPS = ("patch_embed", "enc_blocks", "enc_norm", "decoder_embed", "dec_blocks", "dec_blocks2", "dec_norm")
+"""State-dict groups the classifier inputs depend on (the feature-cache fingerprint)."""
+RESUMABLE_CHANGES = {"epochs", "resume", "device", "num_workers", "cache_dir"}
+"""Options that may differ between a run and its resumption."""
+
+
+@dataclass
+class TrainConfig:
+    """Everything a training run depends on (written to ``train_config.json``)."""
+
+    data: list[str]
+    """Pair files (``.npy`` / ``.csv``, see :mod:`mast3r_sfm_dpp.classifier.datasets`), pooled for training."""
+    out_dir: str
+    """Run folder (config, checkpoints, logs)."""
+    image_roots: list[str] = field(default_factory=list)
+    """Image folders: none (each pair file's folder), one for all, or one per pair file."""
+    weights: str = "mast3r"
+    """Starting weights: ``'mast3r'`` (plain MASt3R, fresh heads), ``'dgpp'`` (fine-tune the released heads)
+    or a checkpoint path. Default ``'mast3r'``."""
+    reinit_heads: bool = False
+    """Start from freshly initialised heads even if the weights have some. Default False."""
+    epochs: int = 5
+    """Number of epochs (the paper's 5). Default 5."""
+    batch_size: int = 8
+    """Pairs per optimiser step (each pair gives 4 predictions). Default 8."""
+    lr: float = 1e-4
+    """Adam learning rate (constant). Default 1e-4."""
+    loss: str = "ce"
+    """``'ce'`` (cross-entropy, the paper) or ``'focal'`` (the authors' code). Default ``'ce'``."""
+    focal_gamma: float = 2.0
+    """Focusing parameter of the focal loss ``-(1 - p_t)^gamma log p_t``. Default 2."""
+    seed: int = 0
+    """Seed of head initialisation, shuffling, augmentations and dropout. Default 0."""
+    frontend: str = "loader"
+    """Image front-end, see :class:`backbone.preprocess.PreprocessConfig`. Default ``'loader'``."""
+    size: int = 512
+    """Network image size (long side). Default 512."""
+    random_crop: bool = False
+    """Augmentation: random crop among the training aspect ratios (:class:`AugmentConfig`). Default False."""
+    color_jitter: bool = False
+    """Augmentation: colour jitter (:class:`AugmentConfig`). Default False."""
+    cache_dir: str | None = None
+    """Folder of the frozen-backbone feature cache; ``None`` (default) = no cache."""
+    cache_dtype: str = "float32"
+    """``'float32'`` (exact) or ``'float16'`` (half the disk) for cached features. Default float32."""
+    device: str | None = None
+    """Compute device; ``None`` (default) = CUDA, then MPS, then CPU."""
+    amp: bool = True
+    """On CUDA, run the frozen backbone under bf16 (fp16 without bf16 support) autocast; the heads always
+    train in float32. Ignored elsewhere. Default True."""
+    num_workers: int = 0
+    """DataLoader worker processes (image decoding, cache reads). Default 0."""
+    resume: bool = False
+    """Continue from ``out_dir/checkpoint-last.pth``. Default False (an existing one is an error)."""
+
+    def __post_init__(self) -> None:
+        if not self.data:
+            raise UserError("no pair files given (--data)")
+        if self.loss not in LOSSES:
+            raise UserError(f"unknown loss {self.loss!r}; choose from {', '.join(LOSSES)}")
+        if self.cache_dtype not in ("float32", "float16"):
+            raise UserError(f"cache_dtype must be 'float32' or 'float16', got {self.cache_dtype!r}")
+        for name in ("epochs", "batch_size"):
+            if getattr(self, name) < 1:
+                raise UserError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if not (self.lr > 0):
+            raise UserError(f"lr must be > 0, got {self.lr}")
+        if self.cache_dir and self.augment.enabled:
+            raise UserError("the feature cache cannot be combined with augmentations (random crop / colour "
+                            "jitter change the features every epoch); drop --cache-dir or the augmentations")
+        _ = self.preprocess  # validates front-end and size
+
+    @property
+    def preprocess(self) -> PreprocessConfig:
+        return PreprocessConfig(frontend=self.frontend, size=self.size)
+
+    @property
+    def augment(self) -> AugmentConfig:
+        return AugmentConfig(random_crop=self.random_crop, color_jitter=self.color_jitter)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, values: dict) -> "TrainConfig":
+        known = {f.name for f in fields(cls)}
+        return cls(**{k: v for k, v in values.items() if k in known})
+
+
+# ---------------------------------------------------------------------- frozen-backbone features
+@dataclass
+class PairFeatures:
+    """What the two heads read for one pair (image 1, image 2), both orders.
+
+    ``enc*`` are encoder outputs; ``dec{pass}_{view}`` are the decoder tokens at the heads' hooks
+    2L/4, 3L/4 and L (the last one after ``dec_norm``) of that view's branch in that pass.
+    """
+
+    enc1: torch.Tensor
+    """(N1, E) encoder tokens of image 1."""
+    enc2: torch.Tensor
+    """(N2, E) encoder tokens of image 2."""
+    dec12_1: torch.Tensor
+    """(3, N1, D) pass 1->2, branch 1 (image 1): head3's decoder tokens."""
+    dec12_2: torch.Tensor
+    """(3, N2, D) pass 1->2, branch 2 (image 2): head4's decoder tokens."""
+    dec21_1: torch.Tensor
+    """(3, N2, D) pass 2->1, branch 1 (image 2): head3's decoder tokens."""
+    dec21_2: torch.Tensor
+    """(3, N1, D) pass 2->1, branch 2 (image 1): head4's decoder tokens."""
+
+    SLOTS = (("head3", "enc1", "dec12_1"), ("head4", "enc2", "dec12_2"),
+             ("head3", "enc2", "dec21_1"), ("head4", "enc1", "dec21_2"))
+    """The four predictions, in the order of :class:`backbone.inference.PairResult` logits
+    (pass 1->2 head3, head4, pass 2->1 head3, head4): (head, encoder tokens, decoder tokens)."""
+
+    def to(self, device: torch.device | str, dtype: torch.dtype | None = None) -> "PairFeatures":
+        return PairFeatures(**{f.name: getattr(self, f.name).to(device, dtype) for f in fields(self)})
+
+    def to_dict(self) -> dict[str, torch.Tensor]:
+        """Compact copies (a view would make ``torch.save`` write its whole batch's storage)."""
+        return {f.name: getattr(self, f.name).clone(memory_format=torch.contiguous_format) for f in fields(self)}
+
+
+def backbone_fingerprint(model: MASt3R) -> str:
+    """SHA-256 over the names, shapes and bytes of the tensors the classifier inputs depend on."""
+    h = hashlib.sha256(model.config.to_constructor_string().encode())
+    for name, tensor in model.state_dict().items():
+        if name.split(".", 1)[0] in BACKBONE_GROUPS:
+            t = tensor.detach().cpu().contiguous()
+            h.update(f"{name}{tuple(t.shape)}{t.dtype}".encode())
+            h.update(t.view(torch.uint8).numpy().tobytes() if t.numel() else b"")
+    return h.hexdigest()
+
+
+def _hook_list(hooks: tuple[int, ...], enc: torch.Tensor, dec: torch.Tensor) -> list[torch.Tensor | None]:
+    """A head's per-branch input list with only the hook entries filled: the heads read nothing else.
+
+    ``enc`` (B, N, E), ``dec`` (B, 3, N, D).
+    """
+    tokens: list[torch.Tensor | None] = [None] * (hooks[-1] + 1)
+    tokens[hooks[0]] = enc
+    for k, h in enumerate(hooks[1:]):
+        tokens[h] = dec[:, k]
+    return tokens
+
+
+@torch.no_grad()
+def compute_features(model: MASt3R, samples: list[PairSample], device: torch.device,
+                     autocast_dtype: torch.dtype | None = None) -> list[PairFeatures]:
+    """Frozen-backbone features of ``samples`` (one encoder pass per image, both decoder orders).
+
+    Pairs are batched by their two image shapes; with equal shapes both orders share one decoder call.
+    """
+    hooks = model.config.hooks
+    amp = (torch.autocast(device_type=device.type, dtype=autocast_dtype) if autocast_dtype
+           else contextlib.nullcontext())
+    groups: dict[tuple, list[int]] = {}
+    for k, s in enumerate(samples):
+        groups.setdefault((tuple(s.img1.shape[-2:]), tuple(s.img2.shape[-2:])), []).append(k)
+    out: list[PairFeatures | None] = [None] * len(samples)
+    for (shape1, shape2), members in groups.items():
+        img1 = torch.cat([samples[k].img1 for k in members]).to(device)
+        img2 = torch.cat([samples[k].img2 for k in members]).to(device)
+        n = len(members)
+        with amp:
+            if shape1 == shape2:
+                tok, pos = model.encode(torch.cat((img1, img2)), torch.tensor([shape1] * 2 * n))
+                (tok1, tok2), (pos1, pos2) = tok.chunk(2), pos.chunk(2)
+                fwd_1, fwd_2 = model.decode(torch.cat((tok1, tok2)), torch.cat((pos1, pos2)),
+                                            torch.cat((tok2, tok1)), torch.cat((pos2, pos1)))
+                b1 = [t[:n] for t in fwd_1], [t[:n] for t in fwd_2]
+                b2 = [t[n:] for t in fwd_1], [t[n:] for t in fwd_2]
+            else:
+                tok1, pos1 = model.encode(img1, torch.tensor([shape1] * n))
+                tok2, pos2 = model.encode(img2, torch.tensor([shape2] * n))
+                b1, b2 = model.decode(tok1, pos1, tok2, pos2), model.decode(tok2, pos2, tok1, pos1)
+
+        enc1, enc2 = tok1.float(), tok2.float()
+        d12_1, d12_2, d21_1, d21_2 = (_decoder_hooks(branch, hooks) for branch in (*b1, *b2))
+        for r, k in enumerate(members):
+            out[k] = PairFeatures(enc1[r], enc2[r], d12_1[r], d12_2[r], d21_1[r], d21_2[r])
+    return out  # type: ignore[return-value]
+
+
+def _decoder_hooks(branch: list[torch.Tensor], hooks: tuple[int, ...]) -> torch.Tensor:
+    """(n, 3, N, D) float32 decoder tokens of one branch's head-input list at the hooks after the first."""
+    return torch.stack([branch[h].float() for h in hooks[1:]], dim=1)
+
+
+def head_logits(model: MASt3R, features: list[PairFeatures]) -> torch.Tensor:
+    """``(B, 4, 2)`` logits of the four predictions per pair (:attr:`PairFeatures.SLOTS` order).
+
+    Pairs are batched per slot by token count (the heads need one sequence length per call).
+    """
+    hooks = model.config.hooks
+    logits = [[None] * len(PairFeatures.SLOTS) for _ in features]
+    for s, (head_name, enc_name, dec_name) in enumerate(PairFeatures.SLOTS):
+        head: DoppelgangerHead = getattr(model, head_name)
+        groups: dict[int, list[int]] = {}
+        for k, f in enumerate(features):
+            groups.setdefault(getattr(f, enc_name).shape[0], []).append(k)
+        for members in groups.values():
+            enc = torch.stack([getattr(features[k], enc_name) for k in members])
+            dec = torch.stack([getattr(features[k], dec_name) for k in members])
+            out = head(_hook_list(hooks, enc, dec))
+            for r, k in enumerate(members):
+                logits[k][s] = out[r]
+    return torch.stack([torch.stack(row) for row in logits])
+
+
+def pair_loss(logits: torch.Tensor, labels: torch.Tensor, loss: str = "ce", gamma: float = 2.0) -> torch.Tensor:
+    """Mean loss of ``(B, K, 2)`` logits against ``(B,)`` labels (each of the K predictions counts once).
+
+    ``'ce'``: cross-entropy. ``'focal'``: ``-(1 - p_t)^gamma log p_t`` with ``p_t`` the probability of
+    the true class.
+    """
+    flat = logits.reshape(-1, 2)
+    target = labels.to(flat.device).long().repeat_interleave(logits.shape[1])
+    log_p = F.log_softmax(flat.float(), dim=-1).gather(1, target[:, None])[:, 0]
+    if loss == "ce":
+        return -log_p.mean()
+    return (-(1 - log_p.exp()).pow(gamma) * log_p).mean()
+
+
+# ---------------------------------------------------------------------- feature cache
+class FeatureCache:
+    """Per-pair frozen-backbone features on disk, keyed by content (never by path)."""
+
+    def __init__(self, root: str | Path, backbone_id: str, preprocess_id: str, dtype: str = "float32"):
+        self.root = Path(root)
+        self.dtype = getattr(torch, dtype)
+        self.producer = f"v{CACHE_VERSION}|{backbone_id}|{preprocess_id}|{dtype}"
+        self._hashes: dict[Path, str] = {}
+
+    def key(self, pair: LabelledPair) -> str:
+        """Key of the ordered pair (image 1, image 2)."""
+        h1, h2 = (self._hash(p) for p in (pair.image1, pair.image2))
+        return hashlib.sha256(f"{h1}|{h2}|{self.producer}".encode()).hexdigest()[:40]
+
+    def _hash(self, path: Path) -> str:
+        if path not in self._hashes:
+            self._hashes[path] = file_sha256(path)
+        return self._hashes[path]
+
+    def path(self, key: str) -> Path:
+        return self.root / key[:2] / f"{key}.pt"
+
+    def load(self, key: str) -> PairFeatures | None:
+        """Cached features, or ``None`` if absent or unreadable (then recomputed)."""
+        path = self.path(key)
+        if not path.is_file():
+            return None
+        try:
+            values = torch.load(path, map_location="cpu", weights_only=True)
+            return PairFeatures(**{f.name: values[f.name] for f in fields(PairFeatures)})
+        except Exception as exc:  # damaged entry: recompute rather than fail the run
+            log.warning("feature cache entry %s unreadable (%s): recomputing", path, exc)
+            return None
+
+    def save(self, key: str, features: PairFeatures) -> None:
+        values = features.to("cpu", self.dtype).to_dict()
+        atomic_write_bytes(self.path(key), lambda f: torch.save(values, f))
+
+
+class _TrainItems(torch.utils.data.Dataset):
+    """Dataset items for training: cached features when available, else the preprocessed images."""
+
+    def __init__(self, dataset: PairDataset, cache: FeatureCache | None):
+        self.dataset, self.cache = dataset, cache
+
+    def __len__(self) -> int:
+        return len(self.dataset)
+
+    def __getitem__(self, index: int) -> tuple[int, str | None, PairFeatures | PairSample]:
+        """``(label, cache key or None, cached features or preprocessed pair)``."""
+        pair = self.dataset.pairs[index]
+        key = None
+        if self.cache is not None:
+            key = self.cache.key(pair)
+            features = self.cache.load(key)
+            if features is not None:
+                return pair.label, key, features
+        return pair.label, key, self.dataset[index]
+
+
+def _collate(items: list) -> list:
+    return items
+
+
+# ---------------------------------------------------------------------- the run
+def _autocast_dtype(config: TrainConfig, device: torch.device) -> torch.dtype | None:
+    if not config.amp or device.type != "cuda":
+        return None
+    return torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float16
+
+
+def _add_fresh_heads(model: MASt3R, seed: int) -> MASt3R:
+    """Give ``model`` newly initialised ``head3``/``head4`` (seeded), e.g. on plain MASt3R weights."""
+    c = model.config
+    model.config = c.with_(add_dg_pred_head=True)
+    device = next(model.parameters()).device
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        model.head3 = DoppelgangerHead(c.dec_embed_dim, c.dec_depth, c.enc_embed_dim).to(device)
+        model.head4 = DoppelgangerHead(c.dec_embed_dim, c.dec_depth, c.enc_embed_dim).to(device)
+    return model
+
+
+def _prepare_out_dir(config: TrainConfig) -> Path | None:
+    """Create the run folder; return the checkpoint to resume from (or ``None``)."""
+    out = Path(config.out_dir)
+    ckpt, saved = out / CHECKPOINT_NAME, out / CONFIG_NAME
+    if not config.resume:
+        if ckpt.exists():
+            raise UserError(f"{ckpt} exists: pass --resume to continue that run, or choose another --out")
+        out.mkdir(parents=True, exist_ok=True)
+        return None
+    if not ckpt.is_file():
+        raise UserError(f"{ckpt}: nothing to resume from (no checkpoint in {out})")
+    if saved.is_file():
+        before = json.loads(saved.read_text())
+        changed = sorted(k for k, v in config.to_dict().items()
+                         if k not in RESUMABLE_CHANGES and k in before and before[k] != v)
+        if changed:
+            raise UserError(f"{saved}: cannot resume with different options: "
+                            + ", ".join(f"{k} ({before[k]!r} -> {getattr(config, k)!r})" for k in changed))
+    return ckpt
+
+
+def _read_training_state(path: Path) -> dict:
+    """The whole training checkpoint (state dict, args, optimizer, epoch, RNG), read safely."""
+    try:
+        with torch.serialization.safe_globals(SAFE_GLOBALS):
+            state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:
+        raise UserError(f"{path}: cannot read the training checkpoint ({type(exc).__name__}: {exc})") from None
+    missing = [k for k in ("model", "args", "optimizer", "epoch", "rng_state") if k not in state]
+    if missing:
+        raise UserError(f"{path}: not a checkpoint of this trainer (missing {', '.join(missing)}); "
+                        "start a new run with --weights instead of --resume")
+    return state
+
+
+def _build_model(config: TrainConfig, device: torch.device, resume_from: Path | None) -> tuple[MASt3R, dict | None]:
+    if resume_from is not None:
+        state = _read_training_state(resume_from)
+        return load_model(state, device=device, require_dg_heads=True), state
+    model = load_model(resolve_weights(config.weights), device=device, require_dg_heads=False)
+    if not model.has_dg_heads or config.reinit_heads:
+        log.info("starting from freshly initialised classifier heads (seed %d)", config.seed)
+        model = _add_fresh_heads(model, config.seed)
+    return model, None
+
+
+def _set_trainable(model: MASt3R) -> list[torch.nn.Parameter]:
+    """Freeze everything but head3/head4; backbone in eval mode, heads in training mode."""
+    model.eval().requires_grad_(False)
+    params = []
+    for head in (model.head3, model.head4):
+        head.train().requires_grad_(True)
+        params += list(head.parameters())
+    return params
+
+
+def train(config: TrainConfig) -> Path:
+    """Run (or resume) a training run; returns the path of the last checkpoint."""
+    resume_from = _prepare_out_dir(config)
+    out = Path(config.out_dir)
+    pair_sets = load_pair_sets(config.data, config.image_roots)
+    pairs = [p for s in pair_sets for p in s.pairs]
+    device = torch.device(config.device) if config.device else default_device()
+    model, state = _build_model(config, device, resume_from)
+    params = _set_trainable(model)
+    optimizer = torch.optim.Adam(params, lr=config.lr)
+    start_epoch, history, log_rows = 0, [], []
+    if state is not None:
+        optimizer.load_state_dict(state["optimizer"])
+        start_epoch = int(state["epoch"]) + 1
+        torch.set_rng_state(state["rng_state"])
+        if device.type == "cuda" and state.get("cuda_rng_state") is not None:
+            torch.cuda.set_rng_state(state["cuda_rng_state"])
+        history = [h for h in _read_json(out / HISTORY_NAME, []) if h["epoch"] < start_epoch]
+        log_rows = [r for r in _read_loss_log(out / LOSS_LOG_NAME) if int(r["epoch"]) < start_epoch]
+        log.info("resuming %s after epoch %d", out, start_epoch)
+    else:
+        torch.manual_seed(config.seed)
+    _write_json(out / CONFIG_NAME, config.to_dict())
+
+    cache = None
+    if config.cache_dir:
+        cache = FeatureCache(config.cache_dir, backbone_fingerprint(model), config.preprocess.id(), config.cache_dtype)
+    dataset = PairDataset(pairs, config.preprocess, config.augment, seed=config.seed)
+    items = _TrainItems(dataset, cache)
+    autocast_dtype = _autocast_dtype(config, device)
+    ckpt = out / CHECKPOINT_NAME
+    if start_epoch >= config.epochs:
+        log.info("%s already holds %d epochs; nothing to do", ckpt, start_epoch)
+    for epoch in range(start_epoch, config.epochs):
+        dataset.set_epoch(epoch)
+        order = torch.randperm(len(items), generator=torch.Generator().manual_seed(config.seed * 100003 + epoch))
+        loader = torch.utils.data.DataLoader(items, batch_size=config.batch_size, sampler=order.tolist(),
+                                             num_workers=config.num_workers, collate_fn=_collate,
+                                             generator=torch.Generator().manual_seed(config.seed))
+        t0, losses, computed = time.perf_counter(), [], 0
+        for step, batch in enumerate(tqdm(loader, desc=f"epoch {epoch + 1}/{config.epochs}", unit="batch")):
+            features, computed_now = _batch_features(model, batch, cache, device, autocast_dtype)
+            computed += computed_now
+            labels = torch.tensor([label for label, _, _ in batch])
+            loss = pair_loss(head_logits(model, features), labels, config.loss, config.focal_gamma)
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            optimizer.step()
+            value = float(loss.detach())
+            losses.append(value)
+            log_rows.append({"epoch": epoch, "step": step, "loss": f"{value:.6g}",
+                             "seconds": f"{time.perf_counter() - t0:.3f}"})
+            if not math.isfinite(value):
+                raise UserError(f"training diverged at epoch {epoch + 1}, step {step + 1} (loss {value})")
+        history.append({"epoch": epoch, "mean_loss": sum(losses) / len(losses), "steps": len(losses),
+                        "seconds": time.perf_counter() - t0, "pairs_through_backbone": computed})
+        log.info("epoch %d/%d: mean loss %.4f (%.1f s, %d pairs through the backbone)", epoch + 1, config.epochs,
+                 history[-1]["mean_loss"], history[-1]["seconds"], computed)
+        _save(ckpt, model, config, optimizer, epoch, device)
+        _write_loss_log(out / LOSS_LOG_NAME, log_rows)
+        _write_json(out / HISTORY_NAME, history)
+    return ckpt
+
+
+def _batch_features(model: MASt3R, batch: list, cache: FeatureCache | None, device: torch.device,
+                    autocast_dtype: torch.dtype | None) -> tuple[list[PairFeatures], int]:
+    """Features of a batch of :class:`_TrainItems` items: cached ones moved to ``device``, the others
+    computed (and cached). Returns the features and how many pairs went through the backbone."""
+    features: list[PairFeatures | None] = [None] * len(batch)
+    todo = [k for k, (_, _, item) in enumerate(batch) if isinstance(item, PairSample)]
+    for k, (_, _, item) in enumerate(batch):
+        if isinstance(item, PairFeatures):
+            features[k] = item.to(device, torch.float32)
+    if todo:
+        computed = compute_features(model, [batch[k][2] for k in todo], device, autocast_dtype)
+        for k, f in zip(todo, computed):
+            if cache is not None:
+                cache.save(batch[k][1], f)
+                f = f.to(device, cache.dtype).to(device, torch.float32)  # train on what later epochs will read
+            features[k] = f
+    return features, len(todo)  # type: ignore[return-value]
+
+
+def _save(path: Path, model: MASt3R, config: TrainConfig, optimizer: torch.optim.Optimizer, epoch: int,
+          device: torch.device) -> None:
+    others = {"optimizer": optimizer.state_dict(), "epoch": epoch, "rng_state": torch.get_rng_state()}
+    if device.type == "cuda":
+        others["cuda_rng_state"] = torch.cuda.get_rng_state()
+    save_checkpoint(path, model, extra_args={f"train_{k}": v for k, v in config.to_dict().items()}, **others)
+
+
+def _write_json(path: Path, value) -> None:
+    atomic_write_bytes(path, lambda f: f.write(json.dumps(value, indent=1).encode()))
+
+
+def _read_json(path: Path, default):
+    return json.loads(path.read_text()) if path.is_file() else default
+
+
+def _write_loss_log(path: Path, rows: list[dict]) -> None:
+    text = io.StringIO()
+    writer = csv.DictWriter(text, fieldnames=["epoch", "step", "loss", "seconds"])
+    writer.writeheader()
+    writer.writerows(rows)
+    atomic_write_bytes(path, lambda f: f.write(text.getvalue().encode()))
+
+
+def _read_loss_log(path: Path) -> list[dict]:
+    if not path.is_file():
+        return []
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+

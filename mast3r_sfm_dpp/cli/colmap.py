@@ -1,0 +1,103 @@
+"""``colmap IMAGES --out OUT``: COLMAP SIFT database, Doppelgangers++ filter of its verified pairs, COLMAP mapping."""
+from __future__ import annotations
+
+import argparse
+import logging
+
+from backbone.preprocess import PreprocessConfig
+from mast3r_sfm_dpp.cli.common import (
+    add_device_options,
+    add_tau_option,
+    add_vote_option,
+    add_weights_option,
+)
+from mast3r_sfm_dpp.integrations.colmap.database import require_pycolmap
+from mast3r_sfm_dpp.integrations.colmap.run import (
+    ColmapRunConfig,
+    ScoringConfig,
+    run_colmap,
+)
+from mast3r_sfm_dpp.integrations.colmap.stages import (
+    CAMERA_MODES,
+    MAPPERS,
+    ColmapConfig,
+    set_colmap_verbosity,
+)
+from mast3r_sfm_dpp.network import load_network
+
+HELP = ("COLMAP (pycolmap) features and matching, drop verified pairs scored < tau from a copy of the "
+        "database, map it with COLMAP")
+
+log = logging.getLogger(__name__)
+
+
+def add_scoring_options(p: argparse.ArgumentParser) -> None:
+    """Classifier options shared with ``filter-db``."""
+    add_weights_option(p)
+    add_tau_option(p)
+    add_vote_option(p)
+    p.add_argument("--image-size", type=int, default=PreprocessConfig.size,
+                   help=f"long side of the network images (default {PreprocessConfig.size})")
+    add_device_options(p)
+
+
+def scoring_config(args: argparse.Namespace) -> ScoringConfig:
+    return ScoringConfig(tau=args.tau, vote=args.vote, preprocess=PreprocessConfig(size=args.image_size),
+                         batch_size=args.batch_size, device=args.device, autocast=args.autocast)
+
+
+def prepare(args: argparse.Namespace) -> None:
+    """Fail fast without pycolmap; COLMAP's own messages follow -v / -q."""
+    require_pycolmap()
+    set_colmap_verbosity(bool(getattr(args, "verbose", False)), bool(getattr(args, "quiet", False)))
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    d = ColmapConfig()
+    p.add_argument("images", help="folder of images")
+    p.add_argument("--out", required=True, help="output folder (database.db, scores.csv, database_filtered.db, "
+                                                "sparse/0, 1, ..., report.json, ...)")
+    m = p.add_argument_group("COLMAP")
+    how = m.add_mutually_exclusive_group()
+    how.add_argument("--matcher", choices=("exhaustive", "sequential"), default="exhaustive",
+                     help="exhaustive: every pair (default); sequential: each image with the next --overlap")
+    how.add_argument("--pairs", help="match only the pairs of this file ('name1 name2' per line)")
+    how.add_argument("--scene-graph", help="match the pairs of a scene graph: complete, swin-N, logwin-N, oneref-K")
+    m.add_argument("--overlap", type=int, default=d.overlap, help=f"sequential matching window (default {d.overlap})")
+    m.add_argument("--max-image-size", type=int, default=d.max_image_size,
+                   help=f"SIFT on images downscaled to this long side (default {d.max_image_size})")
+    m.add_argument("--max-features", type=int, default=d.max_num_features,
+                   help=f"SIFT features per image (default {d.max_num_features})")
+    m.add_argument("--camera-mode", choices=CAMERA_MODES, default=d.camera_mode,
+                   help="auto: images of equal size and EXIF share a camera (default)")
+    m.add_argument("--mapper", choices=MAPPERS, default=d.mapper, help="COLMAP mapper (default incremental)")
+    m.add_argument("--min-model-size", type=int, default=d.min_model_size,
+                   help=f"discard models with fewer images (default {d.min_model_size})")
+    m.add_argument("--seed", type=int, default=d.seed, help=f"random seed of COLMAP (default {d.seed})")
+    m.add_argument("--threads", type=int, default=d.num_threads, help="CPU threads (default -1: all)")
+    m.add_argument("--also-unfiltered", action="store_true",
+                   help="also map the unfiltered database into OUT/unfiltered, for comparison")
+    p.add_argument("--no-viewer", action="store_true", help="do not write viewer.html")
+    add_scoring_options(p)
+
+
+def run(args: argparse.Namespace) -> int:
+    prepare(args)
+    matcher = "pairs" if args.pairs else "scene-graph" if args.scene_graph else args.matcher
+    colmap = ColmapConfig(matcher=matcher, overlap=args.overlap, pairs_file=args.pairs, scene_graph=args.scene_graph,
+                          max_image_size=args.max_image_size, max_num_features=args.max_features,
+                          camera_mode=args.camera_mode, mapper=args.mapper, min_model_size=args.min_model_size,
+                          seed=args.seed, num_threads=args.threads)
+    model, weights_id = load_network(args.weights)
+    config = ColmapRunConfig(colmap=colmap, scoring=scoring_config(args), weights_id=weights_id,
+                             also_unfiltered=args.also_unfiltered, viewer=not args.no_viewer)
+    result = run_colmap(args.images, args.out, model, config, progress=not getattr(args, "quiet", False))
+    s = result.summary
+    print(f"{s['verified_pairs']} verified pairs: {s['kept_pairs']} kept, {s['dropped_pairs']} dropped "
+          f"(score < tau = {s['tau']:g})")
+    for label in ("filtered", "unfiltered"):
+        if label in s:
+            sizes = [m["num_images"] for m in s[label]["models"]]
+            print(f"{label}: {len(sizes)} model(s), images per model {sizes}")
+    print(f"outputs in {args.out} (sparse/N: COLMAP models; report.json; summary.json)")
+    return 0

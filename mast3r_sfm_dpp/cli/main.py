@@ -1,0 +1,94 @@
+"""Command-line entry point: ``python -m mast3r_sfm_dpp <command> ...``.
+
+Each sub-command lives in :mod:`mast3r_sfm_dpp.cli` as a module with ``HELP`` (one line),
+``add_arguments(parser)`` and ``run(args) -> int``; the CLI is a thin layer over library calls.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import logging
+import sys
+
+from mast3r_sfm_dpp.core import __version__
+from mast3r_sfm_dpp.core.errors import UserError
+
+# command name -> module in mast3r_sfm_dpp.cli
+COMMANDS: dict[str, str] = {
+    "run": "run",
+    "score": "score",
+    "pairwise": "pairwise",
+    "train": "train",
+    "evaluate": "evaluate",
+    "geo-eval": "geo_eval",
+    "mine-pairs": "mine_pairs",
+    "colmap": "colmap",
+    "filter-db": "filter_db",
+    "view": "view",
+    "weights": "weights",
+}
+
+log = logging.getLogger("mast3r_sfm_dpp")
+
+
+def _available_commands(only: str | None = None) -> dict[str, object]:
+    """Command modules by name; with ``only``, just that one (keeps start-up cheap, e.g. per torchrun rank)."""
+    names = [only] if only is not None else list(COMMANDS)
+    return {name: importlib.import_module(f"mast3r_sfm_dpp.cli.{COMMANDS[name]}") for name in names}
+
+
+def build_parser(only: str | None = None) -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="python -m mast3r_sfm_dpp",
+        description="Doppelganger-robust 3D reconstruction: MASt3R-SfM with the Doppelgangers++ edge filter. "
+        "A pair is kept iff its score >= tau (higher tau = stricter).",
+    )
+    parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
+    _add_verbosity(parser, default=False)
+    common = argparse.ArgumentParser(add_help=False)
+    _add_verbosity(common, default=argparse.SUPPRESS)  # also accepted after the command name
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name, mod in _available_commands(only).items():
+        p = sub.add_parser(name, help=mod.HELP, description=mod.HELP, parents=[common])
+        mod.add_arguments(p)
+        p.set_defaults(_run=mod.run)
+    return parser
+
+
+def _add_verbosity(parser: argparse.ArgumentParser, default) -> None:
+    group = parser.add_mutually_exclusive_group()
+    group.add_argument("-v", "--verbose", action="store_true", default=default, help="debug logging")
+    group.add_argument("-q", "--quiet", action="store_true", default=default,
+                       help="warnings and errors only, no progress bars")
+
+
+def configure_logging(verbose: bool, quiet: bool) -> None:
+    level = logging.DEBUG if verbose else logging.WARNING if quiet else logging.INFO
+    logging.basicConfig(level=level, format="%(asctime)s %(levelname)s %(name)s: %(message)s", datefmt="%H:%M:%S")
+    if quiet:
+        import os
+
+        os.environ.setdefault("TQDM_DISABLE", "1")
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    chosen = next((a for a in argv if not a.startswith("-")), None)
+    parser = build_parser(chosen if chosen in COMMANDS else None)
+    args = parser.parse_args(argv)
+    if not args.command:
+        parser.print_help()
+        return 1
+    configure_logging(args.verbose, args.quiet)
+    try:
+        return int(args._run(args) or 0)
+    except UserError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return exc.exit_code
+    except KeyboardInterrupt:
+        print("interrupted; finished work is kept on disk and a rerun resumes", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,67 @@
+"""``score``: Doppelgangers++ scores for a pair list (or all pairs of a folder) into a CSV."""
+from __future__ import annotations
+
+import argparse
+import logging
+from itertools import combinations
+
+from mast3r_sfm_dpp.classifier.scoring import score_pairs, write_scores_csv
+from mast3r_sfm_dpp.cli.common import (
+    add_device_options,
+    add_preprocess_options,
+    add_tau_option,
+    add_vote_option,
+    add_weights_option,
+    preprocess_from_args,
+)
+from mast3r_sfm_dpp.core.errors import UserError
+from mast3r_sfm_dpp.distributed import distributed_session
+from mast3r_sfm_dpp.network import load_network
+from mast3r_sfm_dpp.sfm.images import discover_images, validate_images
+from mast3r_sfm_dpp.sfm.scene_graph.graphs import read_pairs_file
+
+HELP = "score image pairs with the Doppelgangers++ classifier (CSV out; keep iff score >= tau)"
+ALL_PAIRS_WARNING = 300
+
+log = logging.getLogger(__name__)
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("images", help="folder of images")
+    p.add_argument("--pairs", help="pair list, one 'name1 name2' per line (names relative to IMAGES); "
+                                   "default: every pair of the folder")
+    p.add_argument("--out", required=True, help="CSV to write (written atomically at the end)")
+    add_weights_option(p)
+    add_tau_option(p)
+    add_vote_option(p)
+    add_device_options(p)
+    add_preprocess_options(p)
+
+
+def run(args: argparse.Namespace) -> int:
+    files = discover_images(args.images)
+    names = [f.name for f in files]
+    if args.pairs:
+        pairs = read_pairs_file(args.pairs, names)
+        if not pairs:
+            raise UserError(f"{args.pairs}: the pair list is empty")
+    else:
+        if len(files) > ALL_PAIRS_WARNING:
+            log.warning("scoring all %d pairs of %d images; pass --pairs to score a subset",
+                        len(files) * (len(files) - 1) // 2, len(files))
+        pairs = list(combinations(range(len(files)), 2))
+    used = sorted({i for p in pairs for i in p})
+    validate_images([files[i] for i in used], on_error="fail")
+    paths = [f.path for f in files]
+    with distributed_session(args.device) as session:  # one process unless started by torchrun
+        model, _ = load_network(args.weights)
+        scores = session.map_pairs(pairs, lambda share: score_pairs(
+            paths, share, model, names=names, tau=args.tau, vote=args.vote, batch_size=args.batch_size,
+            device=str(session.device), autocast=args.autocast, preprocess=preprocess_from_args(args),
+            progress=session.is_main))
+    if not session.is_main:
+        return 0
+    write_scores_csv(args.out, scores)
+    kept = sum(s.keep for s in scores)
+    log.info("wrote %s: %d pairs, %d kept at tau=%.3g", args.out, len(scores), kept, args.tau)
+    return 0

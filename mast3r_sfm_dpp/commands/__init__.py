@@ -1,1 +1,0 @@
-"""One module per CLI sub-command (``HELP``, ``add_arguments``, ``run``)."""

@@ -1,0 +1,166 @@
+"""COLMAP stages through pycolmap: SIFT extraction and matching into a database, mapping into models."""
+from __future__ import annotations
+
+import logging
+import os
+import shutil
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from mast3r_sfm_dpp.core.errors import UserError
+from mast3r_sfm_dpp.integrations.colmap.database import (
+    _remove_database,
+    require_pycolmap,
+    scratch_copy,
+)
+
+log = logging.getLogger(__name__)
+
+
+MATCHERS = ("exhaustive", "sequential", "pairs", "scene-graph")
+MAPPERS = ("incremental", "global")
+CAMERA_MODES = ("auto", "single", "per_folder", "per_image")
+
+
+def set_colmap_verbosity(verbose: bool, quiet: bool = False) -> None:
+    """COLMAP's own (glog) messages: everything with ``verbose``, errors only with ``quiet``, else warnings."""
+    pycolmap = require_pycolmap()
+    pycolmap.logging.minloglevel = 0 if verbose else 2 if quiet else 1
+
+
+# ---------------------------------------------------------------------------------------------- configs
+@dataclass
+class ColmapConfig:
+    """How COLMAP (through pycolmap) extracts, matches and maps."""
+
+    matcher: str = "exhaustive"
+    """'exhaustive' (every pair, default), 'sequential' (each image with the next ``overlap`` in name
+    order), 'pairs' (the pairs of ``pairs_file``) or 'scene-graph' (the pairs of ``scene_graph``)."""
+    overlap: int = 10
+    """Sequential matching: how many following images each image is matched with (default 10)."""
+    pairs_file: str | None = None
+    """'pairs' matching: a pairs file ('name1 name2' per line, names relative to the image folder)."""
+    scene_graph: str | None = None
+    """'scene-graph' matching: a graph string of :mod:`mast3r_sfm_dpp.sfm.scene_graph.graphs` without retrieval
+    (complete, swin-N, logwin-N, oneref-K) over the images in name order."""
+    max_image_size: int = 3200
+    """SIFT extraction: images are downscaled to this longest side first (COLMAP's default 3200)."""
+    max_num_features: int = 8192
+    """SIFT extraction: at most this many features per image (COLMAP's default 8192)."""
+    camera_mode: str = "auto"
+    """'auto' (images of the same size and EXIF focal share a camera, COLMAP's default), 'single',
+    'per_folder' or 'per_image'."""
+    mapper: str = "incremental"
+    """'incremental' (COLMAP's mapper, default) or 'global' (GLOMAP-style global mapping)."""
+    min_model_size: int = 3
+    """Models with fewer registered images are discarded (COLMAP's incremental default is 10; 3 keeps
+    the small models that a filtered graph falls apart into)."""
+    seed: int = 0
+    """Random seed of COLMAP's RANSAC and mapping (for repeatable runs)."""
+    num_threads: int = -1
+    """CPU threads of extraction, matching and mapping (-1: all cores)."""
+
+    def __post_init__(self) -> None:
+        for name, value, allowed in (("matcher", self.matcher, MATCHERS), ("mapper", self.mapper, MAPPERS),
+                                     ("camera_mode", self.camera_mode, CAMERA_MODES)):
+            if value not in allowed:
+                raise UserError(f"{name} must be one of {', '.join(allowed)}, got {value!r}")
+        if self.matcher == "pairs" and not self.pairs_file:
+            raise UserError("matcher 'pairs' needs a pairs file")
+        if self.matcher == "scene-graph" and not self.scene_graph:
+            raise UserError("matcher 'scene-graph' needs a scene graph string")
+        if self.min_model_size < 2:
+            raise UserError(f"min_model_size must be at least 2, got {self.min_model_size}")
+
+
+# ---------------------------------------------------------------------------------------------- COLMAP stages
+def _camera_mode(pycolmap, mode: str):
+    return pycolmap.CameraMode.__members__[mode.upper()]
+
+
+def build_database(images: str | os.PathLike, database: str | os.PathLike, names: list[str],
+                   config: ColmapConfig, pairs_file: str | os.PathLike | None = None) -> None:
+    """SIFT extraction of ``names`` (relative to ``images``) and matching + geometric verification.
+
+    Written to a partial file beside ``database`` and renamed at the end (an interrupted run leaves no
+    half-built database). ``pairs_file`` is the pair list of the 'pairs' and 'scene-graph' matchers.
+    """
+    pycolmap = require_pycolmap()
+    database = Path(database)
+    partial = database.with_name(f".{database.name}.partial")
+    _remove_database(partial)
+    extraction = pycolmap.FeatureExtractionOptions()
+    extraction.max_image_size = config.max_image_size
+    extraction.num_threads = config.num_threads
+    extraction.sift.max_num_features = config.max_num_features
+    matching = pycolmap.FeatureMatchingOptions()
+    matching.num_threads = config.num_threads
+    verification = pycolmap.TwoViewGeometryOptions()
+    verification.ransac.random_seed = config.seed
+    pycolmap.set_random_seed(config.seed)
+    try:
+        t0 = time.perf_counter()
+        log.info("SIFT extraction of %d images into %s", len(names), database)
+        pycolmap.extract_features(str(partial), str(images), image_names=names,
+                                  camera_mode=_camera_mode(pycolmap, config.camera_mode),
+                                  extraction_options=extraction, device=pycolmap.Device.cpu)
+        log.info("extraction: %.1f s; %s matching", time.perf_counter() - t0, config.matcher)
+        t0 = time.perf_counter()
+        common = dict(matching_options=matching, verification_options=verification, device=pycolmap.Device.cpu)
+        if config.matcher == "exhaustive":
+            pycolmap.match_exhaustive(str(partial), **common)
+        elif config.matcher == "sequential":
+            pairing = pycolmap.SequentialPairingOptions()
+            pairing.overlap = config.overlap
+            pycolmap.match_sequential(str(partial), pairing_options=pairing, **common)
+        else:
+            pairing = pycolmap.ImportedPairingOptions()
+            pairing.match_list_path = str(pairs_file)
+            pycolmap.match_image_pairs(str(partial), pairing_options=pairing, **common)
+        log.info("matching: %.1f s", time.perf_counter() - t0)
+        os.replace(partial, database)
+    finally:
+        _remove_database(partial)
+
+
+def map_database(database: str | os.PathLike, images: str | os.PathLike, sparse: str | os.PathLike,
+                 config: ColmapConfig) -> list:
+    """Map ``database`` with COLMAP (on a scratch copy) into ``sparse/0, 1, ...``, largest model first.
+
+    Models with fewer than ``config.min_model_size`` registered images are discarded. The folder is
+    replaced as a whole at the end. Returns the pycolmap reconstructions in folder order.
+    """
+    pycolmap = require_pycolmap()
+    sparse = Path(sparse)
+    sparse.parent.mkdir(parents=True, exist_ok=True)
+    if config.mapper == "global" and not hasattr(pycolmap, "global_mapping"):
+        raise UserError(f"this pycolmap ({pycolmap.__version__}) has no global mapping: upgrade it "
+                        "(pip install -U pycolmap) or use the incremental mapper")
+    pycolmap.set_random_seed(config.seed)
+    with scratch_copy(database) as copy, tempfile.TemporaryDirectory(prefix=".mapping-", dir=sparse.parent) as raw:
+        log.info("COLMAP %s mapping of %s", config.mapper, database)
+        incremental = config.mapper == "incremental"
+        options = pycolmap.IncrementalPipelineOptions() if incremental else pycolmap.GlobalPipelineOptions()
+        options.min_model_size = config.min_model_size
+        options.random_seed = config.seed
+        options.num_threads = config.num_threads
+        mapping = pycolmap.incremental_mapping if incremental else pycolmap.global_mapping
+        found = mapping(str(copy), str(images), raw, options)
+        models = [r for r in found.values() if r.num_reg_images() >= config.min_model_size]
+        if len(models) < len(found):
+            log.info("discarded %d model(s) with fewer than %d images", len(found) - len(models),
+                     config.min_model_size)
+        models.sort(key=lambda r: (-r.num_reg_images(), min(r.images[i].name for i in r.reg_image_ids())))
+        staging = Path(raw) / "staging"
+        for k, model in enumerate(models):
+            (staging / str(k)).mkdir(parents=True)
+            model.write(str(staging / str(k)))
+        staging.mkdir(exist_ok=True)
+        if sparse.exists():
+            shutil.rmtree(sparse)
+        os.replace(staging, sparse)
+    log.info("%d model(s) in %s: %s images", len(models), sparse, [m.num_reg_images() for m in models])
+    return models
+

@@ -1,0 +1,120 @@
+"""Write every output of a reconstruction into ``OUT`` (layout: :mod:`mast3r_sfm_dpp.sfm.layout`).
+
+Everything but ``config.json`` and ``artefacts/`` (which ``run`` writes itself): the scene graph
+record and ``pairs.txt``, per component ``points.ply`` (unless ``sparse_only``), ``sparse.ply``,
+``cameras.json``, the COLMAP model (binary in ``sparse/``, text in ``sparse/text/``) and optionally
+``scene.glb``, then ``report.json`` / ``report.png`` and ``viewer.html`` (skipped with a warning when
+plotly is not installed). Each file is written atomically; component folders and files that a
+previous export left and this one does not rewrite are removed, so ``OUT`` always describes one
+reconstruction.
+"""
+from __future__ import annotations
+
+import importlib.util
+import logging
+import shutil
+from pathlib import Path
+
+from tqdm import tqdm
+
+from mast3r_sfm_dpp.core.files import atomic_write_bytes
+from mast3r_sfm_dpp.core.types import AlignedComponent, Reconstruction
+from mast3r_sfm_dpp.sfm.export.cameras import write_cameras
+from mast3r_sfm_dpp.sfm.export.colmap_model import component_to_model, write_model
+from mast3r_sfm_dpp.sfm.export.glb import write_glb
+from mast3r_sfm_dpp.sfm.export.ply import (
+    DEFAULT_CONF_THRESHOLD,
+    dense_point_cloud,
+    sparse_point_cloud,
+    write_ply,
+)
+from mast3r_sfm_dpp.sfm.export.report import write_report
+from mast3r_sfm_dpp.sfm.export.viewer import write_viewer
+from mast3r_sfm_dpp.sfm.filter import SceneGraphRecord
+from mast3r_sfm_dpp.sfm.layout import ComponentLayout, OutputLayout
+
+log = logging.getLogger(__name__)
+
+
+def kept_pairs(recon: Reconstruction, record: SceneGraphRecord | None) -> list[tuple[str, str]]:
+    """Kept edges: from the record when given, else the edges the components were aligned with."""
+    if record is not None:
+        return [(e.image_i, e.image_j) for e in record.edges if e.kept]
+    return [edge for comp in recon.components for edge in comp.edges]
+
+
+def write_pairs(path: Path, pairs: list[tuple[str, str]]) -> None:
+    """``pairs.txt``: one ``name1 name2`` line per pair (atomic)."""
+    data = "".join(f"{a} {b}\n" for a, b in pairs).encode()
+    atomic_write_bytes(Path(path), lambda f: f.write(data))
+
+
+def export_component(component: AlignedComponent, folder: ComponentLayout, index: int,
+                     conf_threshold: float = DEFAULT_CONF_THRESHOLD, sparse_only: bool = False,
+                     glb: bool = False, dense_stride: int = 1) -> int | None:
+    """Write one component folder; returns the number of dense points written (``None`` if sparse only)."""
+    comment = f"mast3r_sfm_dpp component {index:03d}"
+    write_cameras(folder.cameras_json, component.images)
+    sparse = sparse_point_cloud(component)
+    write_ply(folder.sparse_ply, sparse, comment=f"{comment}: sparse points")
+    dense = None
+    if not sparse_only:
+        dense = dense_point_cloud(component, conf_threshold, dense_stride)
+        write_ply(folder.points_ply, dense, comment=f"{comment}: dense points, confidence > {conf_threshold:g}")
+    model = component_to_model(component)
+    write_model(model, folder.sparse_model, binary=True)
+    write_model(model, folder.sparse_text, binary=False)
+    if glb:
+        write_glb(folder.scene_glb, dense if dense is not None else sparse, component.images)
+    _remove_stale_files(folder, sparse_only, glb)
+    return None if dense is None else len(dense)
+
+
+def _remove_stale_files(folder: ComponentLayout, sparse_only: bool, glb: bool) -> None:
+    stale = ([folder.points_ply] if sparse_only else []) + ([] if glb else [folder.scene_glb])
+    for path in stale:
+        if path.is_file():
+            path.unlink()
+            log.info("removed %s (left by an earlier export)", path)
+
+
+def _remove_stale_components(layout: OutputLayout, count: int) -> None:
+    for folder in layout.components():
+        if folder.index >= count:
+            shutil.rmtree(folder.root)
+            log.info("removed %s (component of an earlier export)", folder.root)
+
+
+def export_reconstruction(recon: Reconstruction, out: Path, scene_graph_record: SceneGraphRecord | None = None,
+                          conf_threshold: float = DEFAULT_CONF_THRESHOLD, sparse_only: bool = False,
+                          glb: bool = False, viewer: bool = True, dense_stride: int = 1,
+                          timings: dict[str, float] | None = None) -> dict:
+    """Write all outputs of ``recon`` into ``out`` (see the module docstring); returns the report.
+
+    ``conf_threshold``: dense points are kept iff confidence > it (default 1.5, the MASt3R demo's);
+    ``sparse_only``: no ``points.ply``; ``glb``: also ``scene.glb``; ``viewer``: also ``viewer.html``;
+    ``dense_stride``: dense points from every k-th pixel row/column; ``timings``: stage -> seconds,
+    copied into the report.
+    """
+    layout = OutputLayout(out)
+    layout.root.mkdir(parents=True, exist_ok=True)
+    if scene_graph_record is not None:
+        scene_graph_record.write_json(layout.scene_graph_json)
+        scene_graph_record.write_csv(layout.scene_graph_csv)
+    write_pairs(layout.pairs, kept_pairs(recon, scene_graph_record))
+    _remove_stale_components(layout, len(recon.components))
+    dense_counts = []
+    for k, comp in enumerate(tqdm(recon.components, desc="export", unit="component", leave=False)):
+        dense_counts.append(export_component(comp, layout.component(k), k, conf_threshold, sparse_only, glb,
+                                             dense_stride))
+    report = write_report(layout.root, recon, scene_graph_record, dense_counts, timings)
+    if viewer and importlib.util.find_spec("plotly") is None:
+        log.warning("viewer.html not written: plotly is missing (pip install 'mast3r_sfm_dpp[viz]')")
+        viewer = False
+    if viewer:
+        write_viewer(layout.root)
+    elif layout.viewer.is_file():
+        layout.viewer.unlink()
+        log.info("removed %s (left by an earlier export)", layout.viewer)
+    log.info("exported %d component(s) to %s", len(recon.components), layout.root)
+    return report

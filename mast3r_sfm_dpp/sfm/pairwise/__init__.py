@@ -1,0 +1,1 @@
+"""Pairwise stage: batched inference, doppelganger scores, reciprocal-NN matching, artefact store."""

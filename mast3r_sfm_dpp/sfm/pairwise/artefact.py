@@ -1,0 +1,222 @@
+"""Pair artefacts: the on-disk contract between the pairwise stage and everything after it.
+
+One file per *unordered* image pair, written atomically, keyed by content (the two images'
+bytes, the preprocessing parameters and the weights), never by path. Any pairwise predictor can
+write these files and use the later stages (filtering, alignment, export).
+
+Format (version :data:`FORMAT_VERSION`): an uncompressed ``.npz`` without pickles holding
+
+=================  ==================  ==========================================================
+key                shape / dtype       meaning
+=================  ==================  ==========================================================
+``meta``           0-d str (JSON)      version, names, hashes, network shapes, producer info
+``probs``          (4,) float32        positive-class ("same surface") probabilities
+                                       ``[head3(i,j), head4(i,j), head3(j,i), head4(j,i)]``;
+                                       NaN when the producer has no classifier
+``pts_ii``         (Hi, Wi, 3)         view i's points in camera i (pass i->j), full resolution
+``conf_ii``        (Hi, Wi)            their confidence (>= 1)
+``pts_jj``         (Hj, Wj, 3)         view j's points in camera j (pass j->i)
+``conf_jj``        (Hj, Wj)
+``pts_ji``         (Hj/s, Wj/s, 3)     view j's points in camera i (pass i->j), stride ``s``
+                                       (``meta['partner_stride']``) sampled at pixels
+                                       ``s//2 + k*s``
+``conf_ji``        (Hj/s, Wj/s)
+``pts_ij``         (Hi/s, Wi/s, 3)     view i's points in camera j (pass j->i), same sampling
+``conf_ij``        (Hi/s, Wi/s)
+``xy_i``, ``xy_j`` (M, 2) int32        matched pixels ``(x, y)`` at network resolution
+``match_conf``     (M,) float32        match confidence
+=================  ==================  ==========================================================
+
+Geometry keys (``pts_*``, ``conf_*``, matches) are absent when only scores were computed
+(``meta['has_geometry'] = false``), e.g. for pairs the classifier dropped. Point maps are stored
+as float16 unless the producer asked for float32; confidences as float32. At 512x384 with the
+default stride 8 a pair with geometry takes about 4.0 MB (float16 points; 6.4 MB with float32
+points) plus 20 bytes per match; a score-only pair about 1 KB.
+
+Conventions: OpenCV camera frame (x right, y down, z forward); pixel ``(x, y)`` has its centre at
+integer coordinates.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import os
+import zipfile
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from mast3r_sfm_dpp.core.files import atomic_write_bytes
+
+log = logging.getLogger(__name__)
+
+FORMAT_VERSION = 1
+GEOMETRY_KEYS = ("pts_ii", "conf_ii", "pts_jj", "conf_jj", "pts_ji", "conf_ji", "pts_ij", "conf_ij",
+                 "xy_i", "xy_j", "match_conf")
+
+
+class ArtefactError(RuntimeError):
+    """An artefact file that cannot be used (corrupt, stale or of another version)."""
+
+
+def pair_key(hash_a: str, hash_b: str, producer_id: str) -> str:
+    """Key of an unordered pair: independent of the order of the two image hashes.
+
+    ``producer_id`` must capture everything else the artefact depends on (weights hash,
+    preprocessing parameters, matching parameters, precision).
+    """
+    lo, hi = sorted((hash_a, hash_b))
+    return hashlib.sha256(f"v{FORMAT_VERSION}|{lo}|{hi}|{producer_id}".encode()).hexdigest()[:40]
+
+
+@dataclass
+class PairArtefact:
+    """Everything later stages need to know about one unordered pair (i, j)."""
+
+    image_i: str
+    image_j: str
+    hash_i: str
+    hash_j: str
+    shape_i: tuple[int, int]
+    """Network-resolution (H, W) of image i."""
+    shape_j: tuple[int, int]
+    probs: np.ndarray
+    """(4,) positive-class probabilities, see module docstring."""
+    score: float
+    """Final doppelganger score of the pair (higher = more likely a true match)."""
+    branch: str = ""
+    """Vote branch that produced ``score`` ('max', 'min', 'mean'; '' if external)."""
+    geometry: dict[str, np.ndarray] | None = None
+    """Geometry arrays (keys :data:`GEOMETRY_KEYS`) or ``None`` when only scored."""
+    partner_stride: int = 8
+    producer: dict[str, Any] = field(default_factory=dict)
+    """Free-form description of what produced the file (model, weights hash, parameters)."""
+
+    @property
+    def has_geometry(self) -> bool:
+        return self.geometry is not None
+
+    @property
+    def num_matches(self) -> int:
+        return 0 if self.geometry is None else int(len(self.geometry["xy_i"]))
+
+    def swapped(self) -> "PairArtefact":
+        """The same pair seen as (j, i)."""
+        g = self.geometry
+        if g is not None:
+            g = {"pts_ii": g["pts_jj"], "conf_ii": g["conf_jj"], "pts_jj": g["pts_ii"], "conf_jj": g["conf_ii"],
+                 "pts_ji": g["pts_ij"], "conf_ji": g["conf_ij"], "pts_ij": g["pts_ji"], "conf_ij": g["conf_ji"],
+                 "xy_i": g["xy_j"], "xy_j": g["xy_i"], "match_conf": g["match_conf"]}
+        probs = np.asarray(self.probs)[[2, 3, 0, 1]]
+        return replace(self, image_i=self.image_j, image_j=self.image_i, hash_i=self.hash_j, hash_j=self.hash_i,
+                       shape_i=self.shape_j, shape_j=self.shape_i, probs=probs, geometry=g)
+
+    # ------------------------------------------------------------------ (de)serialisation
+    def to_arrays(self) -> dict[str, np.ndarray]:
+        meta = {
+            "format_version": FORMAT_VERSION,
+            "image_i": self.image_i, "image_j": self.image_j,
+            "hash_i": self.hash_i, "hash_j": self.hash_j,
+            "shape_i": list(map(int, self.shape_i)), "shape_j": list(map(int, self.shape_j)),
+            "score": float(self.score), "branch": self.branch,
+            "has_geometry": self.has_geometry, "partner_stride": int(self.partner_stride),
+            "producer": self.producer,
+        }
+        arrays = {"meta": np.array(json.dumps(meta)), "probs": np.asarray(self.probs, dtype=np.float32).reshape(4)}
+        if self.geometry is not None:
+            missing = set(GEOMETRY_KEYS) - set(self.geometry)
+            if missing:
+                raise ArtefactError(f"geometry lacks {sorted(missing)}")
+            arrays.update({k: np.asarray(self.geometry[k]) for k in GEOMETRY_KEYS})
+        return arrays
+
+    @classmethod
+    def from_arrays(cls, arrays: dict[str, np.ndarray], source: str = "<memory>") -> "PairArtefact":
+        try:
+            meta = json.loads(str(arrays["meta"]))
+        except (KeyError, ValueError) as exc:
+            raise ArtefactError(f"{source}: no readable 'meta' record ({exc})") from None
+        if meta.get("format_version") != FORMAT_VERSION:
+            raise ArtefactError(f"{source}: format version {meta.get('format_version')} (expected {FORMAT_VERSION})")
+        geometry = None
+        if meta["has_geometry"]:
+            missing = [k for k in GEOMETRY_KEYS if k not in arrays]
+            if missing:
+                raise ArtefactError(f"{source}: geometry arrays missing: {missing}")
+            geometry = {k: np.asarray(arrays[k]) for k in GEOMETRY_KEYS}
+            _check_shapes(geometry, tuple(meta["shape_i"]), tuple(meta["shape_j"]), meta["partner_stride"], source)
+        return cls(image_i=meta["image_i"], image_j=meta["image_j"], hash_i=meta["hash_i"], hash_j=meta["hash_j"],
+                   shape_i=tuple(meta["shape_i"]), shape_j=tuple(meta["shape_j"]),
+                   probs=np.asarray(arrays["probs"], dtype=np.float32), score=float(meta["score"]),
+                   branch=meta.get("branch", ""), geometry=geometry, partner_stride=int(meta["partner_stride"]),
+                   producer=meta.get("producer", {}))
+
+
+def _check_shapes(g: dict[str, np.ndarray], shape_i: tuple, shape_j: tuple, s: int, source: str) -> None:
+    expected = {
+        "pts_ii": shape_i + (3,), "conf_ii": shape_i, "pts_jj": shape_j + (3,), "conf_jj": shape_j,
+        "pts_ji": (shape_j[0] // s, shape_j[1] // s, 3), "conf_ji": (shape_j[0] // s, shape_j[1] // s),
+        "pts_ij": (shape_i[0] // s, shape_i[1] // s, 3), "conf_ij": (shape_i[0] // s, shape_i[1] // s),
+    }
+    for key, shape in expected.items():
+        if tuple(g[key].shape) != shape:
+            raise ArtefactError(f"{source}: {key} has shape {tuple(g[key].shape)}, expected {shape}")
+    m = len(g["xy_i"])
+    if g["xy_i"].shape != (m, 2) or g["xy_j"].shape != (m, 2) or g["match_conf"].shape != (m,):
+        raise ArtefactError(f"{source}: inconsistent match arrays")
+
+
+class ArtefactStore:
+    """A folder of pair artefacts, ``root/<key[:2]>/<key>.npz``."""
+
+    def __init__(self, root: str | os.PathLike):
+        self.root = Path(root)
+
+    def path(self, key: str) -> Path:
+        return self.root / key[:2] / f"{key}.npz"
+
+    def exists(self, key: str) -> bool:
+        return self.path(key).is_file()
+
+    def save(self, key: str, artefact: PairArtefact) -> Path:
+        path = self.path(key)
+        arrays = artefact.to_arrays()
+        atomic_write_bytes(path, lambda f: np.savez(f, **arrays))
+        return path
+
+    def load(self, key: str) -> PairArtefact:
+        """Load one artefact; raises :class:`ArtefactError` if it is corrupt or stale."""
+        path = self.path(key)
+        try:
+            with np.load(path, allow_pickle=False) as npz:
+                arrays = {k: npz[k] for k in npz.files}
+        except FileNotFoundError:
+            raise
+        except (OSError, ValueError, zipfile.BadZipFile, EOFError, KeyError) as exc:
+            raise ArtefactError(f"{path}: unreadable ({type(exc).__name__}: {exc})") from None
+        return PairArtefact.from_arrays(arrays, source=str(path))
+
+    def load_valid(self, key: str, hash_i: str, hash_j: str, need_geometry: bool) -> PairArtefact | None:
+        """The artefact for (i, j) oriented as asked, or ``None`` if it must be (re)computed.
+
+        Corrupt or stale files are logged and treated as missing.
+        """
+        if not self.exists(key):
+            return None
+        try:
+            art = self.load(key)
+        except ArtefactError as exc:
+            log.warning("recomputing pair: %s", exc)
+            return None
+        if {art.hash_i, art.hash_j} != {hash_i, hash_j}:
+            log.warning("recomputing pair: %s belongs to other images", self.path(key))
+            return None
+        if need_geometry and not art.has_geometry:
+            return None
+        return art if art.hash_i == hash_i else art.swapped()
+
+    def keys(self) -> list[str]:
+        return sorted(p.stem for p in self.root.glob("*/*.npz"))

@@ -1,0 +1,206 @@
+"""Scene graphs: which image pairs the pairwise stage runs.
+
+Pairs are unordered index pairs ``(i, j)`` with ``i < j``, sorted and unique (the pairwise stage runs
+both orders of a pair in one symmetric forward). Graph strings follow MASt3R's syntax (:data:`SYNTAX`),
+with stricter parsing than the official code: a missing or unparsable number is an error (the official
+code silently uses 3), a window larger than the set is clamped (never duplicating pairs), and an
+unknown string lists the syntax.
+
+``retrieval-Na-k`` departs from the official graph in two documented ways: the first key image of the
+farthest-point sampling is drawn from a *seeded* generator (the official pick is unseeded, so runs
+differ), and ``k`` counts true neighbours: image ``i`` is linked to the ``k`` most similar *other*
+images (the official k-NN includes the image itself and so yields ``k - 1`` neighbours).
+"""
+from __future__ import annotations
+
+import io
+import logging
+import os
+import re
+from pathlib import Path
+
+import numpy as np
+
+from mast3r_sfm_dpp.core.errors import UserError
+from mast3r_sfm_dpp.core.files import atomic_write_bytes
+
+log = logging.getLogger(__name__)
+
+Pair = tuple[int, int]
+
+SYNTAX = """\
+  complete                  every pair
+  swin-N[-noncyclic]        each image with the next N (cyclic by default: wraps around the end)
+  logwin-N[-noncyclic]      each image with the images at offsets 1, 2, 4, ..., 2**(N-1) (cyclic by default)
+  oneref-K                  image K (0-based) with every other image
+  retrieval-Na-k            Na key images by farthest-point sampling on retrieval similarity, all key pairs,
+                            each other image with its nearest key, and each image with its k nearest neighbours"""
+"""The accepted graph strings (shown in error messages)."""
+
+COMPLETE_MAX_IMAGES = 30
+"""Largest set for which :func:`default_graph` chooses ``complete``."""
+
+_PATTERNS = {
+    "complete": re.compile(r"complete"),
+    "swin": re.compile(r"swin-(\d+)(-noncyclic)?"),
+    "logwin": re.compile(r"logwin-(\d+)(-noncyclic)?"),
+    "oneref": re.compile(r"oneref-(\d+)"),
+    "retrieval": re.compile(r"retrieval-(\d+)-(\d+)"),
+}
+
+
+def default_graph(n: int) -> str:
+    """``complete`` for up to :data:`COMPLETE_MAX_IMAGES` images, else ``retrieval-20-10``."""
+    return "complete" if n <= COMPLETE_MAX_IMAGES else "retrieval-20-10"
+
+
+def make_pairs(n: int, graph: str, sim: np.ndarray | None = None, seed: int = 0) -> list[Pair]:
+    """Pairs of ``n`` images for a graph string (:data:`SYNTAX`).
+
+    Args:
+        n: number of images.
+        graph: graph string, e.g. ``'swin-3'``, ``'retrieval-20-10'``.
+        sim: (n, n) similarity matrix (higher = more similar), required by ``retrieval``. Row ``i`` is
+            image ``i`` as query; it need not be symmetric.
+        seed: seed of the first key image in ``retrieval``.
+
+    Returns:
+        Sorted unique pairs ``(i, j)``, ``i < j``.
+
+    Raises:
+        UserError: unparsable string, ``oneref`` index out of range, or ``retrieval`` without ``sim``.
+    """
+    kind, args, noncyclic = parse_graph(graph)
+    if kind == "complete":
+        pairs = {(i, j) for i in range(n) for j in range(i + 1, n)}
+    elif kind == "swin":
+        pairs = _offset_pairs(n, range(1, min(args[0], n - 1) + 1), cyclic=not noncyclic)
+    elif kind == "logwin":
+        pairs = _offset_pairs(n, [2 ** e for e in range(min(args[0], n.bit_length())) if 2 ** e < n],
+                              cyclic=not noncyclic)
+    elif kind == "oneref":
+        ref = args[0]
+        if ref >= n:
+            raise UserError(f"scene graph {graph!r}: reference image {ref} does not exist ({n} images, 0-based)")
+        pairs = {(min(ref, j), max(ref, j)) for j in range(n) if j != ref}
+    else:
+        if sim is None:
+            raise UserError(f"scene graph {graph!r} needs a retrieval similarity matrix")
+        sim = np.asarray(sim, dtype=np.float64)
+        if sim.shape != (n, n):
+            raise ValueError(f"similarity matrix of shape {sim.shape} for {n} images")
+        pairs = retrieval_pairs(sim, args[0], args[1], seed)
+    return sorted(pairs)
+
+
+def parse_graph(graph: str) -> tuple[str, tuple[int, ...], bool]:
+    """Split a graph string into ``(kind, integer arguments, noncyclic)``; :class:`UserError` if invalid."""
+    text = graph.strip()
+    for kind, pattern in _PATTERNS.items():
+        m = pattern.fullmatch(text)
+        if m:
+            noncyclic = kind in ("swin", "logwin") and m.group(2) is not None
+            nums = tuple(int(g) for g in m.groups() if g is not None and g.isdigit())
+            if kind in ("swin", "logwin") and nums[0] < 1:
+                raise UserError(f"scene graph {graph!r}: the window must be at least 1")
+            if kind == "retrieval" and nums[0] < 1:
+                raise UserError(f"scene graph {graph!r}: Na must be at least 1")
+            return kind, nums, noncyclic
+    raise UserError(f"unknown scene graph {graph!r}; expected one of:\n{SYNTAX}")
+
+
+def _offset_pairs(n: int, offsets, cyclic: bool) -> set[Pair]:
+    """Pairs ``{i, i + d}`` for every image ``i`` and offset ``d`` (mod ``n`` when ``cyclic``)."""
+    pairs = set()
+    for d in offsets:
+        for i in range(n):
+            j = i + d
+            if j >= n:
+                if not cyclic:
+                    continue
+                j %= n
+            if i != j:
+                pairs.add((min(i, j), max(i, j)))
+    return pairs
+
+
+def retrieval_pairs(sim: np.ndarray, num_keys: int, k: int, seed: int = 0) -> set[Pair]:
+    """The ``retrieval-Na-k`` graph on an (n, n) similarity matrix (distance ``1 - sim``).
+
+    1. ``num_keys`` key images by farthest-point sampling: the first drawn with
+       ``numpy.random.default_rng(seed)``, each next one maximising its smallest distance from the
+       keys chosen so far (ties: lowest index).
+    2. All pairs among the keys.
+    3. Each other image with its nearest key.
+    4. Each image with its ``k`` nearest other images (stable order on ties).
+    ``num_keys`` is clamped to ``n`` and ``k`` to ``n - 1``.
+    """
+    n = len(sim)
+    if sim.shape != (n, n) or not np.isfinite(sim).all():
+        raise ValueError(f"similarity matrix must be a finite (n, n) array, got shape {sim.shape}")
+    if n < 2:
+        return set()
+    dist = 1.0 - sim
+    keys = [int(np.random.default_rng(seed).integers(n))]
+    min_dist = dist[keys[0]].copy()
+    for _ in range(min(num_keys, n) - 1):
+        candidates = np.where(np.isin(np.arange(n), keys), -np.inf, min_dist)
+        keys.append(int(np.argmax(candidates)))
+        min_dist = np.minimum(min_dist, dist[keys[-1]])
+    pairs = {(min(a, b), max(a, b)) for a in keys for b in keys if a != b}
+    key_arr = np.array(keys)
+    for i in set(range(n)) - set(keys):
+        nearest = int(key_arr[np.argmin(dist[i, key_arr])])
+        pairs.add((min(i, nearest), max(i, nearest)))
+    k = min(k, n - 1)
+    for i in range(n):
+        row = dist[i].copy()
+        row[i] = np.inf
+        for j in np.argsort(row, kind="stable")[:k]:
+            pairs.add((min(i, int(j)), max(i, int(j))))
+    return pairs
+
+
+# ---------------------------------------------------------------------- pairs files
+def read_pairs_file(path: str | os.PathLike, names: list[str]) -> list[Pair]:
+    """Read an hloc/COLMAP pairs file (``name1 name2`` per line) into index pairs of ``names``.
+
+    Blank lines and lines starting with ``#`` are ignored; self pairs and duplicates (in either
+    order) are dropped.
+
+    Raises:
+        UserError: missing file, a line without exactly two names, or a name not in ``names``.
+    """
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise UserError(f"{path}: cannot read pairs file ({exc})") from None
+    index = {name: i for i, name in enumerate(names)}
+    pairs = set()
+    for lineno, line in enumerate(text.splitlines(), 1):
+        line = line.strip()
+        if not line or line.startswith("#"):
+            continue
+        fields = line.split()
+        if len(fields) != 2:
+            raise UserError(f"{path}:{lineno}: expected 'name1 name2', got {line!r}")
+        for name in fields:
+            if name not in index:
+                raise UserError(f"{path}:{lineno}: unknown image {name!r} (not among the {len(names)} input images)")
+        i, j = index[fields[0]], index[fields[1]]
+        if i != j:
+            pairs.add((min(i, j), max(i, j)))
+    return sorted(pairs)
+
+
+def write_pairs_file(path: str | os.PathLike, pairs: list[Pair], names: list[str]) -> None:
+    """Write index pairs as ``name1 name2`` lines (atomically)."""
+    for name in names:
+        if any(c.isspace() for c in name):
+            raise UserError(f"{path}: image name {name!r} contains white space and cannot go into a pairs file")
+    buf = io.StringIO()
+    for i, j in pairs:
+        buf.write(f"{names[i]} {names[j]}\n")
+    atomic_write_bytes(Path(path), lambda f: f.write(buf.getvalue().encode("utf-8")))
+    log.info("wrote %d pairs to %s", len(pairs), path)

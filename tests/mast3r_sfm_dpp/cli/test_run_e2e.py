@@ -1,0 +1,133 @@
+"""``run`` end to end on real photos (a subset of the cup set) with the tiny reference network.
+
+The tiny reference weights are random: 99 % of their predicted points lie *behind* the camera, which
+no alignment can use. The test therefore makes its own checkpoint from them, shifting only the bias of
+the last 3D-head convolution so that the (still random) point maps lie in front of the cameras; the
+classifier, descriptors and everything else are the reference weights. What is checked is the
+pipeline — every output exists, parses and is consistent — not the quality of a random network.
+"""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+
+from backbone.checkpoint import load_model, read_checkpoint, save_checkpoint
+from backbone.preprocess import load_image
+from mast3r_sfm_dpp.sfm.export.colmap_model import read_model
+
+REPO = Path(__file__).resolve().parents[3]
+SIZE = 224
+N_IMAGES = 4
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tiny_checkpoint, reference, manifest, tmp_path_factory):
+    model = load_model(tiny_checkpoint)
+    im = load_image(reference / manifest["cases"][0]["p"], size=SIZE)
+    with torch.no_grad():
+        tok, pos = model.encode(im.img, torch.as_tensor(im.true_shape))
+        lists = model.decode(tok, pos, tok, pos)
+        for branch, head in ((1, model.downstream_head1), (2, model.downstream_head2)):
+            raw = model.head_3d_raw(branch, lists[branch - 1], im.shape)[0, :3].mean((1, 2))
+            head.dpt.head[4].bias[:3] += torch.tensor([0.0, 0.0, 1.5]) - raw  # points ~expm1(1.5) ahead
+    path = tmp_path_factory.mktemp("ckpt") / "tiny_in_front.pth"
+    save_checkpoint(path, model)
+    assert read_checkpoint(path)[1] == model.config
+    return path
+
+
+@pytest.fixture(scope="module")
+def photos(photo_sets, tmp_path_factory):
+    src = photo_sets / "yan2017_cup" / "images"
+    if not src.is_dir():
+        pytest.skip(f"{src} missing")
+    folder = tmp_path_factory.mktemp("cup")
+    for p in sorted(src.glob("*.jpg"))[:N_IMAGES]:
+        shutil.copy(p, folder / p.name)
+    (folder / "notes.txt").write_text("not an image")
+    return folder
+
+
+def command(photos, out, checkpoint):
+    return [sys.executable, "-m", "mast3r_sfm_dpp", "run", str(photos), "--out", str(out), "--weights",
+            str(checkpoint), "--size", str(SIZE), "--tau", "0", "--level", "coarse", "--glb"]
+
+
+def run(cmd, **kw):
+    env = dict(os.environ, PYTHONPATH=str(REPO))
+    return subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=900, **kw)
+
+
+@pytest.fixture(scope="module")
+def finished(photos, checkpoint, tmp_path_factory):
+    out = tmp_path_factory.mktemp("run") / "out"
+    proc = run(command(photos, out, checkpoint) + ["-q"])
+    assert proc.returncode == 0, proc.stderr
+    return out
+
+
+def test_all_outputs_exist_and_parse(finished, photos):
+    names = sorted(p.name for p in photos.glob("*.jpg"))
+    config = json.loads((finished / "config.json").read_text())
+    assert config["tau"] == 0.0 and config["preprocess"]["size"] == SIZE
+    graph = json.loads((finished / "scene_graph.json").read_text())
+    assert len(graph["edges"]) == N_IMAGES * (N_IMAGES - 1) // 2
+    for e in graph["edges"]:
+        assert {"image_i", "image_j", "probs", "score", "kept"} <= set(e) and len(e["probs"]) == 4
+    kept = [line.split() for line in (finished / "pairs.txt").read_text().splitlines()]
+    assert len(kept) == sum(e["kept"] for e in graph["edges"]) > 0
+    report = json.loads((finished / "report.json").read_text())
+    assert "notes.txt" in json.dumps(report)  # the skipped non-image file is listed
+    assert (finished / "report.png").stat().st_size > 0 and (finished / "viewer.html").is_file()
+    comps = sorted((finished / "components").iterdir())
+    assert comps
+    registered = []
+    for comp in comps:
+        cloud = trimesh.load(comp / "points.ply")
+        assert len(cloud.vertices) > 0 and np.isfinite(cloud.vertices).all()
+        cams = json.loads((comp / "cameras.json").read_text())
+        model = read_model(comp / "sparse")
+        assert {im.name for im in model.images.values()} == {c["name"] for c in cams["images"]}
+        registered += [c["name"] for c in cams["images"]]
+        assert read_model(comp / "sparse" / "text").images.keys() == model.images.keys()
+        for cam in model.cameras.values():  # COLMAP cameras at the original resolution (1067x800)
+            assert (cam.width, cam.height) == (1067, 800)
+        assert len(trimesh.load(comp / "scene.glb").geometry) > 0
+    assert sorted(registered + list(report["unregistered"])) == sorted(names + ["notes.txt"])
+    assert report["unregistered"]["notes.txt"]
+
+
+def test_interrupted_run_resumes_without_recomputing(photos, checkpoint, finished, tmp_path):
+    out = tmp_path / "out"
+    env = dict(os.environ, PYTHONPATH=str(REPO))
+    proc = subprocess.Popen(command(photos, out, checkpoint), cwd=REPO, env=env, stderr=subprocess.PIPE,
+                            stdout=subprocess.DEVNULL, text=True)
+    deadline = time.time() + 600
+    while time.time() < deadline and len(list((out / "artefacts").glob("*/*.npz"))) < 2:
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(timeout=60)
+    done = {p: p.stat().st_mtime_ns for p in (out / "artefacts").glob("*/*.npz")}
+    assert 2 <= len(done) < N_IMAGES * (N_IMAGES - 1) // 2, "the kill did not land mid-way"
+    proc = run(command(photos, out, checkpoint) + ["-v"])
+    assert proc.returncode == 0, proc.stderr
+    assert all(p.stat().st_mtime_ns == t for p, t in done.items())  # finished pairs were not recomputed
+    assert f"{len(done)} of {N_IMAGES * (N_IMAGES - 1) // 2} pairs cached" in proc.stderr
+    for comp in sorted((finished / "components").iterdir()):  # same result as the uninterrupted run, up to
+        ours = json.loads((out / "components" / comp.name / "cameras.json").read_text())["images"]
+        ref = json.loads((comp / "cameras.json").read_text())["images"]  # float noise of other batch layouts
+        assert [c["name"] for c in ours] == [c["name"] for c in ref]
+        for a, b in zip(ours, ref):
+            for key in ("K", "cam2world"):
+                np.testing.assert_allclose(a[key], b[key], rtol=1e-4, atol=1e-4)

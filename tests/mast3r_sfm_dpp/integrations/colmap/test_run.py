@@ -1,0 +1,169 @@
+"""``colmap`` end to end on 4 real photos: SIFT, matching, tiny-checkpoint scores, filtered copy, mapping.
+
+The databases are read back here with plain sqlite3 (COLMAP's documented schema), not with the code
+under test.
+"""
+from __future__ import annotations
+
+import csv
+import hashlib
+import json
+import sqlite3
+import sys
+from contextlib import closing
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from mast3r_sfm_dpp.cli import main
+from mast3r_sfm_dpp.core.errors import UserError
+from mast3r_sfm_dpp.sfm.export.colmap_model import read_model
+from mast3r_sfm_dpp.sfm.export.ply import read_ply
+
+pycolmap = pytest.importorskip("pycolmap")
+from mast3r_sfm_dpp.integrations.colmap.database import require_pycolmap  # noqa: E402
+from mast3r_sfm_dpp.integrations.colmap.run import ColmapRunConfig, run_colmap  # noqa: E402
+from mast3r_sfm_dpp.integrations.colmap.stages import (  # noqa: E402
+    MAPPERS,
+    ColmapConfig,
+    map_database,
+)
+
+MAX_PAIR_ID = 2147483647  # COLMAP: pair_id = id1 * 2147483647 + id2 with id1 < id2
+
+
+def read_only(db) -> sqlite3.Connection:
+    return sqlite3.connect(f"file:{db}?immutable=1", uri=True)  # writes nothing, not even -wal/-shm files
+
+
+def sql_pairs(db, table: str) -> set[frozenset]:
+    """Unordered name pairs with at least one (inlier) match in ``matches`` or ``two_view_geometries``."""
+    with closing(read_only(db)) as con:
+        names = dict(con.execute("SELECT image_id, name FROM images"))
+        where = "rows > 0" + (" AND config > 1" if table == "two_view_geometries" else "")  # 0/1: undefined/degenerate
+        ids = [r[0] for r in con.execute(f"SELECT pair_id FROM {table} WHERE {where}")]
+    return {frozenset((names[p // MAX_PAIR_ID], names[p % MAX_PAIR_ID])) for p in ids}
+
+
+def sha256(path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+@pytest.fixture(scope="module")
+def cup_run(photo_sets, tiny_checkpoint, tmp_path_factory):
+    src = photo_sets / "yan2017_cup" / "images"
+    if not src.is_dir():
+        pytest.skip(f"{src} not found")
+    images = tmp_path_factory.mktemp("cup4")
+    for name in ("0000.jpg", "0001.jpg", "0002.jpg", "0003.jpg"):
+        with Image.open(src / name) as im:
+            im.resize((640, 480), Image.LANCZOS).save(images / name, quality=92, exif=im.info.get("exif", b""))
+    out = tmp_path_factory.mktemp("colmap_out")
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("MAST3R_SFM_DPP_CACHE", str(tmp_path_factory.mktemp("cache")))
+        code = main(["colmap", str(images), "--out", str(out), "--weights", str(tiny_checkpoint), "--image-size",
+                     "160", "--max-image-size", "640", "--also-unfiltered", "--no-viewer"])
+    assert code == 0
+    return images, out
+
+
+def test_filtered_copy_holds_exactly_the_pairs_scored_at_least_tau(cup_run):
+    _, out = cup_run
+    with open(out / "scores.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    scores = {frozenset((r["image1"], r["image2"])): float(r["score"]) for r in rows}
+    verified = sql_pairs(out / "database.db", "two_view_geometries")
+    assert len(verified) >= 3 and set(scores) == verified  # every verified pair was scored, none else
+    kept = {k for k, s in scores.items() if s >= 0.8}
+    assert sql_pairs(out / "database_filtered.db", "two_view_geometries") == kept
+    # dropped pairs lose their raw matches too; the rest of the database is untouched
+    dropped = verified - kept
+    assert sql_pairs(out / "database_filtered.db", "matches") == sql_pairs(out / "database.db", "matches") - dropped
+    for table in ("images", "keypoints", "descriptors", "cameras"):
+        with closing(read_only(out / "database.db")) as a, closing(read_only(out / "database_filtered.db")) as b:
+            query = f"SELECT * FROM {table} ORDER BY 1"
+            assert a.execute(query).fetchall() == b.execute(query).fetchall()
+    assert [r["keep"] == "1" for r in rows] == [float(r["score"]) >= 0.8 for r in rows]
+
+
+def connected(names: list[str], edges: set[frozenset]) -> bool:
+    seen, todo = {names[0]}, [names[0]]
+    while todo:
+        a = todo.pop()
+        for b in names:
+            if b not in seen and frozenset((a, b)) in edges:
+                seen.add(b)
+                todo.append(b)
+    return seen == set(names)
+
+
+def test_models_are_mapped_from_the_kept_pairs_only_and_exported(cup_run):
+    _, out = cup_run
+    report = json.loads((out / "report.json").read_text())
+    summary = json.loads((out / "summary.json").read_text())
+    folders = sorted(p.name for p in (out / "sparse").iterdir())
+    assert folders == [str(k) for k in range(len(report["components"]))]
+    kept = sql_pairs(out / "database_filtered.db", "two_view_geometries")
+    sizes = []
+    for k, comp in enumerate(report["components"]):
+        model = read_model(out / "sparse" / str(k))
+        names = sorted(im.name for im in model.images.values())
+        assert names == sorted(comp["images"]) and len(names) >= 3
+        assert connected(names, kept)  # COLMAP could only chain images through pairs left in the copy
+        assert len(read_ply(out / comp["folder"] / "sparse.ply")) == len(model.points3D)
+        sizes.append(len(names))
+    assert sizes == sorted(sizes, reverse=True)
+    assert [m["num_images"] for m in summary["filtered"]["models"]] == sizes
+    assert report["edges"]["evaluated"] == summary["verified_pairs"]
+    assert report["edges"]["dropped"] == summary["dropped_pairs"] == summary["verified_pairs"] - len(kept)
+    # the unfiltered database maps the 4 overlapping photos (whatever the random scores of the tiny weights)
+    assert max(m["num_images"] for m in summary["unfiltered"]["models"]) >= 3
+
+
+def test_exported_cameras_match_the_colmap_model(cup_run):
+    _, out = cup_run
+    for sub in (out, out / "unfiltered"):
+        report = json.loads((sub / "report.json").read_text())
+        for k, comp in enumerate(report["components"]):
+            rec = pycolmap.Reconstruction(str(sub / "sparse" / str(k)))
+            cams = json.loads((sub / comp["folder"] / "cameras.json").read_text())["images"]
+            assert len(cams) == rec.num_reg_images()
+            for cam in cams:
+                image = rec.find_image_with_name(cam["name"])
+                camera = rec.cameras[image.camera_id]
+                np.testing.assert_allclose(np.array(cam["cam2world"])[:3, 3], image.projection_center(), atol=1e-9)
+                f, cx, cy = camera.params[:3]  # SIMPLE_RADIAL / SIMPLE_PINHOLE: f, cx, cy (corner origin)
+                np.testing.assert_allclose(np.array(cam["K"]), [[f, 0, cx - 0.5], [0, f, cy - 0.5], [0, 0, 1]])
+
+
+@pytest.mark.parametrize("mapper", MAPPERS)
+def test_mapping_works_on_a_copy_and_leaves_the_database_byte_identical(cup_run, tmp_path, mapper):
+    images, out = cup_run
+    before = sha256(out / "database.db")
+    models = map_database(out / "database.db", images, tmp_path / "sparse", ColmapConfig(mapper=mapper))
+    assert sha256(out / "database.db") == before  # pycolmap's mapper alone would write into it
+    assert len(models) == len(list((tmp_path / "sparse").iterdir())) >= 1
+    assert sorted(im.name for im in read_model(tmp_path / "sparse" / "0").images.values()) == sorted(
+        p.name for p in images.iterdir())  # 4 overlapping photos: one model of all four
+
+
+def test_missing_pycolmap_names_the_install_command(monkeypatch):
+    monkeypatch.setitem(sys.modules, "pycolmap", None)
+    with pytest.raises(UserError, match=r"pip install '\.\[colmap\]'"):
+        require_pycolmap()
+
+
+def test_bad_configs_are_user_errors():
+    with pytest.raises(UserError, match="matcher"):
+        ColmapConfig(matcher="vocabtree")
+    with pytest.raises(UserError, match="pairs file"):
+        ColmapConfig(matcher="pairs")
+
+
+def test_rerun_with_other_images_refuses_the_old_database(cup_run, tmp_path):
+    images, out = cup_run
+    for path in sorted(images.iterdir())[:3]:
+        (tmp_path / path.name).write_bytes(path.read_bytes())
+    with pytest.raises(UserError, match="holds 4 images, not the 3"):
+        run_colmap(tmp_path, out, None, ColmapRunConfig())

@@ -1,0 +1,194 @@
+"""viewer.html of a synthetic doppelganger output: content, self-containedness, COLMAP sources, CLI, browser."""
+from __future__ import annotations
+
+import re
+import shutil
+import sys
+from html.parser import HTMLParser
+
+import numpy as np
+import pytest
+
+pytest.importorskip("plotly", reason="the viewer needs the optional 'viz' extra (pip install plotly)")
+
+from mast3r_sfm_dpp import cli  # noqa: E402
+from mast3r_sfm_dpp.core.errors import UserError  # noqa: E402
+from mast3r_sfm_dpp.geo.evaluate import geo_eval  # noqa: E402
+from mast3r_sfm_dpp.geo.geodesy import enu_to_geodetic
+from mast3r_sfm_dpp.geo.sim3 import Sim3RansacConfig
+from mast3r_sfm_dpp.integrations.viewer.browser import find_browser, render_in_browser
+from mast3r_sfm_dpp.integrations.viewer.demo import write_demo
+from mast3r_sfm_dpp.sfm.export.ply import read_ply  # noqa: E402
+from mast3r_sfm_dpp.sfm.export.viewer import build_figure, write_viewer
+from mast3r_sfm_dpp.sfm.export.viewer_scene import load_scene
+from mast3r_sfm_dpp.sfm.filter import SceneGraphRecord  # noqa: E402
+from mast3r_sfm_dpp.sfm.layout import OutputLayout  # noqa: E402
+from mast3r_sfm_dpp.synthetic import SyntheticConfig  # noqa: E402
+
+CONFIG = SyntheticConfig(n_images=5, width=64, height=48, components=2, doppelgangers=2, isolated_image=True,
+                         graph="swin-2-noncyclic", stride=4, min_matches=10)
+MAX_POINTS = 6000
+
+
+@pytest.fixture(scope="module")
+def demo(tmp_path_factory):
+    out = tmp_path_factory.mktemp("demo")
+    html = write_demo(out, config=CONFIG, max_points=MAX_POINTS)
+    return OutputLayout(out), html
+
+
+class _Loads(HTMLParser):
+    """Every URL-valued attribute and every <link>/<script src> of a page."""
+
+    def __init__(self):
+        super().__init__()
+        self.urls, self.tags = [], []
+
+    def handle_starttag(self, tag, attrs):
+        self.tags.append(tag)
+        for name, value in attrs:
+            if name in ("src", "href", "xlink:href", "data", "poster", "srcset", "action") and value:
+                self.urls.append((tag, name, value))
+
+
+def test_html_is_self_contained(demo):
+    out, html = demo
+    text = html.read_text()
+    parser = _Loads()
+    parser.feed(text)
+    external = [u for u in parser.urls if u[2].lstrip().lower().startswith(("http:", "https:", "//"))]
+    assert external == []
+    assert "link" not in parser.tags and "@import" not in text and "url(http" not in text
+    assert parser.tags.count("script") >= 2 and "Plotly.newPlot" in text
+    assert len(text) > 3_000_000  # plotly.js itself is inline
+
+
+def _traces(fig, **match):
+    return [t for t in fig.data if all(getattr(t, k, None) == v for k, v in match.items())]
+
+
+def test_figure_shows_components_cameras_and_the_cut_edges(demo):
+    out, _ = demo
+    scene = load_scene(out.root)
+    record = SceneGraphRecord.read_json(out.scene_graph_json)
+    fig = build_figure(scene, max_points=MAX_POINTS)
+    assert len(scene.components) == 2
+    for comp in scene.components:
+        group = _traces(fig, legendgroup=comp.label)
+        legend = [t for t in group if t.showlegend is not False]
+        assert len(legend) == 1 and f"{len(comp.images)} images" in legend[0].name
+        frusta = next(t for t in group if t.mode == "lines")
+        assert set(frusta.text) == {im.name for im in comp.images}
+        points = [t for t in group if t.mode == "markers" and t.hoverinfo == "skip"]
+        shown = np.concatenate([np.column_stack([t.x, t.y, t.z]) for t in points])
+        assert len(shown) <= MAX_POINTS * len(comp.points) / sum(len(c.points) for c in scene.components) + 1
+        colours = {t.marker.color for t in points}
+        assert len(colours) == len(points) > 5  # one trace per colour bin, image colours
+    kept = _traces(fig, legendgroup="kept edges")
+    dropped = _traces(fig, legendgroup="dropped edges")
+    n_kept = sum(e.kept for e in record.edges)
+    assert kept[0].name == f"kept edges ({n_kept})" and dropped[0].name == "dropped edges (2)"
+    assert kept[0].line.dash == "solid" and dropped[0].line.dash == "dash"
+    hover = dropped[1].text
+    for e in (e for e in record.edges if not e.kept):
+        text = next(h for h in hover if h.startswith(f"{e.image_i} - {e.image_j}"))
+        assert f"score {e.score:.3f}: dropped" in text
+        shown = re.findall(r"head[34]\([ij],[ij]\) ([0-9.]+)", text)
+        np.testing.assert_allclose(np.array(shown, float), e.probs, atol=5e-4)
+    bar = kept[1].marker.colorbar
+    assert 0.8 in bar.tickvals and "tau = 0.80" in bar.ticktext
+    histograms = [t for t in fig.data if t.type == "histogram"]
+    assert sorted(np.concatenate([t.x for t in histograms])) == sorted(e.score for e in record.edges)
+    assert any(shape.x0 == 0.8 for shape in fig.layout.shapes)  # tau line on the histogram
+
+
+def test_components_are_placed_side_by_side(demo):
+    out, _ = demo
+    scene = load_scene(out.root)
+    fig = build_figure(scene, max_points=MAX_POINTS)
+    boxes = []
+    for comp in scene.components:
+        centres = next(t for t in _traces(fig, legendgroup=comp.label) if t.showlegend is not False)
+        shown = np.column_stack([centres.x, centres.y, centres.z])
+        offset = shown - np.array([im.center for im in comp.images])
+        np.testing.assert_allclose(offset, offset[0][None].repeat(len(offset), 0), atol=1e-9)  # a pure shift
+        points = np.concatenate([np.column_stack([t.x, t.y, t.z]) for t in _traces(fig, legendgroup=comp.label)
+                                 if t.mode == "markers" and t.hoverinfo == "skip"])
+        boxes.append(points)
+    a, b = boxes
+    gaps = [max(b[:, k].min() - a[:, k].max(), a[:, k].min() - b[:, k].max()) for k in range(3)]
+    assert max(gaps) > 0  # separable along some axis: the two rooms no longer overlap
+    rows = {tuple(p) for p in read_ply(out.component(0).points_ply).xyz.tolist()}
+    assert all(tuple(p) in rows for p in boxes[0].astype(np.float32).tolist())  # component 0 is not moved
+
+
+def test_colmap_model_folders_are_viewable(demo, tmp_path):
+    out, _ = demo
+    html = write_viewer(out.component(0).sparse_model, tmp_path / "one.html", max_points=1000)
+    one = load_scene(out.component(0).sparse_model)
+    assert html.is_file() and len(one.components) == 1 and one.record is None
+    truth = {im.name: im.center for im in load_scene(out.root).components[0].images}
+    for im in one.components[0].images:
+        np.testing.assert_allclose(im.center, truth[im.name], atol=1e-9)
+    assert len(one.components[0].points) == len(read_ply(out.component(0).sparse_ply))
+    for k in (0, 1):
+        shutil.copytree(out.component(k).sparse_text, tmp_path / "models" / str(k))
+    several = load_scene(tmp_path / "models")
+    assert [c.label for c in several.components] == ["model 0", "model 1"]
+    with pytest.raises(UserError, match="no COLMAP model found"):
+        load_scene(tmp_path)
+
+
+def test_geo_evaluated_outputs_show_inliers_and_outliers(demo, tmp_path):
+    out, _ = demo
+    geo_out = tmp_path / "out"
+    shutil.copytree(out.root, geo_out)
+    images = load_scene(geo_out).components[0].images
+    ref = np.array([48.8867, 2.343, 130.0])
+    enu = np.array([[10 * im.center[0], -10 * im.center[2], 0.0] for im in images])
+    enu[1] += [200.0, 0, 0]  # one wrong geotag: a planted outlier
+    tags = dict(zip((im.name for im in images), enu_to_geodetic(enu, ref)))
+    geo_eval(geo_out, tags, OutputLayout(geo_out).geo_eval.parent, Sim3RansacConfig(threshold=2.0))
+    scene = load_scene(geo_out)
+    fig = build_figure(scene, max_points=1000)
+    inliers = next(t for t in fig.data if (t.name or "").startswith("cameras, inliers"))
+    outliers = next(t for t in fig.data if (t.name or "").startswith("cameras, outliers"))
+    assert len(inliers.x) == len(images) - 1 and len(outliers.x) == 1
+    assert outliers.text[0].startswith(images[1].name)
+    ring = next(t for t in fig.data if t.name == "geo outlier cameras")
+    assert len(ring.x) == 1
+
+
+def test_cli_writes_the_viewer_and_reports_errors(demo, capsys, tmp_path):
+    out, html = demo
+    target = tmp_path / "again.html"
+    assert cli.main(["view", str(out.root), "--output", str(target), "--max-points", "500"]) == 0
+    assert target.is_file() and "viewer:" in capsys.readouterr().out
+    assert cli.main(["view", str(tmp_path / "missing")]) == 2
+    assert "missing: folder not found" in capsys.readouterr().err
+
+
+def test_missing_plotly_is_a_clear_error(demo, monkeypatch, tmp_path):
+    out, _ = demo
+    monkeypatch.setitem(sys.modules, "plotly", None)
+    monkeypatch.setitem(sys.modules, "plotly.graph_objects", None)
+    with pytest.raises(UserError, match=r"pip install 'mast3r_sfm_dpp\[viz\]'"):
+        write_viewer(out.root, tmp_path / "x.html")
+
+
+def test_renders_in_headless_chromium_without_errors_or_requests(demo, tmp_path):
+    pytest.importorskip("playwright", reason="browser test needs playwright (pip install playwright)")
+    if find_browser() is None:
+        pytest.skip("browser test needs Chromium (apt-get install chromium)")
+    _, html = demo
+    shot = tmp_path / "shot.png"
+    result = render_in_browser(html, shot, timeout_s=60)
+    assert result.errors == [] and result.requests == []
+    assert result.ready_ms is not None and result.canvas_box is not None
+    from PIL import Image
+
+    box = result.canvas_box
+    image = np.asarray(Image.open(shot).convert("RGB")).astype(float)
+    canvas = image[int(box["y"]):int(box["y"] + box["height"]), int(box["x"]):int(box["x"] + box["width"])]
+    assert canvas.size and canvas.std() > 10  # not a blank canvas
+    assert len(np.unique(canvas.reshape(-1, 3) // 32, axis=0)) > 10  # image colours, not a flat fill

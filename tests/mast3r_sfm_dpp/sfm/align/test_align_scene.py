@@ -1,0 +1,97 @@
+"""Whole runs: filtering, components, isolated images, doppelganger edges, outputs and options."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from mast3r_sfm_dpp.sfm.align.component import align_component, align_scene
+from mast3r_sfm_dpp.sfm.align.config import AlignConfig
+from mast3r_sfm_dpp.sfm.align.geometry import transform_points
+from mast3r_sfm_dpp.sfm.filter import filter_graph
+from mast3r_sfm_dpp.sfm.pairwise.artefact import ArtefactStore
+from mast3r_sfm_dpp.synthetic import SyntheticConfig, make_scene
+
+SMALL = dict(width=128, height=96, n_images=6)
+FAST = AlignConfig(num_threads=1, niter2=100)
+
+
+def test_two_components_isolated_image_and_zero_match_pair(tmp_path):
+    scene = make_scene(SyntheticConfig(**SMALL, components=2, isolated_image=True, zero_match_pair=True,
+                                       preset="mild"))
+    store = ArtefactStore(tmp_path)
+    scene.write(store)
+    recon = align_scene(store, scene.images, config=FAST)
+    lonely = scene.names[-1]
+    assert recon.unregistered == {lonely: "in no evaluated pair"}
+    assert len(recon.components) == 2
+    groups = {tuple(sorted(n for n, g in zip(scene.names, scene.group) if g == k)) for k in (0, 1)}
+    assert {tuple(c.names) for c in recon.components} == groups
+    zero = set(scene.zero_match_pairs[0])
+    record = filter_graph(scene.artefacts, images=scene.names).record
+    assert [e.reason for e in record.edges if {e.image_i, e.image_j} == zero] == ["too few matches (0 < 16)"]
+    for comp in recon.components:
+        m = scene.evaluate(comp)
+        assert m["ate_rel"] < 0.05 and m["rre_max"] < 1.0  # each part matches its own ground truth
+        assert not any(set(e) == zero for e in comp.edges)  # the pair without matches is not used
+
+
+def test_doppelganger_edges_are_dropped_and_do_damage_when_kept():
+    cfg = dict(SMALL, n_images=8, preset="mild")
+    clean = make_scene(SyntheticConfig(**cfg))
+    fooled = make_scene(SyntheticConfig(**cfg, doppelgangers=2))
+    assert len(fooled.doppelganger_pairs) == 2
+    base = align_scene(clean.artefacts, clean.images, config=FAST)
+    filtered = align_scene(fooled.artefacts, fooled.images, tau=0.8, config=FAST)
+    assert [c.names for c in filtered.components] == [c.names for c in base.components]
+    for x, y in zip(filtered.components[0].images, base.components[0].images):
+        assert np.array_equal(x.cam2world, y.cam2world) and np.array_equal(x.K, y.K)
+    unfiltered = align_scene(fooled.artefacts, fooled.images, filter_enabled=False, config=FAST)
+    good, bad = clean.evaluate(base.components[0]), fooled.evaluate(unfiltered.components[0])
+    print(f"\ndoppelganger damage with the filter off: ATE_rel {good['ate_rel']:.3g} -> {bad['ate_rel']:.3g}, "
+          f"RRE max {good['rre_max']:.3g} -> {bad['rre_max']:.3g} deg")
+    assert bad["ate_rel"] > 10 * good["ate_rel"] and bad["rre_max"] > 5.0
+
+
+def test_outputs_are_consistent_with_the_cameras():
+    scene = make_scene(SyntheticConfig(**SMALL, preset="mild"))
+    comp = align_component(scene.artefacts, scene.images, FAST)
+    idx = scene.index(comp.names)
+    for im, k in zip(comp.images, idx):
+        meta = scene.images[im.name]
+        assert np.allclose(im.K_orig, meta.to_orig @ im.K) and im.orig_size == (256, 192)
+        assert im.depth.shape == (96, 128) and im.depth_conf.min() > 0
+        assert im.colors is meta.colors
+    s = scene.evaluate(comp)
+    assert s["depth"] < 0.03
+    # sparse points: seen where they were observed, coloured from the images
+    sp = comp.sparse
+    assert len(sp.xyz) == len(sp.observations) == len(sp.rgb) > 100
+    seen = {(o[0][0], o[0][1], o[0][2]) for o in sp.observations}
+    assert len(seen) == len(sp.observations)  # one point per matched image pixel
+    errs = []
+    for xyz, obs in zip(sp.xyz[:300], sp.observations[:300]):
+        i, x, y = obs[0]
+        im = comp.images[i]
+        cam = transform_points(np.linalg.inv(im.cam2world), xyz[None].astype(np.float64))[0]
+        errs.append(np.hypot(*(im.K[:2, :2] @ (cam[:2] / cam[2]) + im.K[:2, 2] - (x, y))))
+        assert len(obs) >= 2 and all(o[0] != i for o in obs[1:])
+        assert np.array_equal(sp.rgb[len(errs) - 1], im.colors[int(y), int(x)])
+    assert np.max(errs) < 1e-2  # lifted from the observing pixel
+
+
+def test_intrinsics_options():
+    scene = make_scene(SyntheticConfig(**SMALL, preset="mild"))
+    K_true = scene.K[0]
+    known = align_component(scene.artefacts, scene.images, AlignConfig(known_intrinsics=True, num_threads=1,
+                                                                       niter2=50))
+    assert all(np.array_equal(im.K, K_true) for im in known.images)
+    shared = align_component(scene.artefacts, scene.images, AlignConfig(shared_intrinsics=True, num_threads=1,
+                                                                        niter2=50))
+    focals = {im.K[0, 0] for im in shared.images}
+    assert len(focals) == 1 and abs(focals.pop() / K_true[0, 0] - 1) < 1e-3
+
+
+def test_disconnected_input_to_align_component_is_refused():
+    scene = make_scene(SyntheticConfig(**SMALL, components=2))
+    with pytest.raises(ValueError, match="do not connect"):
+        align_component(scene.artefacts, scene.images, FAST)
