@@ -31,6 +31,16 @@ PATCH = 16
 SFM_RATIOS = (Fraction(4, 3), Fraction(32, 21), Fraction(16, 9), Fraction(2, 1), Fraction(16, 5))
 """Landscape aspect ratios (W/H) of the MASt3R-SfM front-end; 512 x {384, 336, 288, 256, 160} at size 512."""
 
+MIN_SIZE, MAX_SIZE = 64, 2048
+"""Network long sides accepted (multiples of :data:`PATCH`; MASt3R checkpoints are trained at 512)."""
+
+MAX_ASPECT = 8.0
+"""Most elongated image accepted (long side / short side); beyond it the network input would be a
+sliver (or, at size 224, a huge resize)."""
+
+MAX_PIXELS = 100_000_000
+"""Largest decoded image accepted (W x H), checked from the file header before decoding."""
+
 FRONTENDS = ("loader", "sfm")
 """Names of the front-ends, as used by :class:`PreprocessConfig`."""
 
@@ -84,8 +94,10 @@ class PreprocessConfig:
     def __post_init__(self) -> None:
         if self.frontend not in FRONTENDS:
             raise UserError(f"unknown preprocessing front-end {self.frontend!r} (choose from {', '.join(FRONTENDS)})")
-        if self.size <= 0 or self.size % PATCH:
-            raise UserError(f"preprocessing size must be a positive multiple of {PATCH}, got {self.size}")
+        if isinstance(self.size, bool) or not isinstance(self.size, int) or not MIN_SIZE <= self.size <= MAX_SIZE \
+                or self.size % PATCH:
+            raise UserError(f"size (long side of the network image) must be a multiple of {PATCH} in "
+                            f"{MIN_SIZE}..{MAX_SIZE}, got {self.size!r}")
         if self.frontend == "sfm" and self.square_ok:
             raise UserError("square_ok only applies to the 'loader' front-end")
 
@@ -98,27 +110,72 @@ class PreprocessConfig:
         """Stable identifier of the preprocessing (part of artefact cache keys)."""
         return f"{self.frontend}-s{self.size}-sq{int(self.square_ok)}-exif{int(self.use_exif)}"
 
+    def check_size(self, width: int, height: int, source: str = "image") -> None:
+        """Raise :class:`UserError` (naming ``source`` and why) if a ``width`` x ``height`` image cannot be
+        prepared: more than :data:`MAX_PIXELS`, more elongated than :data:`MAX_ASPECT`, or a crop thinner
+        than one patch."""
+        long_side, short_side = max(width, height), min(width, height)
+        if short_side < 1 or width * height > MAX_PIXELS:
+            raise UserError(f"{source}: image of {width}x{height} pixels is outside 1..{MAX_PIXELS // 10**6} "
+                            f"megapixels")
+        if long_side / short_side > MAX_ASPECT:
+            raise UserError(f"{source}: image of {width}x{height} is too elongated (aspect ratio "
+                            f"{long_side / short_side:.1f}, at most {MAX_ASPECT:g})")
+        if self.frontend == "loader" and self.size != 224 and round(short_side * self.size / long_side) < PATCH:
+            raise UserError(f"{source}: image of {width}x{height} is too elongated for a {self.size} network input")
+
     def load(self, source: ImageSource) -> PreprocessedImage:
-        """Prepare one image with this configuration."""
+        """Prepare one image with this configuration (its size checked from the header before decoding)."""
+        self.check_size(*image_size(source), source=_source_name(source))
         if self.frontend == "loader":
             return load_image(source, self.size, square_ok=self.square_ok, exif=self.use_exif)
         return load_image_sfm(source, self.size, exif=self.use_exif)
 
 
 # ---------------------------------------------------------------------- shared pieces
+def image_size(source: ImageSource) -> tuple[int, int]:
+    """Stored ``(W, H)`` of an image, from the file header only (nothing is decoded)."""
+    if isinstance(source, Image.Image):
+        return source.size
+    try:
+        with Image.open(source) as image:
+            return image.size
+    except (OSError, SyntaxError, ValueError, Image.DecompressionBombError) as exc:
+        raise UserError(f"{os.fspath(source)}: cannot read image ({exc})") from None
+
+
+def to_rgb(image: Image.Image) -> Image.Image:
+    """8-bit RGB of any Pillow mode: 16-bit and 32-bit integer images (``I;16*``, ``I``) are scaled from
+    their bit depth to 8 bits, float images (``F``) from [0, 1] (or from their range when it exceeds
+    it), palettes with transparency go through RGBA; alpha is dropped (not composited)."""
+    if image.mode.startswith("I") or image.mode == "F":
+        values = np.asarray(image, dtype=np.float64)
+        if image.mode == "F":
+            lo, hi = (0.0, 1.0) if values.size == 0 or (values.min() >= 0 and values.max() <= 1) \
+                else (float(values.min()), float(values.max()))
+        else:
+            lo, hi = 0.0, 65535.0 if image.mode.startswith("I;16") or values.max(initial=0) <= 65535 \
+                else float(2**32 - 1)
+        scaled = np.clip(np.round((values - lo) * 255.0 / max(hi - lo, 1e-12)), 0, 255).astype(np.uint8)
+        return Image.fromarray(scaled, "L").convert("RGB")
+    if image.mode == "P" and "transparency" in image.info:
+        image = image.convert("RGBA")
+    return image.convert("RGB")
+
+
 def open_rgb(source: ImageSource, exif: bool) -> Image.Image:
     """Decode ``source`` (path or PIL image) to an RGB image; optionally apply its EXIF orientation.
 
-    Alpha is dropped (not composited), as Pillow's ``convert('RGB')`` and the official loaders do.
+    Alpha is dropped (not composited), as Pillow's ``convert('RGB')`` and the official loaders do; other
+    modes are converted by :func:`to_rgb` (a 16-bit image is scaled to 8 bits, not clipped to white).
     """
     if isinstance(source, Image.Image):
-        image = ImageOps.exif_transpose(source) if exif else source
-        return image.convert("RGB")
+        return to_rgb(ImageOps.exif_transpose(source) if exif else source)
     try:
         with Image.open(source) as image:
             if exif:
                 image = ImageOps.exif_transpose(image)
-            return image.convert("RGB")
+            return to_rgb(image)
     except (OSError, SyntaxError, ValueError, Image.DecompressionBombError) as exc:
         raise UserError(f"{os.fspath(source)}: cannot read image ({exc})") from None
 

@@ -94,15 +94,44 @@ def is_main_process(environ: Mapping[str, str] | None = None) -> bool:
     return rank_info(environ).is_main
 
 
+def available_devices() -> list[str]:
+    """The compute devices this machine offers, e.g. ``['cuda', 'cuda:0', 'cuda:1', 'cpu']``."""
+    found = []
+    if torch.cuda.is_available():
+        found += ["cuda", *(f"cuda:{k}" for k in range(torch.cuda.device_count()))]
+    mps = getattr(torch.backends, "mps", None)
+    if mps is not None and mps.is_available():
+        found.append("mps")
+    return found + ["cpu"]
+
+
+def resolve_device(device: str | None) -> torch.device:
+    """The device ``device`` names (``None``: the best available); every command resolves devices here.
+
+    Raises:
+        UserError: an unknown device name, or one this machine does not have (the available ones are listed).
+    """
+    if device is None:
+        return default_device()
+    available = available_devices()
+    try:
+        resolved = torch.device(device)
+    except (RuntimeError, TypeError):
+        resolved = None
+    if resolved is None or (str(resolved) not in available and resolved.type != "cpu"):
+        raise UserError(f"device {device!r} is not available on this machine; available: {', '.join(available)}")
+    return resolved
+
+
 def rank_device(device: str | None, info: RankInfo) -> torch.device:
     """The compute device of this rank: ``cuda`` (or auto on a CUDA machine) becomes ``cuda:LOCAL_RANK``.
 
     An explicit index (``cuda:1``) or another device type is used as given.
 
     Raises:
-        UserError: more local ranks than visible GPUs.
+        UserError: an unavailable device (:func:`resolve_device`), or more local ranks than visible GPUs.
     """
-    resolved = torch.device(device) if device is not None else default_device()
+    resolved = resolve_device(device)
     if resolved.type != "cuda" or resolved.index is not None or not info.is_distributed:
         return resolved
     count = torch.cuda.device_count()

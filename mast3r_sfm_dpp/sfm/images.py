@@ -14,6 +14,7 @@ from pathlib import Path
 from PIL import Image
 from tqdm import tqdm
 
+from backbone.preprocess import PreprocessConfig
 from mast3r_sfm_dpp.core.errors import UserError
 from mast3r_sfm_dpp.core.files import file_sha256
 
@@ -106,12 +107,28 @@ def discover_images(folder: str | os.PathLike, recursive: bool = False) -> list[
     return scan.images
 
 
-def check_image(path: str | os.PathLike) -> tuple[int, int]:
+def check_name(name: str) -> None:
+    """Raise :class:`UserError` if an image name cannot be written into a pairs file ('name1 name2' lines)."""
+    if not name.isprintable() or any(c.isspace() for c in name):
+        raise UserError(f"{name!r}: image name contains whitespace or control characters and cannot go into a "
+                        "pairs file ('name1 name2' per line); rename the file")
+
+
+def check_image(path: str | os.PathLike, preprocess: PreprocessConfig | None = None) -> tuple[int, int]:
     """Verify and fully decode one image; return its stored ``(W, H)``.
 
+    The size in the header is checked first (at most :data:`~backbone.preprocess.MAX_PIXELS`; with
+    ``preprocess``, one it can prepare), so an oversized or degenerate image is refused without decoding.
+
     Raises:
-        UserError: naming the file and the problem (unknown format, truncated or corrupt data).
+        UserError: naming the file and the problem (unknown format, truncated or corrupt data, size).
     """
+    try:
+        with Image.open(path) as im:
+            size = im.size
+    except Exception as exc:  # Pillow's decoders raise many types for corrupt data; any of them means unusable
+        raise UserError(f"{path}: unreadable image ({type(exc).__name__}: {exc})") from None
+    (preprocess or PreprocessConfig()).check_size(*size, source=str(path))
     try:
         with Image.open(path) as im:
             im.verify()
@@ -122,12 +139,13 @@ def check_image(path: str | os.PathLike) -> tuple[int, int]:
         raise UserError(f"{path}: unreadable image ({type(exc).__name__}: {exc})") from None
 
 
-def validate_images(files: list[ImageFile], on_error: str = "skip",
-                    min_images: int = 2) -> tuple[list[ImageFile], dict[str, str]]:
-    """Decode and hash every image.
+def validate_images(files: list[ImageFile], on_error: str = "skip", min_images: int = 2,
+                    preprocess: PreprocessConfig | None = None) -> tuple[list[ImageFile], dict[str, str]]:
+    """Check every name (:func:`check_name`), decode and hash every image.
 
     Args:
         files: from :func:`discover_images`.
+        preprocess: the preprocessing the images are for (images it cannot prepare are bad images).
         on_error: ``'skip'`` drops unreadable images (logged and returned), ``'fail'`` raises on the first.
         min_images: fewest valid images a run needs (default 2: one pair).
 
@@ -143,7 +161,8 @@ def validate_images(files: list[ImageFile], on_error: str = "skip",
     bad: dict[str, str] = {}
     for f in tqdm(files, desc="checking images", unit="img", disable=len(files) < 50):
         try:
-            size = check_image(f.path)
+            check_name(f.name)
+            size = check_image(f.path, preprocess)
         except UserError as exc:
             if on_error == "fail":
                 raise

@@ -23,6 +23,7 @@ scale: they are not placed relative to each other.
 from __future__ import annotations
 
 import re
+import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -147,3 +148,22 @@ class OutputLayout:
     def is_output_folder(self) -> bool:
         """Whether ``root`` looks like a ``run`` output folder (has components or a report)."""
         return self.components_dir.is_dir() or self.report_json.is_file()
+
+    def results(self) -> list[Path]:
+        """The files and folders a run derives from the artefacts (everything but config and artefacts)."""
+        return [self.scene_graph_json, self.scene_graph_csv, self.pairs, self.report_json, self.report_png,
+                self.viewer, self.components_dir, self.geo_eval.parent]
+
+    def remove_results(self) -> list[Path]:
+        """Delete :meth:`results` of an earlier run, so that a new run that fails cannot leave them looking
+        like its own; returns what was removed (the artefacts, the resume cache, are kept)."""
+        removed = []
+        for path in self.results():
+            if path.is_dir() and not path.is_symlink():
+                shutil.rmtree(path)
+            elif path.exists() or path.is_symlink():
+                path.unlink()
+            else:
+                continue
+            removed.append(path)
+        return removed

@@ -11,13 +11,14 @@ import json
 import logging
 import os
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 
 from backbone.preprocess import PreprocessConfig
 from heads.vote import DEFAULT_TAU
+from mast3r_sfm_dpp.core.checks import check_tau
 from mast3r_sfm_dpp.core.errors import NothingToDo, UserError
 from mast3r_sfm_dpp.core.files import atomic_write_bytes
 from mast3r_sfm_dpp.core.types import Reconstruction
@@ -71,6 +72,9 @@ class RunConfig:
     viewer: bool = True
     """Write viewer.html (needs plotly: pip install .[viz])."""
 
+    def __post_init__(self) -> None:
+        check_tau(self.tau)
+
     def to_dict(self) -> dict:
         return asdict(self)
 
@@ -97,7 +101,8 @@ def reconstruct(images: str | os.PathLike, out: str | os.PathLike, config: RunCo
     exports alone and returns the result, the other ranks return ``None``.
     """
     cfg = config or RunConfig()
-    cfg.pairwise.tau = cfg.tau
+    # without the filter every pair is used, so every pair needs its point maps and matches
+    cfg.pairwise = replace(cfg.pairwise, tau=cfg.tau, geometry=cfg.pairwise.geometry if cfg.filter_enabled else "all")
     layout = OutputLayout(Path(out))
     _prepare_output(layout, cfg)
     timings: dict[str, float] = {}
@@ -158,7 +163,7 @@ def _stop(layout: OutputLayout, graph: FilteredGraph, message: str) -> None:
 
 
 def _prepare_output(layout: OutputLayout, cfg: RunConfig) -> None:
-    """Create ``out`` (clear error if impossible) and save the resolved config."""
+    """Create ``out`` (clear error if impossible), remove an earlier run's results, save the resolved config."""
     try:
         layout.root.mkdir(parents=True, exist_ok=True)
         probe = layout.root / ".write_test"
@@ -166,6 +171,10 @@ def _prepare_output(layout: OutputLayout, cfg: RunConfig) -> None:
         probe.unlink()
     except OSError as exc:
         raise UserError(f"{layout.root}: output folder is not writable ({exc.strerror or exc})") from None
+    removed = layout.remove_results()
+    if removed:
+        log.info("removed the previous results in %s (%s); artefacts are kept", layout.root,
+                 ", ".join(p.name for p in removed))
     text = json.dumps(cfg.to_dict(), indent=2, default=str)
     atomic_write_bytes(layout.config, lambda f: f.write(text.encode()))
 
@@ -181,13 +190,17 @@ def _image_metas(pw) -> dict[str, ImageMeta]:
 
 
 def _nothing_kept_message(graph: FilteredGraph, cfg: RunConfig) -> str:
-    scores = np.array([e.score for e in graph.record.edges if e.score is not None], dtype=float)
+    edges = graph.record.edges
+    if not cfg.filter_enabled:  # tau played no part
+        return (f"no connected pair left ({len(edges)} pairs evaluated, doppelganger filter off): no pair has "
+                f"{cfg.min_matches} or more matches; check the images (scene graph record: scene_graph.json)")
+    scores = np.array([e.score for e in edges if e.score is not None], dtype=float)
     scores = scores[np.isfinite(scores)]
-    lines = [f"no connected pair left after filtering ({len(graph.record.edges)} pairs evaluated, tau={cfg.tau})."]
+    lines = [f"no connected pair left after filtering ({len(edges)} pairs evaluated, tau={cfg.tau:g})."]
     if len(scores):
         q = np.quantile(scores, [0, 0.25, 0.5, 0.75, 1])
         lines.append("pair scores: min %.3f, 25%% %.3f, median %.3f, 75%% %.3f, max %.3f" % tuple(q))
-        lines.append(f"{int((scores >= cfg.tau).sum())} pairs pass tau but may have too few matches "
-                     f"(min_matches={cfg.min_matches}). Lower --tau (higher = stricter) or check the images; "
-                     "the scene graph record is in scene_graph.json.")
+        lines.append(f"{int((scores >= cfg.tau).sum())} pair(s) pass tau but have fewer than {cfg.min_matches} "
+                     "matches. Lower --tau (higher = stricter) or check the images; the scene graph record is in "
+                     "scene_graph.json.")
     return "\n".join(lines)

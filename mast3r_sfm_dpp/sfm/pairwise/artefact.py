@@ -42,20 +42,26 @@ import hashlib
 import json
 import logging
 import os
-import zipfile
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from backbone.preprocess import MAX_SIZE
 from mast3r_sfm_dpp.core.files import atomic_write_bytes
+
+from .npz import HEADER_SLACK, NpzError, read_npz
 
 log = logging.getLogger(__name__)
 
 FORMAT_VERSION = 1
 GEOMETRY_KEYS = ("pts_ii", "conf_ii", "pts_jj", "conf_jj", "pts_ji", "conf_ji", "pts_ij", "conf_ij",
                  "xy_i", "xy_j", "match_conf")
+
+
+MAX_META_BYTES = 1 << 20
+"""Largest ``meta`` member accepted (a genuine one is about 1 KB)."""
 
 
 class ArtefactError(RuntimeError):
@@ -135,27 +141,85 @@ class PairArtefact:
 
     @classmethod
     def from_arrays(cls, arrays: dict[str, np.ndarray], source: str = "<memory>") -> "PairArtefact":
-        try:
-            meta = json.loads(str(arrays["meta"]))
-        except (KeyError, ValueError) as exc:
-            raise ArtefactError(f"{source}: no readable 'meta' record ({exc})") from None
-        if meta.get("format_version") != FORMAT_VERSION:
-            raise ArtefactError(f"{source}: format version {meta.get('format_version')} (expected {FORMAT_VERSION})")
+        """The artefact of :meth:`to_arrays` output, every field checked (:class:`ArtefactError` if not)."""
+        meta = read_meta(arrays.get("meta"), source)
+        shape_i, shape_j, stride = tuple(meta["shape_i"]), tuple(meta["shape_j"]), meta["partner_stride"]
+        probs = _check_probs(arrays.get("probs"), source)
         geometry = None
         if meta["has_geometry"]:
             missing = [k for k in GEOMETRY_KEYS if k not in arrays]
             if missing:
                 raise ArtefactError(f"{source}: geometry arrays missing: {missing}")
             geometry = {k: np.asarray(arrays[k]) for k in GEOMETRY_KEYS}
-            _check_shapes(geometry, tuple(meta["shape_i"]), tuple(meta["shape_j"]), meta["partner_stride"], source)
+            _check_geometry(geometry, shape_i, shape_j, stride, source)
         return cls(image_i=meta["image_i"], image_j=meta["image_j"], hash_i=meta["hash_i"], hash_j=meta["hash_j"],
-                   shape_i=tuple(meta["shape_i"]), shape_j=tuple(meta["shape_j"]),
-                   probs=np.asarray(arrays["probs"], dtype=np.float32), score=float(meta["score"]),
-                   branch=meta.get("branch", ""), geometry=geometry, partner_stride=int(meta["partner_stride"]),
+                   shape_i=shape_i, shape_j=shape_j, probs=probs, score=float(meta["score"]),
+                   branch=meta.get("branch", ""), geometry=geometry, partner_stride=stride,
                    producer=meta.get("producer", {}))
 
 
-def _check_shapes(g: dict[str, np.ndarray], shape_i: tuple, shape_j: tuple, s: int, source: str) -> None:
+_META_FIELDS: dict[str, tuple[type, ...]] = {
+    "format_version": (int,), "image_i": (str,), "image_j": (str,), "hash_i": (str,), "hash_j": (str,),
+    "shape_i": (list,), "shape_j": (list,), "score": (int, float), "has_geometry": (bool,),
+    "partner_stride": (int,),
+}
+"""Required keys of the ``meta`` record and their JSON types (``branch`` and ``producer`` are optional)."""
+
+
+def read_meta(value: Any, source: str) -> dict[str, Any]:
+    """The ``meta`` record of an artefact, with every key :meth:`PairArtefact.from_arrays` uses checked."""
+    if not isinstance(value, np.ndarray) or value.shape != () or value.dtype.kind != "U":
+        raise ArtefactError(f"{source}: no readable 'meta' record (expected a 0-d string array)")
+    try:
+        meta = json.loads(str(value))
+    except ValueError as exc:
+        raise ArtefactError(f"{source}: 'meta' is not JSON ({exc})") from None
+    if not isinstance(meta, dict):
+        raise ArtefactError(f"{source}: 'meta' is not a JSON object")
+    if meta.get("format_version") != FORMAT_VERSION:
+        raise ArtefactError(f"{source}: format version {meta.get('format_version')!r} (expected {FORMAT_VERSION})")
+    for key, types in _META_FIELDS.items():
+        if key not in meta:
+            raise ArtefactError(f"{source}: 'meta' lacks {key!r}")
+        value = meta[key]
+        if not isinstance(value, types) or (isinstance(value, bool) and bool not in types):
+            raise ArtefactError(f"{source}: 'meta' {key!r} is {value!r}, expected {' or '.join(t.__name__ for t in types)}")
+    for key in ("shape_i", "shape_j"):
+        shape = meta[key]
+        if len(shape) != 2 or not all(type(d) is int and 1 <= d <= MAX_SIZE for d in shape):
+            raise ArtefactError(f"{source}: 'meta' {key!r} is {shape!r}, expected [H, W] in 1..{MAX_SIZE}")
+    smallest = min(*meta["shape_i"], *meta["shape_j"])
+    if not 1 <= meta["partner_stride"] <= smallest:
+        raise ArtefactError(f"{source}: 'meta' partner_stride {meta['partner_stride']} not in 1..{smallest}")
+    if not isinstance(meta.get("branch", ""), str) or not isinstance(meta.get("producer", {}), dict):
+        raise ArtefactError(f"{source}: 'meta' branch must be a string and producer an object")
+    return meta
+
+
+def member_limits(meta: dict[str, Any]) -> dict[str, int]:
+    """Upper bound (bytes, 8 per element) of every array of an artefact with this ``meta``."""
+    (hi, wi), (hj, wj), s = meta["shape_i"], meta["shape_j"], meta["partner_stride"]
+    matches = min(hi * wi, hj * wj)
+    elements = {"probs": 4, "pts_ii": hi * wi * 3, "conf_ii": hi * wi, "pts_jj": hj * wj * 3, "conf_jj": hj * wj,
+                "pts_ji": (hj // s) * (wj // s) * 3, "conf_ji": (hj // s) * (wj // s),
+                "pts_ij": (hi // s) * (wi // s) * 3, "conf_ij": (hi // s) * (wi // s),
+                "xy_i": 2 * matches, "xy_j": 2 * matches, "match_conf": matches}
+    return {name: 8 * n + HEADER_SLACK for name, n in elements.items()}
+
+
+def _check_probs(probs: Any, source: str) -> np.ndarray:
+    """(4,) probabilities in [0, 1], or all NaN (a producer without classifier)."""
+    if not isinstance(probs, np.ndarray) or probs.shape != (4,) or probs.dtype.kind != "f":
+        raise ArtefactError(f"{source}: 'probs' must be 4 floats, got "
+                            f"{getattr(probs, 'shape', None)} {getattr(probs, 'dtype', type(probs).__name__)}")
+    probs = probs.astype(np.float32)
+    if not (np.isnan(probs).all() or ((probs >= 0) & (probs <= 1)).all()):
+        raise ArtefactError(f"{source}: 'probs' {probs.tolist()} are not probabilities in [0, 1]")
+    return probs
+
+
+def _check_geometry(g: dict[str, np.ndarray], shape_i: tuple, shape_j: tuple, s: int, source: str) -> None:
+    """Shapes, dtypes and value ranges of the geometry arrays."""
     expected = {
         "pts_ii": shape_i + (3,), "conf_ii": shape_i, "pts_jj": shape_j + (3,), "conf_jj": shape_j,
         "pts_ji": (shape_j[0] // s, shape_j[1] // s, 3), "conf_ji": (shape_j[0] // s, shape_j[1] // s),
@@ -164,9 +228,23 @@ def _check_shapes(g: dict[str, np.ndarray], shape_i: tuple, shape_j: tuple, s: i
     for key, shape in expected.items():
         if tuple(g[key].shape) != shape:
             raise ArtefactError(f"{source}: {key} has shape {tuple(g[key].shape)}, expected {shape}")
+        if g[key].dtype not in (np.float16, np.float32):
+            raise ArtefactError(f"{source}: {key} has dtype {g[key].dtype}, expected float16 or float32")
+        values = g[key]
+        if not (np.isfinite(values).all() if key.startswith("pts") else (values >= 1).all()):
+            raise ArtefactError(f"{source}: {key} has values that cannot be there "
+                                f"({'non-finite points' if key.startswith('pts') else 'confidence < 1 or NaN'})")
     m = len(g["xy_i"])
     if g["xy_i"].shape != (m, 2) or g["xy_j"].shape != (m, 2) or g["match_conf"].shape != (m,):
         raise ArtefactError(f"{source}: inconsistent match arrays")
+    if g["xy_i"].dtype.kind not in "iu" or g["xy_j"].dtype.kind not in "iu" or g["match_conf"].dtype.kind != "f":
+        raise ArtefactError(f"{source}: matches must be integer pixels with float confidences")
+    for key, (h, w) in (("xy_i", shape_i), ("xy_j", shape_j)):
+        xy = g[key]
+        if m and not ((xy >= 0).all() and (xy[:, 0] < w).all() and (xy[:, 1] < h).all()):
+            raise ArtefactError(f"{source}: {key} has pixels outside the {w}x{h} image")
+    if not np.isfinite(g["match_conf"]).all():
+        raise ArtefactError(f"{source}: match_conf has non-finite values")
 
 
 class ArtefactStore:
@@ -188,16 +266,21 @@ class ArtefactStore:
         return path
 
     def load(self, key: str) -> PairArtefact:
-        """Load one artefact; raises :class:`ArtefactError` if it is corrupt or stale."""
+        """Load one artefact; raises :class:`ArtefactError` if it is corrupt, stale or implausible.
+
+        Member sizes are checked against the shapes of the ``meta`` record before any array is read,
+        so a damaged or hostile file costs no more memory than a genuine one.
+        """
         path = self.path(key)
+        if not path.is_file():
+            raise FileNotFoundError(path)
         try:
-            with np.load(path, allow_pickle=False) as npz:
-                arrays = {k: npz[k] for k in npz.files}
-        except FileNotFoundError:
-            raise
-        except (OSError, ValueError, zipfile.BadZipFile, EOFError, KeyError) as exc:
-            raise ArtefactError(f"{path}: unreadable ({type(exc).__name__}: {exc})") from None
-        return PairArtefact.from_arrays(arrays, source=str(path))
+            head = read_npz(path, lambda name: MAX_META_BYTES, names=["meta"])
+            limits = member_limits(read_meta(head.get("meta"), str(path)))
+            arrays = read_npz(path, lambda name: limits[name], names=list(limits))
+        except NpzError as exc:
+            raise ArtefactError(f"{path}: {exc}") from None
+        return PairArtefact.from_arrays({**head, **arrays}, source=str(path))
 
     def load_valid(self, key: str, hash_i: str, hash_j: str, need_geometry: bool) -> PairArtefact | None:
         """The artefact for (i, j) oriented as asked, or ``None`` if it must be (re)computed.

@@ -118,9 +118,11 @@ class PreparedImages(Sequence):
         return self._cache[i]
 
 
-def collect_images(folder: str | os.PathLike, on_error: str = "skip",
-                   session: Session | None = None) -> tuple[list[ImageFile], dict[str, str]]:
+def collect_images(folder: str | os.PathLike, on_error: str = "skip", session: Session | None = None,
+                   preprocess: PreprocessConfig | None = None) -> tuple[list[ImageFile], dict[str, str]]:
     """Valid images of a folder and the files skipped (with reasons); validation split across ranks.
+
+    ``preprocess``: images it cannot prepare (too elongated, too large) are skipped like unreadable ones.
 
     Raises:
         UserError: see :func:`~mast3r_sfm_dpp.sfm.images.validate_images`.
@@ -132,7 +134,7 @@ def collect_images(folder: str | os.PathLike, on_error: str = "skip",
 
     def check(indices: list[int]) -> list[ImageFile | str]:
         files = [scan.images[k] for k in indices]
-        good, bad = validate_images(files, on_error=on_error, min_images=0)
+        good, bad = validate_images(files, on_error=on_error, min_images=0, preprocess=preprocess)
         by_name = {f.name: f for f in good}
         return [by_name.get(f.name) or bad[f.name] for f in files]
 
@@ -143,7 +145,7 @@ def collect_images(folder: str | os.PathLike, on_error: str = "skip",
     skipped.update({f.name: c for f, c in zip(scan.images, checked) if isinstance(c, str)})
     if len(files) < MIN_IMAGES:
         raise UserError(f"{folder}: {len(files)} valid image(s) of {len(scan.images)} "
-                        f"({len(scan.images) - len(files)} unreadable); at least {MIN_IMAGES} needed")
+                        f"({len(scan.images) - len(files)} unusable); at least {MIN_IMAGES} needed")
     return files, skipped
 
 
@@ -157,7 +159,7 @@ def run_pairwise_job(job: PairwiseJob) -> PairwiseOutput | None:
 
 
 def _run(job: PairwiseJob, session: Session) -> PairwiseOutput | None:
-    files, skipped = collect_images(job.images, job.on_bad_image, session)
+    files, skipped = collect_images(job.images, job.on_bad_image, session, job.preprocess)
     if job.pairs_file is None:
         parse_graph(job.graph or default_graph(len(files)))  # a bad string fails before the network loads
     model, wid = _load_network(job.weights, session)

@@ -12,7 +12,7 @@ from __future__ import annotations
 import hashlib
 import logging
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
 import torch
@@ -22,7 +22,10 @@ from backbone.inference import PairInference, PairResult
 from backbone.model import MASt3R
 from backbone.preprocess import PreprocessConfig, PreprocessedImage
 from heads.vote import DEFAULT_TAU, softmax_probs, vote_many
+from mast3r_sfm_dpp.core.checks import check_batch_size, check_tau
+from mast3r_sfm_dpp.core.errors import UserError
 from mast3r_sfm_dpp.core.files import file_sha256
+from mast3r_sfm_dpp.distributed import resolve_device
 from mast3r_sfm_dpp.sfm.images import ImageFile
 
 from .artefact import FORMAT_VERSION, ArtefactStore, PairArtefact, pair_key
@@ -66,6 +69,9 @@ class PairwiseConfig:
             raise ValueError(f"geometry must be one of {GEOMETRY_POLICIES}, got {self.geometry!r}")
         if self.precision not in ("float16", "float32"):
             raise ValueError(f"precision must be 'float16' or 'float32', got {self.precision!r}")
+        check_tau(self.tau)
+        check_batch_size(self.batch_size)
+        resolve_device(self.device)
 
     def producer_id(self, weights_id: str, preprocess: PreprocessConfig) -> str:
         """Everything an artefact's content depends on besides the two images."""
@@ -118,6 +124,8 @@ def run_pairwise(images: Sequence[ImageFile], pairs: Sequence[tuple[int, int]], 
     for k, (i, j) in enumerate(pairs):
         art = store.load_valid(pair_key(hashes[i], hashes[j], producer), hashes[i], hashes[j], need_geometry=False)
         if art is not None and _geometry_ok(art, config):
+            # content-keyed: identical images share files, so the names are those of the request
+            art = replace(art, image_i=images[i].name, image_j=images[j].name)
             art.score, art.branch = (v.item() for v in pair_score(art.probs, config.vote))
             results[k] = art
         else:
@@ -179,6 +187,10 @@ def _artefact(res: PairResult, shapes: tuple[tuple[int, int], tuple[int, int]], 
               hashes: Sequence[str], producer: str, weights_id: str, preprocess: PreprocessConfig,
               config: PairwiseConfig) -> PairArtefact:
     probs = _probs(res.logits)
+    if res.logits is not None and not np.isfinite(probs).all():
+        raise UserError(f"the network's classifier output for {images[res.i].name} / {images[res.j].name} is not "
+                        f"finite (weights {weights_id[:12]}): damaged weights"
+                        + (f" or {config.autocast} overflow (run without autocast)" if config.autocast else ""))
     if res.logits is None:
         score, branch = np.float32(np.nan), ""
     else:

@@ -1,0 +1,31 @@
+"""Checks of option values shared by the config dataclasses (called from their ``__post_init__``).
+
+Each raises :class:`~mast3r_sfm_dpp.core.errors.UserError` with the option's meaning and the value,
+so the command line, the library and saved configs are refused with the same message.
+"""
+from __future__ import annotations
+
+import math
+from typing import Any
+
+from mast3r_sfm_dpp.core.errors import UserError
+
+MAX_BATCH_SIZE = 1024
+"""Largest batch size accepted (pairs or images per network call)."""
+
+
+def check_tau(tau: Any) -> None:
+    """``tau`` is a finite number in [0, 1] (a pair is kept iff its score >= tau)."""
+    if isinstance(tau, bool) or not isinstance(tau, (int, float)) or not math.isfinite(tau) or not 0 <= tau <= 1:
+        raise UserError(f"tau (keep a pair iff its score >= tau) must be a finite number in [0, 1], got {tau!r}")
+
+
+def check_int(name: str, meaning: str, value: Any, low: int, high: int) -> None:
+    """``value`` is an integer in ``low..high``; ``name`` and ``meaning`` say which option it is."""
+    if isinstance(value, bool) or not isinstance(value, int) or not low <= value <= high:
+        raise UserError(f"{name} ({meaning}) must be an integer in {low}..{high}, got {value!r}")
+
+
+def check_batch_size(value: Any) -> None:
+    """A batch size in ``1..MAX_BATCH_SIZE``."""
+    check_int("batch_size", "pairs or images per network call", value, 1, MAX_BATCH_SIZE)

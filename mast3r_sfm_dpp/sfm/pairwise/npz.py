@@ -1,0 +1,72 @@
+"""Reading untrusted ``.npz`` files with bounded memory: sizes are checked before any array is allocated.
+
+``np.load`` allocates an array from the shape in each member's header and believes the zip directory's
+sizes; a small, well-formed file can therefore ask for gigabytes. :func:`read_npz` instead checks every
+member's declared size against a caller-given limit, reads each ``.npy`` header alone, checks that the
+shape and dtype account exactly for the member's size (no object arrays, no pickles), and only then
+reads the data.
+"""
+from __future__ import annotations
+
+import os
+import zipfile
+from collections.abc import Callable
+
+import numpy as np
+
+HEADER_SLACK = 4096
+"""Bytes allowed for a member's ``.npy`` header beyond its data."""
+
+
+class NpzError(ValueError):
+    """An ``.npz`` file that is not a plain, consistent archive of arrays within the given limits."""
+
+
+def read_npz(path: str | os.PathLike, max_bytes: Callable[[str], int],
+             names: list[str] | None = None) -> dict[str, np.ndarray]:
+    """The arrays ``names`` (default: all) of ``path``, each refused if larger than ``max_bytes(name)``.
+
+    Raises:
+        NpzError: unreadable archive, a member over its limit, or a header inconsistent with its size.
+    """
+    try:
+        with zipfile.ZipFile(path) as zf:
+            infos = {_array_name(info.filename): info for info in zf.infolist()}
+            out = {}
+            for name in infos if names is None else [n for n in names if n in infos]:
+                info = infos[name]
+                limit = max_bytes(name)
+                if info.file_size > limit:
+                    raise NpzError(f"member {name!r} declares {info.file_size} bytes, more than the "
+                                   f"{limit} its shape allows")
+                with zf.open(info) as f:
+                    _check_header(f, name, info.file_size)
+                with zf.open(info) as f:
+                    out[name] = np.lib.format.read_array(f, allow_pickle=False)
+            return out
+    except NpzError:
+        raise
+    except (zipfile.BadZipFile, OSError, EOFError, ValueError, KeyError) as exc:
+        raise NpzError(f"unreadable ({type(exc).__name__}: {exc})") from None
+
+
+def _array_name(filename: str) -> str:
+    return filename[:-4] if filename.endswith(".npy") else filename
+
+
+def _check_header(f, name: str, size: int) -> None:
+    """The ``.npy`` header of a member: plain dtype, and shape x itemsize equal to the data after it."""
+    version = np.lib.format.read_magic(f)
+    if version == (1, 0):
+        shape, _, dtype = np.lib.format.read_array_header_1_0(f)
+    elif version == (2, 0):
+        shape, _, dtype = np.lib.format.read_array_header_2_0(f)
+    else:
+        raise NpzError(f"member {name!r}: unsupported npy version {version}")
+    if dtype.hasobject:
+        raise NpzError(f"member {name!r}: object arrays are not accepted")
+    data = int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
+    header = f.tell()
+    if header > HEADER_SLACK or header + data != size:
+        raise NpzError(f"member {name!r}: header says {shape} {dtype} ({data} bytes) but the member holds "
+                       f"{size - header} bytes of data")
