@@ -115,18 +115,21 @@ def _check_format(path: Path) -> bool:
 
 
 def _load_error(path: Path, exc: Exception) -> CheckpointError:
+    """What went wrong, in our words: torch's own text advises ``weights_only=False``, which we never do."""
     text = str(exc)
-    refused = re.search(r"Unsupported global: GLOBAL ([\w.]+)", text)
+    refused = re.search(r"unsupported global(?::? GLOBAL)? ([\w.]+)", text, re.IGNORECASE)
     if refused:
         return CheckpointError(
-            f"{path}: refused to unpickle the global {refused.group(1)!r}, which is not on the allow-list "
-            f"of safe types; nothing from the file was executed. Only trusted files can contain such objects: "
-            f"re-save the weights as a plain state dict (or the official layout) to load them here."
+            f"{path}: refused: the file contains code or objects (the global {refused.group(1)!r}) that are not "
+            f"on the allow-list of safe types, and loading it would run them; nothing from the file was executed. "
+            f"Only trusted files can contain such objects: re-save the weights as a plain state dict (or the "
+            f"official layout) to load them here."
         )
     detail = re.search(r"WeightsUnpickler error:\s*([^\n]+)", text)
-    if detail:
-        return CheckpointError(f"{path}: the file needs unpickling steps outside the safe subset "
-                               f"({detail.group(1)}); nothing from the file was executed")
+    if detail or "Weights only load failed" in text:
+        why = detail.group(1) if detail else "it needs objects outside the safe subset"
+        return CheckpointError(f"{path}: refused: the file needs unpickling steps outside the safe subset "
+                               f"({why}); nothing from the file was executed")
     return CheckpointError(f"{path}: not a readable PyTorch checkpoint (truncated or damaged?): "
                            f"{type(exc).__name__}: {(text.splitlines() or [''])[0]}")
 

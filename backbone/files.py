@@ -22,7 +22,11 @@ def file_sha256(path: str | os.PathLike, chunk: int = 1 << 20) -> str:
 
 
 def atomic_write_bytes(path: Path, write) -> None:
-    """Call ``write(fileobj)`` on a temporary file next to ``path`` and rename it into place."""
+    """Call ``write(fileobj)`` on a temporary file next to ``path`` and rename it into place.
+
+    On any error the temporary file is removed (no partial file); an OS error without a file name (a full
+    disk) is raised again naming ``path``.
+    """
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
@@ -32,11 +36,13 @@ def atomic_write_bytes(path: Path, write) -> None:
             os.fsync(f.fileno())
         os.chmod(tmp, 0o666 & ~_umask())  # mkstemp creates 0600; outputs get the usual permissions
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as exc:
         try:
             os.unlink(tmp)
         except FileNotFoundError:
             pass
+        if isinstance(exc, OSError) and exc.filename is None and exc.errno:  # e.g. ENOSPC: say which file
+            raise OSError(exc.errno, exc.strerror, str(path)) from exc
         raise
 
 

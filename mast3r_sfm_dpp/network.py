@@ -1,9 +1,11 @@
 """Loading the network for the pipeline: weights by name or path, and a content id for cache keys."""
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 import os
+import zipfile
 from pathlib import Path
 
 from backbone.checkpoint import load_model
@@ -18,26 +20,42 @@ DEFAULT_WEIGHTS = "dgpp"
 
 
 def weights_id(path: str | os.PathLike) -> str:
-    """SHA-256 of a weights file, remembered per (path, size, mtime) in the cache folder.
+    """SHA-256 of a weights file's content, remembered per content fingerprint in the cache folder.
 
-    Hashing a 2.9 GB checkpoint takes seconds; the id keys every pair artefact, so changing the
-    weights can never reuse stale predictions.
+    Hashing a 2.9 GB checkpoint takes seconds; the id keys every pair artefact, so changing the weights
+    can never reuse stale predictions. The memo is keyed by :func:`content_fingerprint` (never by path or
+    timestamp): a retrained checkpoint copied over the old one with its timestamp kept gets a new id.
     """
     path = Path(path).resolve()
-    st = path.stat()
+    fingerprint = content_fingerprint(path)
+    if fingerprint is None:
+        return file_sha256(path)
     memo = default_cache_dir() / "weights_ids.json"
-    key = f"{path}|{st.st_size}|{st.st_mtime_ns}"
     try:
         known = json.loads(memo.read_text())
     except (OSError, ValueError):
         known = {}
-    if key not in known:
-        known[key] = file_sha256(path)
+    if not isinstance(known, dict) or not isinstance(known.get(fingerprint), str):
+        known = known if isinstance(known, dict) else {}
+        known[fingerprint] = file_sha256(path)
         try:
             atomic_write_bytes(memo, lambda f: f.write(json.dumps(known, indent=1).encode()))
         except OSError as exc:  # a read-only cache only costs the hash next time
             log.debug("could not remember the weights id: %s", exc)
-    return known[key]
+    return known[fingerprint]
+
+
+def content_fingerprint(path: Path) -> str | None:
+    """A cheap digest of a zip checkpoint's content: every member's name, size and CRC-32 (from the zip
+    directory, which ``torch.save`` writes from the data), plus the file size. ``None`` for other files
+    (the legacy pickle format), which are then hashed in full every time."""
+    try:
+        with zipfile.ZipFile(path) as zf:
+            members = sorted((i.filename, i.file_size, i.CRC) for i in zf.infolist())
+    except (zipfile.BadZipFile, OSError):
+        return None
+    digest = hashlib.sha256(repr((path.stat().st_size, members)).encode()).hexdigest()
+    return f"zip-crc:{digest}"
 
 
 def load_network(weights: str | os.PathLike = DEFAULT_WEIGHTS, require_dg_heads: bool = True,

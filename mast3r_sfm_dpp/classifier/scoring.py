@@ -9,6 +9,7 @@ from __future__ import annotations
 import csv
 import io
 import logging
+import math
 import os
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -21,6 +22,7 @@ from backbone.inference import PairInference
 from backbone.model import MASt3R
 from backbone.preprocess import PreprocessConfig, PreprocessedImage
 from heads.vote import DEFAULT_TAU, keep, softmax_probs, vote_many
+from mast3r_sfm_dpp.core.checks import check_batch_size, check_tau
 from mast3r_sfm_dpp.core.errors import UserError
 from mast3r_sfm_dpp.core.files import atomic_write_bytes
 from mast3r_sfm_dpp.sfm.pairwise.stage import VOTE_RULES, autocast_dtype
@@ -63,6 +65,8 @@ def score_pairs(images: Sequence[str | os.PathLike | PreprocessedImage], pairs: 
     """
     if vote not in VOTE_RULES:
         raise UserError(f"vote must be one of {VOTE_RULES}, got {vote!r}")
+    check_tau(tau)
+    check_batch_size(batch_size)
     if not pairs:
         raise UserError("the pair list is empty: nothing to score")
     if not model.has_dg_heads:
@@ -78,6 +82,12 @@ def score_pairs(images: Sequence[str | os.PathLike | PreprocessedImage], pairs: 
         logits[(res.i, res.j)] = res.logits.numpy()
     stacked = np.stack([logits[tuple(p)] for p in pairs])  # (P, 2 orders, 2 heads, 2)
     softmax = softmax_probs(stacked).reshape(len(pairs), 4, 2)
+    broken = np.flatnonzero(~np.isfinite(softmax).all(axis=(1, 2)))
+    if len(broken):
+        i, j = pairs[broken[0]]
+        raise UserError(f"the classifier output is not finite for {len(broken)} of {len(pairs)} pairs (e.g. "
+                        f"{names[i]} / {names[j]}): damaged weights" + (f" or {autocast} overflow (run without "
+                        "autocast)" if autocast else "") + "; no scores written")
     used = softmax if vote == "four" else softmax[:, :2]
     score, branch, pos, neg = vote_many(used)
     return [PairScore(names[i], names[j], softmax[k, :, 1], float(score[k]), str(branch[k]), int(pos[k]),
@@ -100,18 +110,44 @@ def write_scores_csv(path: str | os.PathLike, scores: Sequence[PairScore]) -> No
 
 
 def read_scores_csv(path: str | os.PathLike) -> dict[frozenset, float]:
-    """Scores by unordered pair of names from a CSV with at least ``image1,image2,score`` columns."""
+    """Scores by unordered pair of names from a CSV with at least ``image1,image2,score`` columns.
+
+    Raises:
+        UserError: naming the file and line of anything that is not a plain scores table: binary data,
+        a missing column, a short row, a score that is not a number in [0, 1], or one pair listed twice
+        with different scores.
+    """
+    out: dict[frozenset, float] = {}
+    line_of: dict[frozenset, int] = {}
     try:
-        with open(path, newline="") as f:
-            rows = list(csv.DictReader(f))
+        with open(path, newline="", encoding="utf-8") as f:
+            reader = csv.DictReader(f)
+            if reader.fieldnames is not None and not {"image1", "image2", "score"} <= set(reader.fieldnames):
+                raise UserError(f"{path}:1: a scores CSV needs the columns image1, image2, score "
+                                f"(found {', '.join(reader.fieldnames)})")
+            for row in reader:
+                line = reader.line_num
+                key, score = _score_row(row, f"{path}:{line}")
+                if key in out and out[key] != score:
+                    raise UserError(f"{path}:{line}: pair {' / '.join(sorted(key))} has score {score:g} here but "
+                                    f"{out[key]:g} on line {line_of[key]}")
+                out[key], line_of[key] = score, line
     except OSError as exc:
-        raise UserError(f"{path}: cannot read scores ({exc.strerror})") from None
-    if rows and not {"image1", "image2", "score"} <= set(rows[0]):
-        raise UserError(f"{path}: a scores CSV needs the columns image1, image2, score")
-    out = {}
-    for n, row in enumerate(rows, start=2):
-        try:
-            out[frozenset((row["image1"], row["image2"]))] = float(row["score"])
-        except ValueError:
-            raise UserError(f"{path}:{n}: score {row['score']!r} is not a number") from None
+        raise UserError(f"{path}: cannot read scores ({exc.strerror or exc})") from None
+    except (UnicodeDecodeError, csv.Error) as exc:
+        raise UserError(f"{path}: not a text CSV file ({type(exc).__name__}: {exc})") from None
     return out
+
+
+def _score_row(row: dict, where: str) -> tuple[frozenset, float]:
+    """The unordered pair and score of one CSV row (``where`` = 'file:line' for the messages)."""
+    values = [row.get(k) for k in ("image1", "image2", "score")]
+    if any(v is None or not v.strip() for v in values):
+        raise UserError(f"{where}: row too short or empty field (image1, image2 and score are needed)")
+    try:
+        score = float(values[2])
+    except ValueError:
+        raise UserError(f"{where}: score {values[2]!r} is not a number") from None
+    if not math.isfinite(score) or not 0 <= score <= 1:
+        raise UserError(f"{where}: score {values[2]!r} is not in [0, 1]")
+    return frozenset(values[:2]), score

@@ -10,6 +10,7 @@ import importlib
 import logging
 import sys
 
+from mast3r_sfm_dpp.cli.outputs import check_outputs
 from mast3r_sfm_dpp.core import __version__
 from mast3r_sfm_dpp.core.errors import UserError
 
@@ -81,13 +82,24 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     configure_logging(args.verbose, args.quiet)
     try:
+        check_outputs(args.command, args)
         return int(args._run(args) or 0)
     except UserError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return exc.exit_code
+    except OSError as exc:  # disk full, permissions, ...: what and where, not a traceback
+        print(f"error: {os_error_message(exc)}", file=sys.stderr)
+        return UserError.exit_code
     except KeyboardInterrupt:
         print("interrupted; finished work is kept on disk and a rerun resumes", file=sys.stderr)
         return 130
+
+
+def os_error_message(exc: OSError) -> str:
+    """One line for an operating-system error: the file, the system's reason, and nothing was left half-written."""
+    where = " -> ".join(str(f) for f in (exc.filename, exc.filename2) if f is not None) or "a file"
+    return (f"{where}: {exc.strerror or exc} (errno {exc.errno}); files are written atomically, so no partial "
+            "file was left; free space or fix permissions and rerun to resume" if exc.errno else f"{where}: {exc}")
 
 
 if __name__ == "__main__":

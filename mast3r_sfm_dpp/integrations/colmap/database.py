@@ -4,9 +4,10 @@ from __future__ import annotations
 import logging
 import os
 import shutil
+import sqlite3
 import tempfile
 from collections.abc import Iterable, Iterator
-from contextlib import contextmanager
+from contextlib import closing, contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -99,13 +100,32 @@ def scratch_copy(database: str | os.PathLike) -> Iterator[Path]:
         yield copy
 
 
+COLMAP_TABLES = ("cameras", "images", "matches", "two_view_geometries")
+"""Tables every COLMAP database has (pycolmap would silently create them in a file that lacks them)."""
+
+
+def _check_tables(path: Path, source: Path) -> None:
+    """Raise :class:`UserError` naming ``source`` unless ``path`` is an SQLite file with the COLMAP tables."""
+    try:
+        with closing(sqlite3.connect(f"{path.absolute().as_uri()}?mode=ro", uri=True)) as con:
+            tables = {row[0] for row in con.execute("SELECT name FROM sqlite_master WHERE type='table'")}
+    except sqlite3.Error as exc:
+        raise UserError(f"{source}: not a readable COLMAP database (SQLite: {exc})") from None
+    missing = [t for t in COLMAP_TABLES if t not in tables]
+    if missing:
+        raise UserError(f"{source}: not a readable COLMAP database (no table {', '.join(missing)}; tables: "
+                        f"{', '.join(sorted(tables)) or 'none'})")
+
+
 @contextmanager
-def _open(path: Path):
+def _open(path: Path, source: Path):
+    """pycolmap's database ``path`` (a copy of ``source``, which the messages name)."""
     pycolmap = require_pycolmap()
+    _check_tables(path, source)
     try:
         db = pycolmap.Database.open(str(path))
     except Exception as exc:  # pycolmap raises plain RuntimeErrors for files that are not databases
-        raise UserError(f"{path}: not a readable COLMAP database ({exc})") from None
+        raise UserError(f"{source}: not a readable COLMAP database ({exc})") from None
     try:
         yield db
     finally:
@@ -130,7 +150,7 @@ def _read_open(db) -> DatabaseContents:
 
 def read_database(database: str | os.PathLike) -> DatabaseContents:
     """Image names and verified pairs of a COLMAP database (read from a scratch copy)."""
-    with scratch_copy(database) as copy, _open(copy) as db:
+    with scratch_copy(database) as copy, _open(copy, Path(database)) as db:
         return _read_open(db)
 
 
@@ -160,7 +180,7 @@ def filter_database(database: str | os.PathLike, out: str | os.PathLike, drop: I
     try:
         copy_database(database, tmp)
         shutil.copymode(database, tmp)  # mkstemp made it private
-        with _open(tmp) as db:
+        with _open(tmp, database) as db:
             contents = _read_open(db)
             dropped = [p for p in contents.pairs if p.key in drop]
             with pycolmap.DatabaseTransaction(db):
