@@ -38,8 +38,15 @@ def _available_commands(only: str | None = None) -> dict[str, object]:
     return {name: importlib.import_module(f"mast3r_sfm_dpp.cli.{COMMANDS[name]}") for name in names}
 
 
+class OneLineErrors(argparse.ArgumentParser):
+    """An argument parser whose errors are one line on stderr (exit code 2), like every other user error."""
+
+    def error(self, message: str):
+        self.exit(2, f"error: {self.prog}: {message} (see --help)\n")
+
+
 def build_parser(only: str | None = None) -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = OneLineErrors(
         prog="python -m mast3r_sfm_dpp",
         description="Doppelganger-robust 3D reconstruction: MASt3R-SfM with the Doppelgangers++ edge filter. "
         "A pair is kept iff its score >= tau (higher tau = stricter).",

@@ -20,6 +20,7 @@ from mast3r_sfm_dpp.cli.common import (
     add_weights_option,
     preprocess_from_args,
 )
+from mast3r_sfm_dpp.core.checks import check_min_matches
 from mast3r_sfm_dpp.distributed import DEFAULT_TIMEOUT_S
 from mast3r_sfm_dpp.sfm.filter import DEFAULT_MIN_MATCHES, write_scene_graph
 from mast3r_sfm_dpp.sfm.pairwise.job import (
@@ -64,6 +65,7 @@ def job_from_args(args: argparse.Namespace) -> PairwiseJob:
 
 
 def run(args: argparse.Namespace) -> int:
+    check_min_matches(args.min_matches)
     output = run_pairwise_job(job_from_args(args))
     if output is None:  # a rank other than 0 under torchrun: rank 0 writes the outputs
         return 0
@@ -72,5 +74,5 @@ def run(args: argparse.Namespace) -> int:
     sizes = ", ".join(str(len(c)) for c in graph.components) or "none"
     print(f"{len(output.images)} images, {len(output.pairs)} pairs ({output.graph}): {s.computed} computed, "
           f"{s.loaded} already on disk, {s.with_geometry} new with geometry; {sum(graph.kept)} kept at "
-          f"tau={args.tau:g}; components: {sizes}; {len(graph.isolated)} isolated; outputs in {args.out}")
+          f"tau={args.tau:g}; {len(graph.components)} component(s) ({sizes} images); {len(graph.isolated)} isolated; outputs in {args.out}")
     return 0

@@ -26,6 +26,23 @@ def check_int(name: str, meaning: str, value: Any, low: int, high: int) -> None:
         raise UserError(f"{name} ({meaning}) must be an integer in {low}..{high}, got {value!r}")
 
 
+def check_finite(name: str, meaning: str, value: Any, low: float = -math.inf, high: float = math.inf) -> None:
+    """``value`` is a finite number in ``[low, high]``."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) \
+            or not low <= value <= high:
+        bounds = "" if (low, high) == (-math.inf, math.inf) else f" in [{low:g}, {high:g}]"
+        raise UserError(f"{name} ({meaning}) must be a finite number{bounds}, got {value!r}")
+
+
+MAX_MIN_MATCHES = 10**9
+"""Largest ``min_matches`` accepted (any count of matches a pair can have)."""
+
+
+def check_min_matches(value: Any) -> None:
+    """A minimum number of matches per kept pair (``0..MAX_MIN_MATCHES``)."""
+    check_int("min_matches", "fewest matches of a kept pair", value, 0, MAX_MIN_MATCHES)
+
+
 def check_batch_size(value: Any) -> None:
     """A batch size in ``1..MAX_BATCH_SIZE``."""
     check_int("batch_size", "pairs or images per network call", value, 1, MAX_BATCH_SIZE)

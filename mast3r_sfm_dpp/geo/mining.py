@@ -278,8 +278,8 @@ def read_metadata_csv(path: str | Path, config: MiningConfig | None = None) -> l
     path = Path(path)
     try:
         text = path.read_text(encoding="utf-8-sig")
-    except OSError as exc:
-        raise UserError(f"{path}: cannot read metadata ({exc.strerror or exc})") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise UserError(f"{path}: cannot read metadata ({getattr(exc, 'strerror', None) or exc})") from None
     reader = csv.DictReader(io.StringIO(text))
     header = [h.strip() for h in (reader.fieldnames or [])]
     missing = [c for c in ("name", "lat", "lon", "heading") if c not in header]

@@ -18,7 +18,7 @@ import numpy as np
 
 from backbone.preprocess import PreprocessConfig
 from heads.vote import DEFAULT_TAU
-from mast3r_sfm_dpp.core.checks import check_tau
+from mast3r_sfm_dpp.core.checks import check_finite, check_min_matches, check_tau
 from mast3r_sfm_dpp.core.errors import NothingToDo, UserError
 from mast3r_sfm_dpp.core.files import atomic_write_bytes
 from mast3r_sfm_dpp.core.types import Reconstruction
@@ -74,6 +74,8 @@ class RunConfig:
 
     def __post_init__(self) -> None:
         check_tau(self.tau)
+        check_min_matches(self.min_matches)
+        check_finite("conf_threshold", "dense points kept iff their confidence > this", self.conf_threshold)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -200,7 +202,8 @@ def _nothing_kept_message(graph: FilteredGraph, cfg: RunConfig) -> str:
     if len(scores):
         q = np.quantile(scores, [0, 0.25, 0.5, 0.75, 1])
         lines.append("pair scores: min %.3f, 25%% %.3f, median %.3f, 75%% %.3f, max %.3f" % tuple(q))
-        lines.append(f"{int((scores >= cfg.tau).sum())} pair(s) pass tau but have fewer than {cfg.min_matches} "
-                     "matches. Lower --tau (higher = stricter) or check the images; the scene graph record is in "
-                     "scene_graph.json.")
+        passing = int((scores >= cfg.tau).sum())
+        lines.append((f"{passing} pair(s) reach tau but have fewer than {cfg.min_matches} matches. " if passing
+                      else "no pair reaches tau. ") + "Lower --tau (higher = stricter) or check the images; the "
+                     "scene graph record is in scene_graph.json.")
     return "\n".join(lines)

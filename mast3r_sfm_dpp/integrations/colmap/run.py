@@ -42,7 +42,9 @@ from mast3r_sfm_dpp.classifier.scoring import (
     score_pairs,
     write_scores_csv,
 )
+from mast3r_sfm_dpp.core.checks import check_batch_size, check_tau
 from mast3r_sfm_dpp.core.errors import NothingToDo, UserError
+from mast3r_sfm_dpp.distributed import resolve_device
 from mast3r_sfm_dpp.core.files import atomic_write_bytes
 from mast3r_sfm_dpp.core.types import (
     Reconstruction,
@@ -100,6 +102,11 @@ class ScoringConfig:
     """cuda, mps or cpu; None picks the best available."""
     autocast: str | None = None
     """'bf16'/'fp16' (CUDA only) or None."""
+
+    def __post_init__(self) -> None:
+        check_tau(self.tau)
+        check_batch_size(self.batch_size)
+        resolve_device(self.device)
 
 
 # ---------------------------------------------------------------------------------------------- scoring

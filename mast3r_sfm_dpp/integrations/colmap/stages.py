@@ -9,7 +9,9 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from mast3r_sfm_dpp.core.checks import check_int
 from mast3r_sfm_dpp.core.errors import UserError
+from mast3r_sfm_dpp.sfm.scene_graph.graphs import parse_graph
 from mast3r_sfm_dpp.integrations.colmap.database import (
     _remove_database,
     require_pycolmap,
@@ -73,6 +75,15 @@ class ColmapConfig:
             raise UserError("matcher 'scene-graph' needs a scene graph string")
         if self.min_model_size < 2:
             raise UserError(f"min_model_size must be at least 2, got {self.min_model_size}")
+        check_int("overlap", "sequential matching window", self.overlap, 1, 100_000)
+        check_int("max_image_size", "SIFT image long side", self.max_image_size, 16, 100_000)
+        check_int("max_num_features", "SIFT features per image", self.max_num_features, 1, 10**7)
+        if self.num_threads != -1:
+            check_int("num_threads", "CPU threads, -1 for all", self.num_threads, 1, 10_000)
+        if self.matcher == "pairs" and not Path(self.pairs_file).is_file():
+            raise UserError(f"{self.pairs_file}: pairs file not found")
+        if self.matcher == "scene-graph":
+            parse_graph(self.scene_graph)
 
 
 # ---------------------------------------------------------------------------------------------- COLMAP stages

@@ -21,6 +21,7 @@ from tqdm.auto import tqdm
 from backbone.inference import PairInference
 from backbone.preprocess import PreprocessConfig, PreprocessedImage
 from backbone.weights import resolve_weights
+from mast3r_sfm_dpp.core.checks import check_finite
 from mast3r_sfm_dpp.core.errors import UserError
 from mast3r_sfm_dpp.distributed import (
     DEFAULT_TIMEOUT_S,
@@ -78,6 +79,10 @@ class PairwiseJob:
     """Progress bars (on rank 0 only under torchrun)."""
     timeout_s: float = DEFAULT_TIMEOUT_S
     """torchrun only: how long a rank waits for the others (seconds; default 12 h)."""
+
+    def __post_init__(self) -> None:
+        check_finite("timeout_s", "how long a torchrun rank waits for the others, seconds", self.timeout_s,
+                     1e-3, 1e9)
 
 
 @dataclass

@@ -4,7 +4,7 @@ Pairs are unordered index pairs ``(i, j)`` with ``i < j``, sorted and unique (th
 both orders of a pair in one symmetric forward). Graph strings follow MASt3R's syntax (:data:`SYNTAX`),
 with stricter parsing than the official code: a missing or unparsable number is an error (the official
 code silently uses 3), a window larger than the set is clamped (never duplicating pairs), and an
-unknown string lists the syntax.
+unknown string lists the accepted forms.
 
 ``retrieval-Na-k`` departs from the official graph in two documented ways: the first key image of the
 farthest-point sampling is drawn from a *seeded* generator (the official pick is unseeded, so runs
@@ -35,7 +35,10 @@ SYNTAX = """\
   oneref-K                  image K (0-based) with every other image
   retrieval-Na-k            Na key images by farthest-point sampling on retrieval similarity, all key pairs,
                             each other image with its nearest key, and each image with its k nearest neighbours"""
-"""The accepted graph strings (shown in error messages)."""
+"""The accepted graph strings, with their meaning."""
+
+GRAPH_FORMS = tuple(line.split()[0] for line in SYNTAX.splitlines() if not line.startswith("   "))
+"""The forms of :data:`SYNTAX` alone (named in error messages, which are one line)."""
 
 COMPLETE_MAX_IMAGES = 30
 """Largest set for which :func:`default_graph` chooses ``complete``."""
@@ -106,7 +109,7 @@ def parse_graph(graph: str) -> tuple[str, tuple[int, ...], bool]:
             if kind == "retrieval" and nums[0] < 1:
                 raise UserError(f"scene graph {graph!r}: Na must be at least 1")
             return kind, nums, noncyclic
-    raise UserError(f"unknown scene graph {graph!r}; expected one of:\n{SYNTAX}")
+    raise UserError(f"unknown scene graph {graph!r}; expected one of {', '.join(GRAPH_FORMS)} (see --help)")
 
 
 def _offset_pairs(n: int, offsets, cyclic: bool) -> set[Pair]:
