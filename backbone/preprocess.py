@@ -31,7 +31,7 @@ PATCH = 16
 SFM_RATIOS = (Fraction(4, 3), Fraction(32, 21), Fraction(16, 9), Fraction(2, 1), Fraction(16, 5))
 """Landscape aspect ratios (W/H) of the MASt3R-SfM front-end; 512 x {384, 336, 288, 256, 160} at size 512."""
 
-MIN_SIZE, MAX_SIZE = 64, 2048
+MIN_SIZE, MAX_SIZE = 32, 2048
 """Network long sides accepted (multiples of :data:`PATCH`; MASt3R checkpoints are trained at 512)."""
 
 MAX_ASPECT = 8.0
@@ -98,6 +98,9 @@ class PreprocessConfig:
                 or self.size % PATCH:
             raise UserError(f"size (long side of the network image) must be a multiple of {PATCH} in "
                             f"{MIN_SIZE}..{MAX_SIZE}, got {self.size!r}")
+        if self.frontend == "sfm" and min(h for _, (h, _w) in sfm_target_shapes(self.size)) < PATCH:
+            raise UserError(f"size {self.size} is too small for the 'sfm' front-end (its 16:5 target would be "
+                            f"thinner than {PATCH} pixels); use at least 64")
         if self.frontend == "sfm" and self.square_ok:
             raise UserError("square_ok only applies to the 'loader' front-end")
 

@@ -25,8 +25,9 @@ from backbone.preprocess import PreprocessConfig
 from mast3r_sfm_dpp.classifier import metrics
 from mast3r_sfm_dpp.classifier.datasets import PairSet, load_pair_sets
 from mast3r_sfm_dpp.classifier.scoring import PairScore, score_pairs
-from mast3r_sfm_dpp.core.errors import UserError
+from mast3r_sfm_dpp.core.checks import check_batch_size, check_int
 from mast3r_sfm_dpp.core.files import atomic_write_bytes
+from mast3r_sfm_dpp.distributed import resolve_device
 from mast3r_sfm_dpp.network import DEFAULT_WEIGHTS, load_network
 
 log = logging.getLogger(__name__)
@@ -65,6 +66,12 @@ class EvalConfig:
     """Pairs scored per call: bounds the number of encodings held in memory (an image shared by two chunks
     is encoded twice). Default 512."""
 
+    def __post_init__(self) -> None:
+        check_batch_size(self.batch_size)
+        check_int("chunk_pairs", "pairs scored per call", self.chunk_pairs, 1, 10**7)
+        resolve_device(self.device)
+        _ = self.preprocess  # validates front-end and size
+
     @property
     def preprocess(self) -> PreprocessConfig:
         return PreprocessConfig(frontend=self.frontend, size=self.size)
@@ -72,8 +79,6 @@ class EvalConfig:
 
 def evaluate(config: EvalConfig) -> dict:
     """Score every pair of ``config.data`` and write the report, scores and curves; returns the report."""
-    if config.chunk_pairs < 1:
-        raise UserError(f"chunk_pairs must be >= 1, got {config.chunk_pairs}")
     pair_sets = load_pair_sets(config.data, config.image_roots)
     model, weights_id = load_network(config.weights, require_dg_heads=True)
     scores = _score_all(pair_sets, model, config)

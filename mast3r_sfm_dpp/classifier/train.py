@@ -45,7 +45,6 @@ import torch.nn.functional as F
 from tqdm.auto import tqdm
 
 from backbone.checkpoint import SAFE_GLOBALS, load_model, save_checkpoint
-from backbone.inference import default_device
 from backbone.model import MASt3R
 from backbone.preprocess import PreprocessConfig
 from backbone.weights import resolve_weights
@@ -57,8 +56,10 @@ from mast3r_sfm_dpp.classifier.datasets import (
     PairSample,
     load_pair_sets,
 )
+from mast3r_sfm_dpp.core.checks import check_batch_size, check_finite, check_int
 from mast3r_sfm_dpp.core.errors import UserError
 from mast3r_sfm_dpp.core.files import atomic_write_bytes, file_sha256
+from mast3r_sfm_dpp.distributed import resolve_device
 
 log = logging.getLogger(__name__)
 
@@ -130,11 +131,12 @@ class TrainConfig:
             raise UserError(f"unknown loss {self.loss!r}; choose from {', '.join(LOSSES)}")
         if self.cache_dtype not in ("float32", "float16"):
             raise UserError(f"cache_dtype must be 'float32' or 'float16', got {self.cache_dtype!r}")
-        for name in ("epochs", "batch_size"):
-            if getattr(self, name) < 1:
-                raise UserError(f"{name} must be >= 1, got {getattr(self, name)}")
-        if not (self.lr > 0):
-            raise UserError(f"lr must be > 0, got {self.lr}")
+        check_int("epochs", "passes over the training pairs", self.epochs, 1, 10**6)
+        check_batch_size(self.batch_size)
+        check_finite("lr", "Adam learning rate", self.lr, 1e-12, 10.0)
+        check_finite("focal_gamma", "focal loss exponent", self.focal_gamma, 0.0, 100.0)
+        check_int("num_workers", "data loader worker processes", self.num_workers, 0, 1024)
+        resolve_device(self.device)
         if self.cache_dir and self.augment.enabled:
             raise UserError("the feature cache cannot be combined with augmentations (random crop / colour "
                             "jitter change the features every epoch); drop --cache-dir or the augmentations")
@@ -439,7 +441,7 @@ def train(config: TrainConfig) -> Path:
     out = Path(config.out_dir)
     pair_sets = load_pair_sets(config.data, config.image_roots)
     pairs = [p for s in pair_sets for p in s.pairs]
-    device = torch.device(config.device) if config.device else default_device()
+    device = resolve_device(config.device)
     model, state = _build_model(config, device, resume_from)
     params = _set_trainable(model)
     optimizer = torch.optim.Adam(params, lr=config.lr)

@@ -126,7 +126,7 @@ def check_image(path: str | os.PathLike, preprocess: PreprocessConfig | None = N
     try:
         with Image.open(path) as im:
             size = im.size
-    except Exception as exc:  # Pillow's decoders raise many types for corrupt data; any of them means unusable
+    except Exception as exc:  # noqa: BLE001 - Pillow raises many types for unknown or corrupt data
         raise UserError(f"{path}: unreadable image ({type(exc).__name__}: {exc})") from None
     (preprocess or PreprocessConfig()).check_size(*size, source=str(path))
     try:

@@ -44,11 +44,11 @@ from mast3r_sfm_dpp.classifier.scoring import (
 )
 from mast3r_sfm_dpp.core.checks import check_batch_size, check_tau
 from mast3r_sfm_dpp.core.errors import NothingToDo, UserError
-from mast3r_sfm_dpp.distributed import resolve_device
 from mast3r_sfm_dpp.core.files import atomic_write_bytes
 from mast3r_sfm_dpp.core.types import (
     Reconstruction,
 )
+from mast3r_sfm_dpp.distributed import resolve_device
 from mast3r_sfm_dpp.integrations.colmap.convert import models_to_reconstruction
 from mast3r_sfm_dpp.integrations.colmap.database import (
     DatabaseContents,

@@ -11,12 +11,12 @@ from pathlib import Path
 
 from mast3r_sfm_dpp.core.checks import check_int
 from mast3r_sfm_dpp.core.errors import UserError
-from mast3r_sfm_dpp.sfm.scene_graph.graphs import parse_graph
 from mast3r_sfm_dpp.integrations.colmap.database import (
     _remove_database,
     require_pycolmap,
     scratch_copy,
 )
+from mast3r_sfm_dpp.sfm.scene_graph.graphs import parse_graph
 
 log = logging.getLogger(__name__)
 

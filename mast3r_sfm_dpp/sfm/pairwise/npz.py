@@ -51,7 +51,7 @@ def read_npz(path: str | os.PathLike, max_bytes: Callable[[str], int],
 
 
 def _array_name(filename: str) -> str:
-    return filename[:-4] if filename.endswith(".npy") else filename
+    return filename.removesuffix(".npy")
 
 
 def _check_header(f, name: str, size: int) -> None:

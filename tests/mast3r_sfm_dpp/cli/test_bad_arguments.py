@@ -30,7 +30,7 @@ def paths(tmp_path_factory, tiny_checkpoint):
     (root / "a_dir").mkdir()
     (root / "pairs.txt").write_text("im0.png im1.png\n")
     (root / "scores.csv").write_text("image1,image2,score\nim0.png,im1.png,0.5\n")
-    (root / "labels.csv").write_text("image1,image2,label\nim0.png,im1.png,1\n")
+    (root / "labels.csv").write_text("image1,image2,label\nimages/im0.png,images/im1.png,1\n")
     (root / "geotags.csv").write_text("name,lat,lon\nim0.png,45.0,7.0\nim1.png,45.0001,7.0\n")
     (root / "run_out").mkdir()
     return {"root": str(root), "images": str(images), "weights": str(tiny_checkpoint), "missing": str(root / "nope"),
