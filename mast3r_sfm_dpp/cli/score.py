@@ -58,7 +58,7 @@ def run(args: argparse.Namespace) -> int:
         scores = session.map_pairs(pairs, lambda share: score_pairs(
             paths, share, model, names=names, tau=args.tau, vote=args.vote, batch_size=args.batch_size,
             device=str(session.device), autocast=args.autocast, preprocess=preprocess_from_args(args),
-            progress=session.is_main))
+            progress=session.is_main and not args.quiet))
     if not session.is_main:
         return 0
     write_scores_csv(args.out, scores)
