@@ -3,6 +3,7 @@ and no message names an option that does not exist."""
 from __future__ import annotations
 
 import ast
+import json
 import os
 import re
 import sqlite3
@@ -148,3 +149,15 @@ def test_messages_name_only_existing_options():
                         if option not in known and not EXTERNAL.match(option):
                             unknown.append(f"{path.relative_to(REPO)}: {option}")
     assert not unknown, unknown
+
+
+def test_no_filter_computes_geometry_whatever_tau(tiny_checkpoint, images, tmp_path, capsys):
+    """--no-filter uses every pair, so every pair gets matches even at tau 1 (the stricter the tau, the fewer
+    pairs would get them with the filter on); no message talks about tau."""
+    out = tmp_path / "out"
+    code = main(["run", str(images), "--out", str(out), "--weights", str(tiny_checkpoint), "--size", "64",
+                 "--no-filter", "--tau", "1.0", "--sparse-only", "-q"])
+    assert code in (0, 3)  # aligning random pixels may fail; the pairs are what matters here
+    assert "tau" not in capsys.readouterr().err
+    edges = json.loads((out / "scene_graph.json").read_text())["edges"]
+    assert edges and all(e["num_matches"] > 0 and e["kept"] for e in edges)

@@ -82,8 +82,8 @@ def test_weights_missing_offline(tmp_path):
 def test_everything_dropped_is_explained(tmp_path, tiny_checkpoint):
     write_images(tmp_path / "imgs", 3, size=(224, 224))
     out = tmp_path / "out"
-    proc = run_cli(tmp_path / "imgs", "--out", out, "--weights", tiny_checkpoint, "--size", 224, "--tau", 1.01)
+    proc = run_cli(tmp_path / "imgs", "--out", out, "--weights", tiny_checkpoint, "--size", 224, "--tau", 1.0)
     assert proc.returncode == 3
-    assert "pair scores: min" in proc.stderr and "tau=1.01" in proc.stderr
+    assert "pair scores: min" in proc.stderr and "tau=1)" in proc.stderr
     assert (out / "scene_graph.json").is_file()  # the evaluated edges are kept for inspection
     assert len(list((out / "artefacts").glob("*/*.npz"))) == 3  # finished work is not lost
