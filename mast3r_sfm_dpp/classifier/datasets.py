@@ -40,6 +40,7 @@ import torch.nn.functional as F
 
 from backbone.preprocess import PreprocessConfig, normalize, open_rgb, sfm_target_shapes
 from mast3r_sfm_dpp.core.errors import UserError
+from mast3r_sfm_dpp.core.npz import read_npy_header
 
 log = logging.getLogger(__name__)
 
@@ -113,13 +114,7 @@ class _ArrayOnlyUnpickler(pickle.Unpickler):
 def _load_npy(path: Path) -> np.ndarray:
     try:
         with open(path, "rb") as f:
-            version = np.lib.format.read_magic(f)
-            if version == (1, 0):
-                shape, fortran, dtype = np.lib.format.read_array_header_1_0(f)
-            elif version == (2, 0):
-                shape, fortran, dtype = np.lib.format.read_array_header_2_0(f)
-            else:
-                raise UserError(f"{path}: unsupported .npy format version {version}")
+            shape, _, dtype = read_npy_header(f)
             if not dtype.hasobject:
                 f.seek(0)
                 return np.load(f, allow_pickle=False)

@@ -6,6 +6,7 @@ Each sub-command lives in :mod:`mast3r_sfm_dpp.cli` as a module with ``HELP`` (o
 from __future__ import annotations
 
 import argparse
+import errno
 import importlib
 import logging
 import sys
@@ -103,10 +104,10 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def os_error_message(exc: OSError) -> str:
-    """One line for an operating-system error: the file, the system's reason, and nothing was left half-written."""
-    where = " -> ".join(str(f) for f in (exc.filename, exc.filename2) if f is not None) or "a file"
-    return (f"{where}: {exc.strerror or exc} (errno {exc.errno}); files are written atomically, so no partial "
-            "file was left; free space or fix permissions and rerun to resume" if exc.errno else f"{where}: {exc}")
+    """One line for an operating-system error (disk full, no permission, ...): the file and the system's reason."""
+    where = " -> ".join(str(f) for f in (exc.filename, exc.filename2) if f is not None) or "a file operation"
+    reason = f"{exc.strerror} (errno {errno.errorcode.get(exc.errno, exc.errno)})" if exc.strerror else str(exc)
+    return f"{where}: {reason}"
 
 
 if __name__ == "__main__":

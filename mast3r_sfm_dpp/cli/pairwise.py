@@ -74,5 +74,6 @@ def run(args: argparse.Namespace) -> int:
     sizes = ", ".join(str(len(c)) for c in graph.components) or "none"
     print(f"{len(output.images)} images, {len(output.pairs)} pairs ({output.graph}): {s.computed} computed, "
           f"{s.loaded} already on disk, {s.with_geometry} new with geometry; {sum(graph.kept)} kept at "
-          f"tau={args.tau:g}; {len(graph.components)} component(s) ({sizes} images); {len(graph.isolated)} isolated; outputs in {args.out}")
+          f"tau={args.tau:g}; {len(graph.components)} component(s) ({sizes} images); {len(graph.isolated)} isolated; "
+          f"outputs in {args.out}")
     return 0

@@ -194,11 +194,11 @@ def _image_metas(pw) -> dict[str, ImageMeta]:
 def _nothing_kept_message(graph: FilteredGraph, cfg: RunConfig) -> str:
     edges = graph.record.edges
     if not cfg.filter_enabled:  # tau played no part
-        return (f"no connected pair left ({len(edges)} pairs evaluated, doppelganger filter off): no pair has "
+        return (f"no connected pair left ({len(edges)} pair(s) evaluated, doppelganger filter off): no pair has "
                 f"{cfg.min_matches} or more matches; check the images (scene graph record: scene_graph.json)")
     scores = np.array([e.score for e in edges if e.score is not None], dtype=float)
     scores = scores[np.isfinite(scores)]
-    lines = [f"no connected pair left after filtering ({len(edges)} pairs evaluated, tau={cfg.tau:g})."]
+    lines = [f"no connected pair left after filtering ({len(edges)} pair(s) evaluated, tau={cfg.tau:g})."]
     if len(scores):
         q = np.quantile(scores, [0, 0.25, 0.5, 0.75, 1])
         lines.append("pair scores: min %.3f, 25%% %.3f, median %.3f, 75%% %.3f, max %.3f" % tuple(q))

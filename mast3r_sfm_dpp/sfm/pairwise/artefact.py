@@ -50,8 +50,7 @@ import numpy as np
 
 from backbone.preprocess import MAX_SIZE
 from mast3r_sfm_dpp.core.files import atomic_write_bytes
-
-from .npz import HEADER_SLACK, NpzError, read_npz
+from mast3r_sfm_dpp.core.npz import HEADER_SLACK, NpzError, read_npz
 
 log = logging.getLogger(__name__)
 
@@ -183,7 +182,8 @@ def read_meta(value: Any, source: str) -> dict[str, Any]:
             raise ArtefactError(f"{source}: 'meta' lacks {key!r}")
         value = meta[key]
         if not isinstance(value, types) or (isinstance(value, bool) and bool not in types):
-            raise ArtefactError(f"{source}: 'meta' {key!r} is {value!r}, expected {' or '.join(t.__name__ for t in types)}")
+            expected = " or ".join(t.__name__ for t in types)
+            raise ArtefactError(f"{source}: 'meta' {key!r} is {value!r}, expected {expected}")
     for key in ("shape_i", "shape_j"):
         shape = meta[key]
         if len(shape) != 2 or not all(type(d) is int and 1 <= d <= MAX_SIZE for d in shape):
@@ -234,7 +234,7 @@ def _check_geometry(g: dict[str, np.ndarray], shape_i: tuple, shape_j: tuple, s:
         if not (np.isfinite(values).all() if key.startswith("pts") else (values >= 1).all()):
             raise ArtefactError(f"{source}: {key} has values that cannot be there "
                                 f"({'non-finite points' if key.startswith('pts') else 'confidence < 1 or NaN'})")
-    m = len(g["xy_i"])
+    m = g["match_conf"].shape[0] if g["match_conf"].ndim == 1 else -1
     if g["xy_i"].shape != (m, 2) or g["xy_j"].shape != (m, 2) or g["match_conf"].shape != (m,):
         raise ArtefactError(f"{source}: inconsistent match arrays")
     if g["xy_i"].dtype.kind not in "iu" or g["xy_j"].dtype.kind not in "iu" or g["match_conf"].dtype.kind != "f":

@@ -56,10 +56,27 @@ def _network_cases(cmd: str, p: dict, out: str) -> list[list[str]]:
     return cases
 
 
+def _labelled_good(cmd: str, p: dict) -> list[str]:
+    """A good command line of a command that reads labelled pair files (``train``, ``evaluate``)."""
+    return [cmd, "--data", p["labels"], "--out", p["out"], "--weights", p["weights"]]
+
+
+def _labelled_data_cases(cmd: str, p: dict) -> list[list[str]]:
+    """Bad inputs shared by the commands that read labelled pair files."""
+    good = _labelled_good(cmd, p)
+    return [[cmd, "--data", p["missing"], "--out", p["out"], "--weights", p["weights"]],
+            [cmd, "--data", p["dir"], "--out", p["out"], "--weights", p["weights"]],
+            [cmd, "--data", p["garbage"], "--out", p["out"], "--weights", p["weights"]],
+            [cmd, "--data", p["labels"], "--out", p["file"], "--weights", p["weights"]],
+            [cmd, "--data", p["labels"], "--out", p["out"], "--weights", p["missing"]],
+            [*good, "--batch-size", "0"], [*good, "--device", "nodevice"]]
+
+
 def cases(p: dict) -> dict[str, list[list[str]]]:
     """Command -> argument lists that are each wrong in one way."""
     out_folder = p["out"]
     csv_out = p["out"] + ".csv"
+    train, evaluate = _labelled_good("train", p), _labelled_good("evaluate", p)
     return {
         "run": _network_cases("run", p, out_folder) + [
             ["run", p["images"], "--out", p["file"], "--weights", p["weights"]],
@@ -86,28 +103,10 @@ def cases(p: dict) -> dict[str, list[list[str]]]:
             ["score", p["images"], "--out", csv_out, "--weights", p["weights"], "--pairs", p["missing"]],
             ["score", p["images"], "--out", csv_out, "--weights", p["weights"], "--pairs", p["garbage"]],
             ["score", p["images"], "--out", csv_out, "--weights", p["weights"], "--size", "7"]],
-        "train": [
-            ["train", "--data", p["missing"], "--out", out_folder, "--weights", p["weights"]],
-            ["train", "--data", p["dir"], "--out", out_folder, "--weights", p["weights"]],
-            ["train", "--data", p["garbage"], "--out", out_folder, "--weights", p["weights"]],
-            ["train", "--data", p["labels"], "--out", p["file"], "--weights", p["weights"]],
-            ["train", "--data", p["labels"], "--out", out_folder, "--weights", p["missing"]],
-            ["train", "--data", p["labels"], "--out", out_folder, "--weights", p["weights"], "--epochs", "0"],
-            ["train", "--data", p["labels"], "--out", out_folder, "--weights", p["weights"], "--lr", "nan"],
-            ["train", "--data", p["labels"], "--out", out_folder, "--weights", p["weights"], "--batch-size", "0"],
-            ["train", "--data", p["labels"], "--out", out_folder, "--weights", p["weights"], "--focal-gamma", "nan"],
-            ["train", "--data", p["labels"], "--out", out_folder, "--weights", p["weights"], "--num-workers", "-1"],
-            ["train", "--data", p["labels"], "--out", out_folder, "--weights", p["weights"], "--device", "nodevice"],
-            ["train", "--data", p["labels"], "--out", out_folder, "--weights", p["weights"], "--size", "0"]],
-        "evaluate": [
-            ["evaluate", "--data", p["missing"], "--out", out_folder, "--weights", p["weights"]],
-            ["evaluate", "--data", p["dir"], "--out", out_folder, "--weights", p["weights"]],
-            ["evaluate", "--data", p["garbage"], "--out", out_folder, "--weights", p["weights"]],
-            ["evaluate", "--data", p["labels"], "--out", p["file"], "--weights", p["weights"]],
-            ["evaluate", "--data", p["labels"], "--out", out_folder, "--weights", p["missing"]],
-            ["evaluate", "--data", p["labels"], "--out", out_folder, "--weights", p["weights"], "--chunk-pairs", "0"],
-            ["evaluate", "--data", p["labels"], "--out", out_folder, "--weights", p["weights"], "--batch-size", "0"],
-            ["evaluate", "--data", p["labels"], "--out", out_folder, "--weights", p["weights"], "--device", "x"]],
+        "train": _labelled_data_cases("train", p) + [
+            [*train, "--epochs", "0"], [*train, "--lr", "nan"], [*train, "--focal-gamma", "nan"],
+            [*train, "--num-workers", "-1"], [*train, "--size", "0"]],
+        "evaluate": _labelled_data_cases("evaluate", p) + [[*evaluate, "--chunk-pairs", "0"]],
         "geo-eval": [
             ["geo-eval", p["missing"], "--geotags", p["geotags"]],
             ["geo-eval", p["file"], "--geotags", p["geotags"]],

@@ -28,10 +28,11 @@ def genuine() -> PairArtefact:
          "conf_ji": 1 + rng.random((H // S, W // S), np.float32),
          "pts_ij": rng.normal(size=(H // S, W // S, 3)).astype(np.float16),
          "conf_ij": 1 + rng.random((H // S, W // S), np.float32),
-         "xy_i": rng.integers(0, [W, H], (M, 2)).astype(np.int32), "xy_j": rng.integers(0, [W, H], (M, 2)).astype(np.int32),
+         "xy_i": rng.integers(0, [W, H], (M, 2)).astype(np.int32),
+         "xy_j": rng.integers(0, [W, H], (M, 2)).astype(np.int32),
          "match_conf": rng.random(M, np.float32)}
-    return PairArtefact("a.png", "b.png", "a" * 64, "b" * 64, (H, W), (H, W), np.array([0.9, 0.8, 0.7, 0.95], np.float32),
-                        0.9, "max", g, S)
+    probs = np.array([0.9, 0.8, 0.7, 0.95], np.float32)
+    return PairArtefact("a.png", "b.png", "a" * 64, "b" * 64, (H, W), (H, W), probs, 0.9, "max", g, S)
 
 
 def write_arrays(store: ArtefactStore, arrays: dict[str, np.ndarray]) -> None:
@@ -86,6 +87,7 @@ def _defects() -> dict[str, dict]:
         "confidence NaN": {**a, "conf_ii": np.full_like(g["conf_ii"], np.nan)},
         "confidence below 1": {**a, "conf_jj": np.zeros_like(g["conf_jj"])},
         "matches inconsistent": {**a, "xy_j": g["xy_j"][:2]},
+        "match confidence 0-d": {**a, "match_conf": np.float32(1.0)},
         "matches are floats": {**a, "xy_i": g["xy_i"].astype(np.float32)},
         "match outside image": {**a, "xy_i": np.full_like(g["xy_i"], W)},
         "match confidence NaN": {**a, "match_conf": np.full(M, np.nan, np.float32)},

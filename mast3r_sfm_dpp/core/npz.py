@@ -54,15 +54,26 @@ def _array_name(filename: str) -> str:
     return filename.removesuffix(".npy")
 
 
-def _check_header(f, name: str, size: int) -> None:
-    """The ``.npy`` header of a member: plain dtype, and shape x itemsize equal to the data after it."""
+def read_npy_header(f) -> tuple[tuple[int, ...], bool, np.dtype]:
+    """``(shape, fortran_order, dtype)`` from the ``.npy`` header at the position of ``f`` (nothing else read).
+
+    Raises:
+        ValueError: not an ``.npy`` header, or a format version other than 1.0 / 2.0.
+    """
     version = np.lib.format.read_magic(f)
     if version == (1, 0):
-        shape, _, dtype = np.lib.format.read_array_header_1_0(f)
-    elif version == (2, 0):
-        shape, _, dtype = np.lib.format.read_array_header_2_0(f)
-    else:
-        raise NpzError(f"member {name!r}: unsupported npy version {version}")
+        return np.lib.format.read_array_header_1_0(f)
+    if version == (2, 0):
+        return np.lib.format.read_array_header_2_0(f)
+    raise ValueError(f"unsupported .npy format version {version}")
+
+
+def _check_header(f, name: str, size: int) -> None:
+    """The ``.npy`` header of a member: plain dtype, and shape x itemsize equal to the data after it."""
+    try:
+        shape, _, dtype = read_npy_header(f)
+    except ValueError as exc:
+        raise NpzError(f"member {name!r}: {exc}") from None
     if dtype.hasobject:
         raise NpzError(f"member {name!r}: object arrays are not accepted")
     data = int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
