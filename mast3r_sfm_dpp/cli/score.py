@@ -16,6 +16,7 @@ from mast3r_sfm_dpp.cli.common import (
 )
 from mast3r_sfm_dpp.core.errors import UserError
 from mast3r_sfm_dpp.distributed import distributed_session
+from mast3r_sfm_dpp.integrations.colmap.run import ScoringConfig
 from mast3r_sfm_dpp.network import load_network
 from mast3r_sfm_dpp.sfm.images import discover_images, validate_images
 from mast3r_sfm_dpp.sfm.scene_graph.graphs import read_pairs_file
@@ -39,6 +40,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    config = ScoringConfig(tau=args.tau, vote=args.vote, preprocess=preprocess_from_args(args),
+                           batch_size=args.batch_size, device=args.device, autocast=args.autocast)  # checks them
     files = discover_images(args.images)
     names = [f.name for f in files]
     if args.pairs:
@@ -51,13 +54,13 @@ def run(args: argparse.Namespace) -> int:
                         len(files) * (len(files) - 1) // 2, len(files))
         pairs = list(combinations(range(len(files)), 2))
     used = sorted({i for p in pairs for i in p})
-    validate_images([files[i] for i in used], on_error="fail")
+    validate_images([files[i] for i in used], on_error="fail", preprocess=config.preprocess)
     paths = [f.path for f in files]
     with distributed_session(args.device) as session:  # one process unless started by torchrun
         model, _ = load_network(args.weights)
         scores = session.map_pairs(pairs, lambda share: score_pairs(
-            paths, share, model, names=names, tau=args.tau, vote=args.vote, batch_size=args.batch_size,
-            device=str(session.device), autocast=args.autocast, preprocess=preprocess_from_args(args),
+            paths, share, model, names=names, tau=config.tau, vote=config.vote, batch_size=config.batch_size,
+            device=str(session.device), autocast=config.autocast, preprocess=config.preprocess,
             progress=session.is_main and not args.quiet))
     if not session.is_main:
         return 0

@@ -202,7 +202,7 @@ def run_colmap(images: str | os.PathLike, out: str | os.PathLike, model: MASt3R,
     layout = OutputLayout(Path(out))
     layout.root.mkdir(parents=True, exist_ok=True)
     timings: dict[str, float] = {}
-    files, bad = validate_images(discover_images(images), on_error="skip")
+    files, bad = validate_images(discover_images(images), on_error="skip", preprocess=cfg.scoring.preprocess)
     names = [f.name for f in files]
     database = layout.root / DATABASE
 
