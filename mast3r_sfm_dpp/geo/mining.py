@@ -49,6 +49,7 @@ from pathlib import Path
 
 import numpy as np
 
+from mast3r_sfm_dpp.core.checks import check_finite
 from mast3r_sfm_dpp.core.errors import UserError
 from mast3r_sfm_dpp.core.files import atomic_write_bytes
 from mast3r_sfm_dpp.geo.geodesy import geodetic_to_enu, reference_point
@@ -88,6 +89,18 @@ class MiningConfig:
     """Degrees: rays closer than this to parallel or anti-parallel use the midpoint rule."""
     default_aspect: float = 4.0 / 3.0
     """Width / height assumed when an image gives a horizontal FOV without its size."""
+
+    def __post_init__(self) -> None:
+        for name, (low, high) in THRESHOLD_RANGES.items():
+            check_finite(name, "a mining rule threshold", getattr(self, name), low, high)
+
+
+THRESHOLD_RANGES: dict[str, tuple[float, float]] = {
+    "far_distance": (0, 1e7), "near_distance": (0, 1e7), "front_negative_angle": (0, 180),
+    "front_positive_angle": (0, 180), "behind_positive_fraction": (0, 10), "mixed_negative_overlap": (0, 1),
+    "mixed_positive_overlap": (0, 1), "frustum_depth": (1e-6, 1e7), "parallel_angle": (1e-6, 90),
+    "default_aspect": (1e-3, 1e3)}
+"""Accepted range of every :class:`MiningConfig` threshold (metres, degrees or ratios)."""
 
 
 @dataclass

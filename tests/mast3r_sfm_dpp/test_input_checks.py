@@ -143,3 +143,15 @@ def test_output_paths(tmp_path):
         check_output_file(images)
     with pytest.raises(UserError, match="not writable"):
         check_output_file(a_file / "x.csv")
+
+
+def test_every_mining_threshold_has_a_range():
+    from dataclasses import fields
+
+    from mast3r_sfm_dpp.geo.mining import THRESHOLD_RANGES, MiningConfig
+
+    assert set(THRESHOLD_RANGES) == {f.name for f in fields(MiningConfig)}
+    for name, (low, high) in THRESHOLD_RANGES.items():
+        for bad in (math.nan, math.inf, low - 1, high * 2 + 1):
+            with pytest.raises(UserError, match=name):
+                MiningConfig(**{name: bad})

@@ -32,11 +32,13 @@ def paths(tmp_path_factory, tiny_checkpoint):
     (root / "scores.csv").write_text("image1,image2,score\nim0.png,im1.png,0.5\n")
     (root / "labels.csv").write_text("image1,image2,label\nimages/im0.png,images/im1.png,1\n")
     (root / "geotags.csv").write_text("name,lat,lon\nim0.png,45.0,7.0\nim1.png,45.0001,7.0\n")
+    (root / "cameras.csv").write_text("name,lat,lon,heading,hfov_deg\nim0.png,45.0,7.0,0,60\n"
+                                      "im1.png,45.00001,7.0,0,60\n")
     (root / "run_out").mkdir()
     return {"root": str(root), "images": str(images), "weights": str(tiny_checkpoint), "missing": str(root / "nope"),
             "garbage": str(root / "garbage.bin"), "file": str(root / "a_file.txt"), "dir": str(root / "a_dir"),
             "pairs": str(root / "pairs.txt"), "scores": str(root / "scores.csv"), "labels": str(root / "labels.csv"),
-            "geotags": str(root / "geotags.csv"), "out": str(root / "out"), "inside": str(images / "out"),
+            "geotags": str(root / "geotags.csv"), "cameras": str(root / "cameras.csv"), "out": str(root / "out"), "inside": str(images / "out"),
             "under_file": str(root / "a_file.txt" / "out"), "recon": str(root / "run_out")}
 
 
@@ -125,7 +127,11 @@ def cases(p: dict) -> dict[str, list[list[str]]]:
             ["mine-pairs", "--metadata", p["geotags"], "--pairs", p["missing"], "--out", p["out"] + ".npy"],
             ["mine-pairs", "--metadata", p["geotags"], "--pairs", p["garbage"], "--out", p["out"] + ".npy"],
             ["mine-pairs", "--metadata", p["geotags"], "--pairs", p["pairs"], "--out", p["dir"]],
-            ["mine-pairs", "--metadata", p["geotags"], "--pairs", p["pairs"], "--out", p["under_file"]]],
+            ["mine-pairs", "--metadata", p["geotags"], "--pairs", p["pairs"], "--out", p["under_file"]],
+            ["mine-pairs", "--metadata", p["cameras"], "--pairs", p["pairs"], "--out", p["out"] + ".npy",
+             "--parallel-angle", "nan"],
+            ["mine-pairs", "--metadata", p["cameras"], "--pairs", p["pairs"], "--out", p["out"] + ".npy",
+             "--near-distance", "-1"]],
         "colmap": [
             ["colmap", p["missing"], "--out", out_folder, "--weights", p["weights"]],
             ["colmap", p["file"], "--out", out_folder, "--weights", p["weights"]],
