@@ -155,3 +155,14 @@ def test_every_mining_threshold_has_a_range():
         for bad in (math.nan, math.inf, low - 1, high * 2 + 1):
             with pytest.raises(UserError, match=name):
                 MiningConfig(**{name: bad})
+
+
+def test_artefact_folder_that_is_a_file_is_refused_before_any_work(tmp_path):
+    write(tmp_path / "images", "a.png")
+    write(tmp_path / "images", "b.png")
+    (tmp_path / "out").mkdir()
+    (tmp_path / "out" / "artefacts").write_text("not a folder")
+    job = PairwiseJob(images=tmp_path / "images", out=tmp_path / "out", weights=str(tmp_path / "missing.pth"),
+                      pairwise=PairwiseConfig(device="cpu"), progress=False)
+    with pytest.raises(UserError, match="artefacts: output folder is a file"):
+        run_pairwise_job(job)

@@ -23,6 +23,7 @@ from backbone.preprocess import PreprocessConfig, PreprocessedImage
 from backbone.weights import resolve_weights
 from mast3r_sfm_dpp.core.checks import check_finite
 from mast3r_sfm_dpp.core.errors import UserError
+from mast3r_sfm_dpp.core.outputs import check_output_folder
 from mast3r_sfm_dpp.distributed import (
     DEFAULT_TIMEOUT_S,
     Session,
@@ -164,6 +165,7 @@ def run_pairwise_job(job: PairwiseJob) -> PairwiseOutput | None:
 
 
 def _run(job: PairwiseJob, session: Session) -> PairwiseOutput | None:
+    check_output_folder(OutputLayout(Path(job.out)).artefacts, [job.images])  # before any work
     files, skipped = collect_images(job.images, job.on_bad_image, session, job.preprocess)
     if job.pairs_file is None:
         parse_graph(job.graph or default_graph(len(files)))  # a bad string fails before the network loads
