@@ -5,6 +5,7 @@ import hashlib
 import json
 import logging
 import os
+import re
 import zipfile
 from pathlib import Path
 
@@ -35,8 +36,8 @@ def weights_id(path: str | os.PathLike) -> str:
         known = json.loads(memo.read_text())
     except (OSError, ValueError):
         known = {}
-    if not isinstance(known, dict) or not isinstance(known.get(fingerprint), str):
-        known = known if isinstance(known, dict) else {}
+    known = known if isinstance(known, dict) else {}
+    if not re.fullmatch(r"[0-9a-f]{64}", str(known.get(fingerprint, ""))):  # absent or not a SHA-256
         known[fingerprint] = file_sha256(path)
         try:
             atomic_write_bytes(memo, lambda f: f.write(json.dumps(known, indent=1).encode()))
