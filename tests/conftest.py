@@ -6,6 +6,7 @@ with ``MAST3R_REFERENCE_DIR`` (same layout, driven by its ``manifest.json``). Ph
 """
 from __future__ import annotations
 
+import csv
 import json
 import os
 from pathlib import Path
@@ -42,6 +43,14 @@ def reference() -> Path:
 @pytest.fixture(scope="session")
 def manifest(reference) -> dict:
     return json.loads((reference / "manifest.json").read_text())
+
+
+@pytest.fixture(scope="session")
+def reference_entries(reference, manifest) -> dict[str, dict]:
+    """The tiny model's state-dict listing (key -> row), independent of our code."""
+    with open(reference / manifest["state_dict"], newline="") as f:
+        rows = csv.DictReader((line for line in f if not line.startswith("#")), delimiter="\t")
+        return {row["key"]: row for row in rows}
 
 
 @pytest.fixture(scope="session")

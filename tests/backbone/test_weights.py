@@ -257,14 +257,14 @@ def test_http_error_is_reported_without_retry(serve, payload, tmp_path):
     assert len(server.requests) == 1 and _files(tmp_path) == []
 
 
-def test_reference_checkpoint_downloads_intact(serve, tiny_checkpoint, cache, monkeypatch):
+def test_reference_checkpoint_downloads_intact(serve, tiny_checkpoint, reference_entries, cache, monkeypatch):
     body = tiny_checkpoint.read_bytes()
     server = serve(body, truncate="first")
     monkeypatch.setenv("MAST3R_SFM_DPP_URL_DGPP", server.url)
     path = resolve_weights("dgpp")
     assert hashlib.sha256(path.read_bytes()).digest() == hashlib.sha256(body).digest()
     state, config, info = read_checkpoint(path)
-    assert len(state) == 725 and config.add_dg_pred_head and info.layout == "official"
+    assert set(state) == set(reference_entries) and config.add_dg_pred_head and info.layout == "official"
 
 
 # ---------------------------------------------------------------------- CLI

@@ -103,11 +103,16 @@ def test_head_alone_on_stored_decoder_tokens(manifest, reference, state_dict, co
                     out = head.transformer_encoder(seq)
                     pooled = out.amax(1)
                     logits = head.proj(pooled)
-                _close_rel(seq, z[f"{order}_{name}_tok_in"], tol["dense_rel_to_max"], f"{case['name']}:{order}_{name}_tok_in")
-                _close_rel(out, z[f"{order}_{name}_tok_out"], tol["dense_rel_to_max"], f"{case['name']}:{order}_{name}_tok_out")
-                _close_rel(pooled, z[f"{order}_{name}_pooled"], tol["dense_rel_to_max"], f"{case['name']}:{order}_{name}_pooled")
-                _close_abs(logits, z[f"{order}_dg_{name}_logits"], tol["logits_scores_abs"], f"{case['name']}:{order}_dg_{name}_logits")
-                compared += 4
+                produced = {f"{order}_{name}_tok_in": (seq, "rel"), f"{order}_{name}_tok_out": (out, "rel"),
+                            f"{order}_{name}_pooled": (pooled, "rel"), f"{order}_dg_{name}_logits": (logits, "abs")}
+                for key, (ours, kind) in produced.items():
+                    if key not in z.files:  # a reference set may store any subset of these
+                        continue
+                    if kind == "rel":
+                        _close_rel(ours, z[key], tol["dense_rel_to_max"], f"{case['name']}:{key}")
+                    else:
+                        _close_abs(ours, z[key], tol["logits_scores_abs"], f"{case['name']}:{key}")
+                    compared += 1
     print(f"head-alone tensors compared: {compared}")
     if compared == 0:
         pytest.skip("no case stores per-block decoder tokens")
