@@ -11,6 +11,7 @@ from collections.abc import Sequence
 
 import torch
 import torch.nn.functional as F
+from einops import rearrange
 from torch import nn
 
 HOOK_WIDTHS = (96, 192, 384, 768)
@@ -111,8 +112,7 @@ class DPTHead(nn.Module):
         h, w = shape[0] // self.patch_size, shape[1] // self.patch_size
         maps = []
         for k, hook in enumerate(self.hooks):
-            x = tokens[hook]
-            x = x.transpose(1, 2).reshape(x.shape[0], x.shape[2], h, w)
+            x = rearrange(tokens[hook], "b (h w) c -> b c h w", h=h, w=w)
             maps.append(self.scratch.layer_rn[k](self.act_postprocess[k](x)))
         l1, l2, l3, l4 = maps
         s = self.scratch

@@ -7,7 +7,7 @@ An MLP on the concatenation of the encoder tokens and the normalised last decode
 from __future__ import annotations
 
 import torch
-import torch.nn.functional as F
+from einops import rearrange
 
 from .blocks import Mlp
 
@@ -20,9 +20,8 @@ def tokens_to_pixels(x: torch.Tensor, grid: tuple[int, int], patch_size: int) ->
     ``x`` (B, N, C*p*p) on a row-major ``grid`` (h, w) -> (B, C, h*p, w*p); output channel ``k`` at
     pixel ``(p*r + a, p*c + b)`` is feature ``k*p*p + a*p + b`` of token ``(r, c)``.
     """
-    B, N, Cpp = x.shape
     h, w = grid
-    return F.pixel_shuffle(x.transpose(1, 2).reshape(B, Cpp, h, w), patch_size)
+    return rearrange(x, "b (h w) (c p1 p2) -> b c (h p1) (w p2)", h=h, w=w, p1=patch_size, p2=patch_size)
 
 
 class LocalFeatureHead(Mlp):

@@ -17,6 +17,7 @@ from __future__ import annotations
 import os
 from dataclasses import dataclass
 from fractions import Fraction
+from typing import Literal, get_args
 
 import numpy as np
 import torch
@@ -31,7 +32,8 @@ PATCH = 16
 SFM_RATIOS = (Fraction(4, 3), Fraction(32, 21), Fraction(16, 9), Fraction(2, 1), Fraction(16, 5))
 """Landscape aspect ratios (W/H) of the MASt3R-SfM front-end; 512 x {384, 336, 288, 256, 160} at size 512."""
 
-FRONTENDS = ("loader", "sfm")
+Frontend = Literal["loader", "sfm"]
+FRONTENDS: tuple[str, ...] = get_args(Frontend)
 """Names of the front-ends, as used by :class:`PreprocessConfig`."""
 
 ImageSource = str | os.PathLike | Image.Image
@@ -69,7 +71,7 @@ class PreprocessedImage:
 class PreprocessConfig:
     """Which front-end prepares the images, and at what size."""
 
-    frontend: str = "loader"
+    frontend: Frontend = "loader"
     """``'loader'`` (:func:`load_image`, the MASt3R-SfM demo loader, EXIF-aware) or ``'sfm'``
     (:func:`load_image_sfm`, the Doppelgangers++ MASt3R-SfM integration). Default ``'loader'``."""
     size: int = 512

@@ -7,11 +7,9 @@ from __future__ import annotations
 import argparse
 import logging
 
-from mast3r_sfm_dpp.classifier.scoring import score_pairs
-from mast3r_sfm_dpp.network import load_network
+from mast3r_sfm_dpp import RunConfig, load_network, reconstruct, score_pairs
 from mast3r_sfm_dpp.sfm.align.config import AlignConfig
 from mast3r_sfm_dpp.sfm.images import discover_images
-from mast3r_sfm_dpp.sfm.pipeline import RunConfig, reconstruct
 
 
 def main() -> None:

@@ -16,12 +16,17 @@ official COLMAP script drops ``score < tau``; the two only differ for a score ex
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal, get_args
 
 import numpy as np
 import torch
 
 DEFAULT_TAU = 0.8
+"""Default doppelganger threshold of the whole package (keep iff score >= tau), as in the paper."""
 BRANCHES = ("max", "min", "mean")
+VoteRule = Literal["four", "two"]
+"""'four': both pair orders x both heads (the paper's test-time vote); 'two': order i->j only (official MASt3R-SfM)."""
+VOTE_RULES: tuple[str, ...] = get_args(VoteRule)
 
 
 @dataclass(frozen=True)
@@ -72,6 +77,22 @@ def four_score_vote(softmax_pq_head3, softmax_pq_head4, softmax_qp_head3, softma
 def two_score_vote(softmax_head3, softmax_head4) -> VoteResult:
     """The official MASt3R-SfM rule: one pair order, both heads (2 predictions)."""
     return vote(np.stack([np.reshape(softmax_head3, 2), np.reshape(softmax_head4, 2)]))
+
+
+def vote_rule(softmaxes: np.ndarray, rule: str = "four") -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`vote_many` of ``(P, 4, 2)`` softmaxes ordered ``[head3(i,j), head4(i,j), head3(j,i), head4(j,i)]``
+    under ``rule`` ('four': all four; 'two': the two of order i->j)."""
+    if rule not in VOTE_RULES:
+        raise ValueError(f"vote must be one of {VOTE_RULES}, got {rule!r}")
+    s = np.asarray(softmaxes, np.float32).reshape(-1, 4, 2)
+    return vote_many(s if rule == "four" else s[:, :2])
+
+
+def vote_probs(probs: np.ndarray, rule: str = "four") -> tuple[np.ndarray, np.ndarray]:
+    """Scores and branches of ``(P, 4)`` positive-class probabilities (same order) under ``rule``."""
+    p = np.asarray(probs, np.float32).reshape(-1, 4)
+    score, branch, _, _ = vote_rule(np.stack([1.0 - p, p], -1), rule)
+    return score, branch
 
 
 def keep(score: float | np.ndarray, tau: float = DEFAULT_TAU) -> bool | np.ndarray:

@@ -25,6 +25,19 @@ def data_dir() -> Path:
     return Path(os.environ.get("MAST3R_DATA_DIR", REPO.parent / "shared" / "data"))
 
 
+FULLSIZE_ENV = "MAST3R_FULLSIZE_TESTS"
+
+
+def pytest_collection_modifyitems(config, items):
+    """Full-size (ViT-L) tests run only when ``MAST3R_FULLSIZE_TESTS=1`` (minutes and GBs on a CPU)."""
+    if os.environ.get(FULLSIZE_ENV) == "1":
+        return
+    skip = pytest.mark.skip(reason=f"full-size ViT-L test: opt in with {FULLSIZE_ENV}=1")
+    for item in items:
+        if "fullsize" in item.keywords:
+            item.add_marker(skip)
+
+
 @pytest.fixture(scope="session", autouse=True)
 def _float32_everywhere():
     torch.backends.cuda.matmul.allow_tf32 = False

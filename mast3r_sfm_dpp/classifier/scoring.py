@@ -20,10 +20,10 @@ from tqdm.auto import tqdm
 from backbone.inference import PairInference
 from backbone.model import MASt3R
 from backbone.preprocess import PreprocessConfig, PreprocessedImage
-from heads.vote import DEFAULT_TAU, keep, softmax_probs, vote_many
+from heads.vote import DEFAULT_TAU, VOTE_RULES, keep, softmax_probs, vote_rule
 from mast3r_sfm_dpp.core.errors import UserError
 from mast3r_sfm_dpp.core.files import atomic_write_bytes
-from mast3r_sfm_dpp.sfm.pairwise.stage import VOTE_RULES, autocast_dtype
+from mast3r_sfm_dpp.sfm.pairwise.stage import autocast_dtype
 
 log = logging.getLogger(__name__)
 
@@ -78,8 +78,7 @@ def score_pairs(images: Sequence[str | os.PathLike | PreprocessedImage], pairs: 
         logits[(res.i, res.j)] = res.logits.numpy()
     stacked = np.stack([logits[tuple(p)] for p in pairs])  # (P, 2 orders, 2 heads, 2)
     softmax = softmax_probs(stacked).reshape(len(pairs), 4, 2)
-    used = softmax if vote == "four" else softmax[:, :2]
-    score, branch, pos, neg = vote_many(used)
+    score, branch, pos, neg = vote_rule(softmax, vote)
     return [PairScore(names[i], names[j], softmax[k, :, 1], float(score[k]), str(branch[k]), int(pos[k]),
                       int(neg[k]), bool(keep(score[k], tau))) for k, (i, j) in enumerate(pairs)]
 

@@ -1,54 +1,74 @@
-"""Options shared by several sub-commands (one definition each, so help texts agree)."""
+"""Options shared by several commands, generated from :class:`~mast3r_sfm_dpp.sfm.pipeline.RunConfig` fields.
+
+The option groups below are lists of dotted ``RunConfig`` fields; their names, types, choices, defaults and
+help come from the dataclasses (:mod:`mast3r_sfm_dpp.cli.options`). ``run`` and ``pairwise`` share
+:data:`PAIRWISE_OPTIONS` and :data:`FILTER_OPTIONS`; ``align`` adds :data:`ALIGN_OPTIONS` and
+:data:`EXPORT_OPTIONS` to the filter options.
+"""
 from __future__ import annotations
 
 import argparse
+from collections.abc import Sequence
+from pathlib import Path
 
 from backbone.preprocess import PreprocessConfig
-from heads.vote import DEFAULT_TAU
-from mast3r_sfm_dpp.network import DEFAULT_WEIGHTS
+from mast3r_sfm_dpp.cli.options import add_config_options, apply_options
+from mast3r_sfm_dpp.sfm.pipeline import RunConfig, RunManifest
+
+WEIGHTS_OPTIONS = ["weights"]
+PREPROCESS_OPTIONS = ["preprocess.size", "preprocess.frontend"]
+DEVICE_OPTIONS = ["pairwise.device", "pairwise.batch_size", "pairwise.autocast"]
+VOTE_OPTIONS = ["pairwise.vote"]
+TAU_OPTIONS = ["tau"]
+GRAPH_OPTIONS = ["graph", "pairs_file", "seed"]
+PAIRWISE_OPTIONS = [*WEIGHTS_OPTIONS, *GRAPH_OPTIONS, "on_bad_image", *PREPROCESS_OPTIONS, *VOTE_OPTIONS,
+                    "pairwise.geometry", "pairwise.precision", *DEVICE_OPTIONS, "timeout_s"]
+FILTER_OPTIONS = [*TAU_OPTIONS, "filter_enabled", "min_matches"]
+ALIGN_OPTIONS = ["align.level", "align.shared_intrinsics", "align.known_intrinsics", "align.niter1", "align.niter2",
+                 "align.device", "align.num_threads"]
+EXPORT_OPTIONS = ["conf_threshold", "sparse_only", "glb", "viewer"]
 
 
-def add_weights_option(p: argparse.ArgumentParser, default: str = DEFAULT_WEIGHTS) -> None:
-    p.add_argument("--weights", default=default,
-                   help="weights file or known name (dgpp, dgpp-dg, mast3r); known names are downloaded into the "
-                        f"cache on first use (default: {default})")
+def add_option_groups(p: argparse.ArgumentParser, groups: dict[str, Sequence[str]]) -> None:
+    """One argument group per title, each with the generated options of its ``RunConfig`` fields."""
+    for title, paths in groups.items():
+        add_config_options(p.add_argument_group(title), RunConfig, paths)
+
+
+def add_config_file_option(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", type=Path, default=None, metavar="CONFIG_JSON",
+                   help="start from the configuration of an earlier run (its OUT/config.json); options given "
+                        "here override it")
+
+
+def run_config(args: argparse.Namespace, paths: Sequence[str], base: RunConfig | None = None) -> RunConfig:
+    """The run configuration of the command line: ``base`` (or ``--config``, or the defaults) plus the options given."""
+    if base is None:
+        config_file = getattr(args, "config", None)
+        base = RunManifest.read(config_file).config if config_file is not None else RunConfig()
+    return apply_options(base, args, paths)
+
+
+# ---------------------------------------------------------------------- single groups, for the other commands
+def add_weights_option(p: argparse.ArgumentParser) -> None:
+    add_config_options(p, RunConfig, WEIGHTS_OPTIONS)
 
 
 def add_tau_option(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--tau", type=float, default=DEFAULT_TAU,
-                   help=f"keep a pair iff its doppelganger score >= tau; higher tau = stricter (default {DEFAULT_TAU})")
-
-
-def add_device_options(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--device", default=None, help="cuda, mps or cpu (default: the best available)")
-    p.add_argument("--batch-size", type=int, default=4, help="pairs per decoder call (default 4)")
-    p.add_argument("--autocast", choices=("bf16", "fp16"), default=None,
-                   help="reduced-precision encoder/decoder (for CUDA; bf16 also on CPU); the heads stay float32")
+    add_config_options(p, RunConfig, TAU_OPTIONS)
 
 
 def add_vote_option(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--vote", choices=("four", "two"), default="four",
-                   help="four: both pair orders x both heads (paper, default); two: one order (official MASt3R-SfM)")
+    add_config_options(p, RunConfig, VOTE_OPTIONS)
+
+
+def add_device_options(p: argparse.ArgumentParser) -> None:
+    add_config_options(p, RunConfig, DEVICE_OPTIONS)
 
 
 def add_preprocess_options(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--size", type=int, default=512, help="network image size (long side; default 512)")
-    p.add_argument("--frontend", choices=("loader", "sfm"), default="loader",
-                   help="image front-end: loader (EXIF-aware, default) or sfm (the Doppelgangers++ MASt3R-SfM one)")
+    add_config_options(p, RunConfig, PREPROCESS_OPTIONS)
 
 
 def preprocess_from_args(args: argparse.Namespace) -> PreprocessConfig:
-    return PreprocessConfig(frontend=args.frontend, size=args.size)
-
-
-def add_graph_options(p: argparse.ArgumentParser) -> None:
-    which = p.add_mutually_exclusive_group()
-    which.add_argument("--graph", default=None,
-                       help="scene graph: complete, swin-N[-noncyclic], logwin-N[-noncyclic], oneref-K, "
-                            "retrieval-Na-k (default: complete up to 30 images, retrieval-20-10 beyond)")
-    which.add_argument("--pairs", default=None, help="explicit pair list ('name1 name2' per line) instead of --graph")
-
-
-def add_bad_image_option(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--on-bad-image", choices=("skip", "fail"), default="skip",
-                   help="unreadable/corrupt images: skip them (listed in the report; default) or stop")
+    return apply_options(RunConfig(), args, PREPROCESS_OPTIONS, only_given=False).preprocess

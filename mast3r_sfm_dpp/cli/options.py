@@ -10,41 +10,73 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import re
 import types
 from collections.abc import Sequence
 from typing import Any, Literal, TypeVar, Union, get_args, get_origin
 
-from mast3r_sfm_dpp.core.config import field_docs, field_types, replace_path, resolve_path
+from mast3r_sfm_dpp.core.config import (
+    field_docs,
+    field_types,
+    replace_path,
+    resolve_path,
+)
 
 T = TypeVar("T")
 
-OPTION_NAMES = {"pairs_file": "pairs", "filter_enabled": "filter", "timeout_s": "dist-timeout-s"}
-"""Fields whose option name is not the field name (``--pairs``, ``--filter/--no-filter``, ...)."""
+OPTION_NAMES = {"pairs_file": "pairs", "filter_enabled": "filter", "timeout_s": "dist-timeout-s",
+                "align.device": "align-device", "align.num_threads": "align-threads"}
+"""Fields whose option is not named after the field (``--pairs``, ``--filter/--no-filter``, ...)."""
+
+GIVEN = "_given_options"
+"""Namespace attribute: the destinations of the generated options the user gave."""
 
 
 def option_name(path: str) -> str:
-    """``"pairwise.batch_size"`` -> ``"batch-size"``."""
+    """``"pairwise.batch_size"`` -> ``"batch-size"`` (see :data:`OPTION_NAMES`)."""
     leaf = path.rpartition(".")[2]
-    return OPTION_NAMES.get(leaf, leaf.replace("_", "-"))
+    return OPTION_NAMES.get(path, OPTION_NAMES.get(leaf, leaf.replace("_", "-")))
 
 
 def dest_of(path: str) -> str:
-    """The argparse destination of a field path (unique per path)."""
-    return "cfg__" + path.replace(".", "__")
+    """The argparse destination of a field path (the option name with underscores: ``args.batch_size``)."""
+    return option_name(path).replace("-", "_")
+
+
+def _mark(namespace: argparse.Namespace, dest: str) -> None:
+    given = getattr(namespace, GIVEN, set())
+    given.add(dest)
+    setattr(namespace, GIVEN, given)
+
+
+class _StoreGiven(argparse.Action):
+    """``store`` that remembers the option was given."""
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        setattr(namespace, self.dest, values)
+        _mark(namespace, self.dest)
+
+
+class _BooleanGiven(argparse.BooleanOptionalAction):
+    """``--x/--no-x`` that remembers the option was given."""
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        super().__call__(parser, namespace, values, option_string)
+        _mark(namespace, self.dest)
 
 
 def add_config_options(parser: argparse.ArgumentParser | argparse._ArgumentGroup, root: type,
                        paths: Sequence[str]) -> None:
-    """One option per dotted field of ``root`` in ``paths`` (defaults suppressed: see :func:`apply_options`)."""
+    """One option per dotted field of ``root`` in ``paths``, with the field's default (see :func:`apply_options`)."""
     for path in paths:
         owner, name = resolve_path(root, path)
         default = _default(owner, name)
         tp = field_types(owner)[name]
-        doc = field_docs(owner).get(name, "")
-        kwargs: dict[str, Any] = {"dest": dest_of(path), "default": argparse.SUPPRESS}
+        doc = plain_text(field_docs(owner).get(name, ""))
+        kwargs: dict[str, Any] = {"dest": dest_of(path), "default": default, "action": _StoreGiven}
         base, optional = _unwrap_optional(tp)
         if base is bool:
-            kwargs["action"] = argparse.BooleanOptionalAction
+            kwargs["action"] = _BooleanGiven
             shown = "on" if default else "off"
         else:
             if get_origin(base) is Literal:
@@ -59,18 +91,25 @@ def add_config_options(parser: argparse.ArgumentParser | argparse._ArgumentGroup
         parser.add_argument(f"--{option_name(path)}", **kwargs)
 
 
-def apply_options(config: T, args: argparse.Namespace, paths: Sequence[str]) -> T:
-    """``config`` with every option of ``paths`` that was given on the command line set."""
+def apply_options(config: T, args: argparse.Namespace, paths: Sequence[str], only_given: bool = True) -> T:
+    """``config`` with the options of ``paths`` set: those the user gave (``only_given``) or all of them."""
     for path in paths:
-        dest = dest_of(path)
-        if hasattr(args, dest):
-            config = replace_path(config, path, getattr(args, dest))
+        if not only_given or given(args, path):
+            config = replace_path(config, path, getattr(args, dest_of(path)))
     return config
 
 
 def given(args: argparse.Namespace, path: str) -> bool:
     """Whether the option of ``path`` was given on the command line."""
-    return hasattr(args, dest_of(path))
+    return dest_of(path) in getattr(args, GIVEN, set())
+
+
+def plain_text(doc: str) -> str:
+    """A field docstring for a terminal: Sphinx roles and literals as plain words, no "Default ..." sentence
+    (the generated help shows the default)."""
+    doc = re.sub(r":\w+:`~?(?:[\w.]+\.)?([^`]+)`", r"\1", doc)
+    doc = re.sub(r"``([^`]+)``", r"\1", doc)
+    return re.sub(r"\s*Default:? [^.]*\.", "", doc).strip()
 
 
 def _default(owner: type, name: str) -> Any:

@@ -1,25 +1,23 @@
-"""``run``: a folder of photos in, a doppelganger-free reconstruction out (library: ``pipeline.reconstruct``)."""
+"""``run``: a folder of photos in, a doppelganger-free reconstruction out (library: ``reconstruct``)."""
 from __future__ import annotations
 
 import argparse
 import logging
 
 from mast3r_sfm_dpp.cli.common import (
-    add_bad_image_option,
-    add_device_options,
-    add_graph_options,
-    add_preprocess_options,
-    add_tau_option,
-    add_vote_option,
-    add_weights_option,
-    preprocess_from_args,
+    ALIGN_OPTIONS,
+    EXPORT_OPTIONS,
+    FILTER_OPTIONS,
+    PAIRWISE_OPTIONS,
+    add_config_file_option,
+    add_option_groups,
+    run_config,
 )
-from mast3r_sfm_dpp.sfm.align.config import LEVELS, AlignConfig
-from mast3r_sfm_dpp.sfm.export.writer import DEFAULT_CONF_THRESHOLD
-from mast3r_sfm_dpp.sfm.pairwise.stage import PairwiseConfig
-from mast3r_sfm_dpp.sfm.pipeline import RunConfig, reconstruct
+from mast3r_sfm_dpp.sfm.pipeline import RunResult, reconstruct
 
 HELP = "reconstruct a folder of images with the doppelganger filter (keep a pair iff score >= tau)"
+OPTIONS = {"pairwise stage": PAIRWISE_OPTIONS, "doppelganger filter": FILTER_OPTIONS,
+           "alignment": ALIGN_OPTIONS, "export": EXPORT_OPTIONS}
 
 log = logging.getLogger(__name__)
 
@@ -27,39 +25,20 @@ log = logging.getLogger(__name__)
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("images", help="folder of images (jpg, png, ...); other files are skipped and listed")
     p.add_argument("--out", required=True, help="output folder; rerunning with the same folder resumes")
-    add_weights_option(p)
-    add_tau_option(p)
-    p.add_argument("--no-filter", action="store_true", help="keep every pair whatever its score (plain MASt3R-SfM)")
-    add_graph_options(p)
-    add_preprocess_options(p)
-    add_vote_option(p)
-    add_device_options(p)
-    p.add_argument("--level", choices=LEVELS, default=AlignConfig.level,
-                   help=f"alignment level (default {AlignConfig.level})")
-    p.add_argument("--shared-intrinsics", action="store_true", help="one focal/principal point for all images")
-    p.add_argument("--conf-threshold", type=float, default=DEFAULT_CONF_THRESHOLD,
-                   help=f"export dense points with confidence > this (default {DEFAULT_CONF_THRESHOLD})")
-    p.add_argument("--sparse-only", action="store_true", help="export sparse points only")
-    p.add_argument("--glb", action="store_true", help="also write a GLB scene (points + camera frusta)")
-    add_bad_image_option(p)
-
-
-def config_from_args(args: argparse.Namespace) -> RunConfig:
-    return RunConfig(
-        weights=args.weights, graph=args.graph, pairs_file=args.pairs, tau=args.tau, filter_enabled=not args.no_filter,
-        on_bad_image=args.on_bad_image, preprocess=preprocess_from_args(args),
-        pairwise=PairwiseConfig(tau=args.tau, vote=args.vote, batch_size=args.batch_size, device=args.device,
-                                autocast=args.autocast),
-        align=AlignConfig(level=args.level, shared_intrinsics=args.shared_intrinsics),
-        conf_threshold=args.conf_threshold, sparse_only=args.sparse_only, glb=args.glb)
+    add_config_file_option(p)
+    add_option_groups(p, OPTIONS)
 
 
 def run(args: argparse.Namespace) -> int:
-    result = reconstruct(args.images, args.out, config_from_args(args), progress=not args.quiet)
-    if result is None:  # torchrun rank other than 0
-        return 0
+    config = run_config(args, [path for paths in OPTIONS.values() for path in paths])
+    result = reconstruct(args.images, args.out, config, progress=not args.quiet)
+    if result is not None:  # None: a torchrun rank other than 0
+        print_summary(result)
+    return 0
+
+
+def print_summary(result: RunResult) -> None:
     recon = result.reconstruction
     sizes = ", ".join(str(len(c.images)) for c in recon.components)
     print(f"{len(recon.components)} component(s) ({sizes} images), {len(recon.unregistered)} unregistered; "
           f"outputs in {result.out.root}")
-    return 0

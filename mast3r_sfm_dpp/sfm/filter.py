@@ -17,14 +17,12 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Iterable, Sequence, Union
 
+from heads.vote import DEFAULT_TAU, keep
 from mast3r_sfm_dpp.core.files import atomic_write_bytes
 from mast3r_sfm_dpp.sfm.layout import OutputLayout
 from mast3r_sfm_dpp.sfm.pairwise.artefact import PairArtefact
-from mast3r_sfm_dpp.sfm.pairwise.job import PairwiseOutput
 from mast3r_sfm_dpp.sfm.scene_graph.graphs import write_pairs_file
 
-DEFAULT_TAU = 0.8
-"""Default doppelganger threshold (keep iff score >= tau)."""
 DEFAULT_MIN_MATCHES = 16
 """Pairs with fewer matches are dropped."""
 
@@ -155,7 +153,7 @@ def drop_reason(edge: Edge, tau: float, min_matches: int, filter_enabled: bool) 
         return "self pair"
     if filter_enabled and math.isnan(edge.score):
         return "no doppelganger score (NaN)"
-    if filter_enabled and edge.score < tau:
+    if filter_enabled and not keep(edge.score, tau):
         return f"doppelganger filter: score {edge.score:.3f} < tau {tau:g}"
     if edge.num_matches is not None and edge.num_matches < min_matches:
         return f"too few matches ({edge.num_matches} < {min_matches})"
@@ -232,15 +230,9 @@ def pairwise_edges(artefacts: Sequence[PairArtefact]) -> list[Edge]:
     return [replace(Edge.of(a), num_matches=a.num_matches if a.has_geometry else None) for a in artefacts]
 
 
-def write_scene_graph(output: PairwiseOutput, out: str | os.PathLike, tau: float,
-                      min_matches: int = DEFAULT_MIN_MATCHES) -> FilteredGraph:
-    """Filter the pairs at ``tau`` and write ``scene_graph.json``, ``scene_graph.csv`` and ``pairs.txt``
-    (kept edges) into ``out``."""
+def write_scene_graph(record: SceneGraphRecord, out: str | os.PathLike) -> None:
+    """``scene_graph.json``, ``scene_graph.csv`` and ``pairs.txt`` (the kept edges) of ``record`` into ``out``."""
     layout = OutputLayout(Path(out))
-    names = [f.name for f in output.images]
-    graph = filter_graph(pairwise_edges(output.artefacts), tau, min_matches, images=names)
-    graph.record.write_json(layout.scene_graph_json)
-    graph.record.write_csv(layout.scene_graph_csv)
-    kept = [pair for pair, keep in zip(output.pairs, graph.kept) if keep]
-    write_pairs_file(layout.pairs, kept, names)
-    return graph
+    record.write_json(layout.scene_graph_json)
+    record.write_csv(layout.scene_graph_csv)
+    write_pairs_file(layout.pairs, [(e.image_i, e.image_j) for e in record.edges if e.kept])

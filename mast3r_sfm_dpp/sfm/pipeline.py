@@ -1,9 +1,14 @@
-"""The whole reconstruction as one library call (the ``run`` command is a thin layer over it).
+"""The whole reconstruction as library calls; the ``run``, ``pairwise`` and ``align`` commands are thin layers.
 
 images -> scene graph -> pairwise stage (scores, point maps, matches; artefacts on disk) ->
 filtering at tau (keep iff score >= tau) -> connected components -> alignment per component ->
-exports (PLY, COLMAP, cameras, report, viewer). Rerunning with the same output folder resumes from
-the pair artefacts already written.
+exports (PLY, COLMAP, cameras, report, viewer).
+
+``OUT/config.json`` is the run manifest (:class:`RunManifest`): the resolved :class:`RunConfig`, the input
+folder, every input image's content hash, the pairs and the producer id of their artefacts. It is what
+:func:`align_output` reads to re-filter, re-align and re-export a folder without the network, and what
+``run --config`` reads to reproduce a run. Rerunning with the same output folder resumes from the pair
+artefacts already written.
 """
 from __future__ import annotations
 
@@ -11,16 +16,19 @@ import json
 import logging
 import os
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 
 from backbone.preprocess import PreprocessConfig
-from heads.vote import DEFAULT_TAU
+from heads.vote import DEFAULT_TAU, keep
+from mast3r_sfm_dpp.core.config import config_from_dict, config_to_dict
 from mast3r_sfm_dpp.core.errors import NothingToDo, UserError
 from mast3r_sfm_dpp.core.files import atomic_write_bytes
 from mast3r_sfm_dpp.core.types import Reconstruction
+from mast3r_sfm_dpp.distributed import DEFAULT_TIMEOUT_S
 from mast3r_sfm_dpp.sfm.align.component import align_scene
 from mast3r_sfm_dpp.sfm.align.config import AlignConfig
 from mast3r_sfm_dpp.sfm.align.inputs import ImageMeta
@@ -28,38 +36,54 @@ from mast3r_sfm_dpp.sfm.export.writer import (
     DEFAULT_CONF_THRESHOLD,
     export_reconstruction,
 )
-from mast3r_sfm_dpp.sfm.filter import DEFAULT_MIN_MATCHES, FilteredGraph, filter_graph
+from mast3r_sfm_dpp.sfm.filter import (
+    DEFAULT_MIN_MATCHES,
+    FilteredGraph,
+    filter_graph,
+    pairwise_edges,
+    write_scene_graph,
+)
 from mast3r_sfm_dpp.sfm.layout import OutputLayout
-from mast3r_sfm_dpp.sfm.pairwise.artefact import PairArtefact
-from mast3r_sfm_dpp.sfm.pairwise.job import PairwiseJob, run_pairwise_job
+from mast3r_sfm_dpp.sfm.pairwise.artefact import ArtefactStore, PairArtefact, pair_key
+from mast3r_sfm_dpp.sfm.pairwise.job import (
+    PairwiseJob,
+    PairwiseOutput,
+    run_pairwise_job,
+)
 from mast3r_sfm_dpp.sfm.pairwise.stage import PairwiseConfig
 
 log = logging.getLogger(__name__)
 
+MANIFEST_VERSION = 1
+
 
 @dataclass
 class RunConfig:
-    """Everything ``run`` needs; saved as ``OUT/config.json`` next to the outputs."""
+    """Everything ``run`` needs; saved in ``OUT/config.json`` next to the outputs (see :class:`RunManifest`)."""
 
     weights: str = "dgpp"
-    """Weights file or known name (dgpp, dgpp-dg); known names are downloaded on first use."""
+    """Weights file or known name (dgpp, dgpp-dg, mast3r); known names are downloaded into the cache on first use."""
     graph: str | None = None
-    """Scene graph string (complete, swin-N, logwin-N, oneref-K, retrieval-Na-k); None = complete up to 30
-    images, retrieval-20-10 beyond."""
+    """Scene graph: complete, swin-N[-noncyclic], logwin-N[-noncyclic], oneref-K, retrieval-Na-k; None = complete
+    up to 30 images, retrieval-20-10 beyond."""
     pairs_file: str | None = None
-    """Explicit pair list ('name1 name2' lines); overrides ``graph``."""
+    """Explicit pair list ('name1 name2' per line) instead of a graph."""
+    seed: int = 0
+    """Seed of the retrieval graph's first key image."""
     tau: float = DEFAULT_TAU
     """Keep a pair iff its doppelganger score >= tau (higher = stricter)."""
     filter_enabled: bool = True
-    """False keeps every pair with matches whatever its score (plain MASt3R-SfM)."""
+    """The doppelganger filter; off keeps every pair with matches whatever its score (plain MASt3R-SfM)."""
     min_matches: int = DEFAULT_MIN_MATCHES
-    """Pairs with fewer matches are dropped before the alignment."""
-    on_bad_image: str = "skip"
-    """'skip' unreadable/corrupt images (listed in the report) or 'fail' on the first."""
+    """Kept pairs with fewer matches are dropped before the alignment."""
+    on_bad_image: Literal["skip", "fail"] = "skip"
+    """Unreadable or corrupt images: skip them (listed in the report) or stop at the first."""
     preprocess: PreprocessConfig = field(default_factory=PreprocessConfig)
     """Image front-end and network size."""
     pairwise: PairwiseConfig = field(default_factory=PairwiseConfig)
     """Pairwise stage (its ``tau`` is kept equal to :attr:`tau`)."""
+    timeout_s: float = DEFAULT_TIMEOUT_S
+    """torchrun only: how long ranks wait for each other, in seconds."""
     align: AlignConfig = field(default_factory=AlignConfig)
     """Alignment level, intrinsics options, schedules."""
     conf_threshold: float = DEFAULT_CONF_THRESHOLD
@@ -71,8 +95,52 @@ class RunConfig:
     viewer: bool = True
     """Write viewer.html (needs plotly: pip install .[viz])."""
 
+    def __post_init__(self) -> None:
+        # one tau for the whole run; without the filter every pair needs its geometry
+        self.pairwise = replace(self.pairwise, tau=self.tau,
+                                geometry="all" if not self.filter_enabled and self.pairwise.geometry == "kept"
+                                else self.pairwise.geometry)
+
     def to_dict(self) -> dict:
-        return asdict(self)
+        return config_to_dict(self)
+
+
+@dataclass
+class RunManifest:
+    """``OUT/config.json``: how an output folder was made, enough to redo every stage after the pairwise one."""
+
+    config: RunConfig
+    images: str | None = None
+    """The input folder (absolute path)."""
+    inputs: list[tuple[str, str]] = field(default_factory=list)
+    """``(name, sha256)`` of every valid input image, in index order."""
+    pairs: list[tuple[int, int]] = field(default_factory=list)
+    """The evaluated pairs (indices into :attr:`inputs`)."""
+    producer_id: str = ""
+    """Producer id of the pair artefacts (weights, preprocessing, precision, matching)."""
+    skipped: dict[str, str] = field(default_factory=dict)
+    """Input files not used, with the reason."""
+
+    def write(self, path: Path) -> None:
+        text = json.dumps({"version": MANIFEST_VERSION, **config_to_dict(self)}, indent=1, default=str)
+        atomic_write_bytes(path, lambda f: f.write(text.encode()))
+
+    @classmethod
+    def read(cls, path: Path) -> RunManifest:
+        """The manifest at ``path``; :class:`UserError` naming the file if it is missing or not one."""
+        try:
+            data = json.loads(Path(path).read_text())
+        except FileNotFoundError:
+            raise UserError(f"{path}: no run manifest (run `pairwise` or `run` into this folder first)") from None
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise UserError(f"{path}: not a readable run manifest ({exc})") from None
+        if not isinstance(data, dict) or data.pop("version", None) != MANIFEST_VERSION:
+            raise UserError(f"{path}: not a run manifest of version {MANIFEST_VERSION}")
+        manifest = config_from_dict(cls, data, source=str(path))
+        n = len(manifest.inputs)
+        if any(not (0 <= i < n and 0 <= j < n) or i == j for i, j in manifest.pairs):
+            raise UserError(f"{path}: a pair refers to an image index outside 0..{n - 1}")
+        return manifest
 
 
 @dataclass
@@ -97,24 +165,36 @@ def reconstruct(images: str | os.PathLike, out: str | os.PathLike, config: RunCo
     exports alone and returns the result, the other ranks return ``None``.
     """
     cfg = config or RunConfig()
-    cfg.pairwise.tau = cfg.tau
-    layout = OutputLayout(Path(out))
-    _prepare_output(layout, cfg)
-    timings: dict[str, float] = {}
-
     t0 = time.perf_counter()
-    job = PairwiseJob(images=images, out=layout.root, weights=cfg.weights, graph=cfg.graph,
-                      pairs_file=cfg.pairs_file, preprocess=cfg.preprocess, pairwise=cfg.pairwise,
-                      on_bad_image=cfg.on_bad_image, progress=progress)
-    pw = run_pairwise_job(job)
+    pw = run_pairwise(images, out, cfg, progress)
     if pw is None:  # a torchrun rank other than 0: its share of the pairs is on disk, rank 0 goes on
         return None
-    timings["pairwise"] = time.perf_counter() - t0
+    timings = {"pairwise": time.perf_counter() - t0}
+    return reconstruct_from_artefacts(pw.artefacts, image_metas(pw), out, cfg, names=[f.name for f in pw.images],
+                                      skipped=pw.skipped, timings=timings)
 
-    metas = _image_metas(pw)
-    result = reconstruct_from_artefacts(pw.artefacts, metas, layout.root, cfg, names=[f.name for f in pw.images],
-                                        skipped=pw.skipped, timings=timings)
-    return result
+
+def run_pairwise(images: str | os.PathLike, out: str | os.PathLike, config: RunConfig,
+                 progress: bool = True) -> PairwiseOutput | None:
+    """The pairwise stage of a run into ``out/artefacts``, its scene-graph record and the run manifest.
+
+    Returns ``None`` on torchrun ranks other than 0.
+    """
+    layout = OutputLayout(Path(out))
+    prepare_output(layout)
+    RunManifest(config, images=str(Path(images).resolve())).write(layout.config)
+    job = PairwiseJob(images=images, out=layout.root, weights=config.weights, graph=config.graph,
+                      pairs_file=config.pairs_file, preprocess=config.preprocess, pairwise=config.pairwise,
+                      on_bad_image=config.on_bad_image, seed=config.seed, progress=progress,
+                      timeout_s=config.timeout_s)
+    pw = run_pairwise_job(job)
+    if pw is None:
+        return None
+    RunManifest(config, images=str(Path(images).resolve()), inputs=[(f.name, f.sha256) for f in pw.images],
+                pairs=[tuple(p) for p in pw.pairs], producer_id=config.pairwise.producer_id(pw.weights_id, config.preprocess),
+                skipped=dict(pw.skipped)).write(layout.config)
+    record_scene_graph(pw.artefacts, [f.name for f in pw.images], layout, config)
+    return pw
 
 
 def reconstruct_from_artefacts(artefacts: list[PairArtefact], images: dict[str, ImageMeta] | None,
@@ -128,7 +208,7 @@ def reconstruct_from_artefacts(artefacts: list[PairArtefact], images: dict[str, 
     """
     cfg = config or RunConfig()
     layout = OutputLayout(Path(out))
-    _prepare_output(layout, cfg)  # idempotent: reconstruct() already checked it before the network ran
+    prepare_output(layout)
     timings = dict(timings or {})
     skipped = dict(skipped or {})
     graph = filter_graph(artefacts, cfg.tau, cfg.min_matches, cfg.filter_enabled, images=names)
@@ -150,27 +230,52 @@ def reconstruct_from_artefacts(artefacts: list[PairArtefact], images: dict[str, 
     return RunResult(recon, graph, list(artefacts), layout, report, skipped)
 
 
-def _stop(layout: OutputLayout, graph: FilteredGraph, message: str) -> None:
-    """Keep the scene-graph record for inspection, then stop with :class:`NothingToDo`."""
-    graph.record.write_json(layout.scene_graph_json)
-    graph.record.write_csv(layout.scene_graph_csv)
-    raise NothingToDo(message)
+def align_output(out: str | os.PathLike, config: RunConfig | None = None) -> RunResult:
+    """Filter, align and export again from the artefacts of an earlier ``pairwise``/``run`` folder (no network).
+
+    ``config`` replaces the saved one (its filter, alignment and export fields are used; the pairwise
+    fields must describe the saved artefacts). Image colours and original sizes are read from the input
+    folder when it is still there, else derived from the artefacts.
+    """
+    layout = OutputLayout(Path(out))
+    manifest = RunManifest.read(layout.config)
+    if not manifest.producer_id:
+        raise UserError(f"{layout.config}: the pairwise stage of this folder did not finish; rerun it first")
+    cfg = config or manifest.config
+    artefacts = load_run_artefacts(manifest, ArtefactStore(layout.artefacts))
+    RunManifest(cfg, manifest.images, manifest.inputs, manifest.pairs, manifest.producer_id,
+                manifest.skipped).write(layout.config)
+    record_scene_graph(artefacts, [name for name, _ in manifest.inputs], layout, cfg)
+    return reconstruct_from_artefacts(artefacts, _metas_from_folder(manifest, cfg.preprocess), layout.root, cfg,
+                                      names=[name for name, _ in manifest.inputs], skipped=manifest.skipped)
 
 
-def _prepare_output(layout: OutputLayout, cfg: RunConfig) -> None:
-    """Create ``out`` (clear error if impossible) and save the resolved config."""
-    try:
-        layout.root.mkdir(parents=True, exist_ok=True)
-        probe = layout.root / ".write_test"
-        probe.write_bytes(b"")
-        probe.unlink()
-    except OSError as exc:
-        raise UserError(f"{layout.root}: output folder is not writable ({exc.strerror or exc})") from None
-    text = json.dumps(cfg.to_dict(), indent=2, default=str)
-    atomic_write_bytes(layout.config, lambda f: f.write(text.encode()))
+def load_run_artefacts(manifest: RunManifest, store: ArtefactStore) -> list[PairArtefact]:
+    """The artefacts of every pair of ``manifest``, named and oriented as the manifest says.
+
+    Raises:
+        UserError: an artefact is missing or unusable (naming the pair and what to rerun).
+    """
+    out = []
+    for i, j in manifest.pairs:
+        (name_i, hash_i), (name_j, hash_j) = manifest.inputs[i], manifest.inputs[j]
+        art = store.load_valid(pair_key(hash_i, hash_j, manifest.producer_id), hash_i, hash_j, need_geometry=False)
+        if art is None:
+            raise UserError(f"{store.root}: the artefact of pair {name_i} {name_j} is missing or unusable; "
+                            "rerun `pairwise` (or `run`) into this folder to recompute it")
+        out.append(replace(art, image_i=name_i, image_j=name_j))
+    return out
 
 
-def _image_metas(pw) -> dict[str, ImageMeta]:
+def record_scene_graph(artefacts: list[PairArtefact], names: list[str], layout: OutputLayout,
+                       config: RunConfig) -> FilteredGraph:
+    """Filter the pairwise stage's edges at ``config``'s settings and write the scene-graph record."""
+    graph = filter_graph(pairwise_edges(artefacts), config.tau, config.min_matches, config.filter_enabled, images=names)
+    write_scene_graph(graph.record, layout.root)
+    return graph
+
+
+def image_metas(pw: PairwiseOutput) -> dict[str, ImageMeta]:
     """Network size, original-resolution mapping and colours of every image (for the alignment)."""
     metas = {}
     for f, im in zip(pw.images, pw.prepared):
@@ -180,6 +285,42 @@ def _image_metas(pw) -> dict[str, ImageMeta]:
     return metas
 
 
+def _metas_from_folder(manifest: RunManifest, preprocess: PreprocessConfig) -> dict[str, ImageMeta] | None:
+    """Image metadata re-read from the input folder, or None (derived from the artefacts) if it is gone."""
+    folder = Path(manifest.images) if manifest.images else None
+    if folder is None or not folder.is_dir():
+        log.warning("input folder %s not found: colours and original sizes come from the artefacts", folder)
+        return None
+    metas = {}
+    for name, _ in manifest.inputs:
+        try:
+            im = preprocess.load(folder / name)
+        except (UserError, OSError) as exc:
+            log.warning("%s: cannot re-read it (%s): colours and original sizes come from the artefacts", name, exc)
+            return None
+        h, w = im.shape
+        metas[name] = ImageMeta(name=name, size=(w, h), orig_size=tuple(im.orig_size), to_orig=im.to_orig,
+                                colors=im.rgb)
+    return metas
+
+
+def _stop(layout: OutputLayout, graph: FilteredGraph, message: str) -> None:
+    """Keep the scene-graph record for inspection, then stop with :class:`NothingToDo`."""
+    write_scene_graph(graph.record, layout.root)
+    raise NothingToDo(message)
+
+
+def prepare_output(layout: OutputLayout) -> None:
+    """Create ``out``; :class:`UserError` if that is impossible or it is not writable."""
+    try:
+        layout.root.mkdir(parents=True, exist_ok=True)
+        probe = layout.root / ".write_test"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as exc:
+        raise UserError(f"{layout.root}: output folder is not writable ({exc.strerror or exc})") from None
+
+
 def _nothing_kept_message(graph: FilteredGraph, cfg: RunConfig) -> str:
     scores = np.array([e.score for e in graph.record.edges if e.score is not None], dtype=float)
     scores = scores[np.isfinite(scores)]
@@ -187,7 +328,7 @@ def _nothing_kept_message(graph: FilteredGraph, cfg: RunConfig) -> str:
     if len(scores):
         q = np.quantile(scores, [0, 0.25, 0.5, 0.75, 1])
         lines.append("pair scores: min %.3f, 25%% %.3f, median %.3f, 75%% %.3f, max %.3f" % tuple(q))
-        lines.append(f"{int((scores >= cfg.tau).sum())} pairs pass tau but may have too few matches "
+        lines.append(f"{int(keep(scores, cfg.tau).sum())} pairs pass tau but may have too few matches "
                      f"(min_matches={cfg.min_matches}). Lower --tau (higher = stricter) or check the images; "
                      "the scene graph record is in scene_graph.json.")
     return "\n".join(lines)

@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import argparse
-import csv
 import pickletools
 import zipfile
 from pathlib import Path

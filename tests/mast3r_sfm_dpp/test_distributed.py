@@ -46,7 +46,7 @@ LAUNCHER = textwrap.dedent('''\
     import os
     import sys
 
-    from mast3r_sfm_dpp import cli
+    from mast3r_sfm_dpp.cli import app
     from mast3r_sfm_dpp.sfm.pairwise.artefact import ArtefactStore
 
     rank = os.environ["RANK"]
@@ -62,8 +62,8 @@ LAUNCHER = textwrap.dedent('''\
         return path
 
     ArtefactStore.save = logged_save
-    cli.COMMANDS = {"pairwise": "pairwise"}  # import only this command: faster start
-    sys.exit(cli.main(sys.argv[1:]))
+    app.COMMANDS = {"pairwise": "pairwise"}  # import only this command: faster start
+    sys.exit(app.main(sys.argv[1:]))
 ''')
 
 

@@ -174,7 +174,7 @@ def _matching_pairs_file(layout_root: Path, names: list[str], config: ColmapConf
     if not pairs:
         raise UserError(f"{config.pairs_file or config.scene_graph}: no pair to match")
     path = layout_root / MATCH_PAIRS
-    write_pairs_file(path, pairs, names)
+    write_pairs_file(path, [(names[i], names[j]) for i, j in pairs])
     return path
 
 

@@ -6,6 +6,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from heads.vote import DEFAULT_TAU
 from mast3r_sfm_dpp.core.types import (
     AlignedComponent,
     Reconstruction,
@@ -13,11 +14,7 @@ from mast3r_sfm_dpp.core.types import (
     SparsePoints,
 )
 from mast3r_sfm_dpp.sfm.export.viewer import write_viewer
-from mast3r_sfm_dpp.sfm.filter import (
-    DEFAULT_TAU,
-    FilteredGraph,
-    filter_graph,
-)
+from mast3r_sfm_dpp.sfm.filter import FilteredGraph, filter_graph
 
 if TYPE_CHECKING:
     from mast3r_sfm_dpp.synthetic import SyntheticConfig, SyntheticScene

@@ -7,8 +7,10 @@ independent of the scene's scale. Angles are radians, focal-related terms are re
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal, get_args
 
-LEVELS = ("coarse", "refine", "refine+depth")
+Level = Literal["coarse", "refine", "refine+depth"]
+LEVELS: tuple[str, ...] = get_args(Level)
 """``coarse``: 3D matching only; ``refine``: + 2D reprojection on poses and intrinsics;
 ``refine+depth``: + the anchor depths (with a prior tying them to the canonical depths). Because the
 reprojection error discounts the epipolar component that depth errors produce, depths move little and
@@ -20,7 +22,7 @@ degraded translations, focals and depths there)."""
 class AlignConfig:
     """How to align one component. Defaults are the ones validated on the §8.2 synthetic scenes."""
 
-    level: str = "refine"
+    level: Level = "refine"
     """One of :data:`LEVELS`. Default ``refine``: the best level on noisy data in the official code too."""
     subsample: int = 8
     """Anchor cell size (px); anchors sit at ``subsample//2 + k*subsample``."""
@@ -75,7 +77,7 @@ class AlignConfig:
     """Std of the prior tying each anchor depth to its canonical value (relative units, refine+depth)."""
     weiszfeld_iters: int = 10
     """Re-weighted iterations of the focal initialisation."""
-    dtype: str = "float32"
+    dtype: Literal["float32", "float64"] = "float32"
     """Optimisation dtype ('float32' or 'float64')."""
     device: str = "cpu"
     """Torch device of the optimisation."""

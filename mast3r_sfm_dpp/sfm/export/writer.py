@@ -17,7 +17,6 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from mast3r_sfm_dpp.core.files import atomic_write_bytes
 from mast3r_sfm_dpp.core.types import AlignedComponent, Reconstruction
 from mast3r_sfm_dpp.sfm.export.cameras import write_cameras
 from mast3r_sfm_dpp.sfm.export.colmap_model import component_to_model, write_model
@@ -30,23 +29,11 @@ from mast3r_sfm_dpp.sfm.export.ply import (
 )
 from mast3r_sfm_dpp.sfm.export.report import write_report
 from mast3r_sfm_dpp.sfm.export.viewer import write_viewer
-from mast3r_sfm_dpp.sfm.filter import SceneGraphRecord
+from mast3r_sfm_dpp.sfm.filter import SceneGraphRecord, write_scene_graph
 from mast3r_sfm_dpp.sfm.layout import ComponentLayout, OutputLayout
+from mast3r_sfm_dpp.sfm.scene_graph.graphs import write_pairs_file
 
 log = logging.getLogger(__name__)
-
-
-def kept_pairs(recon: Reconstruction, record: SceneGraphRecord | None) -> list[tuple[str, str]]:
-    """Kept edges: from the record when given, else the edges the components were aligned with."""
-    if record is not None:
-        return [(e.image_i, e.image_j) for e in record.edges if e.kept]
-    return [edge for comp in recon.components for edge in comp.edges]
-
-
-def write_pairs(path: Path, pairs: list[tuple[str, str]]) -> None:
-    """``pairs.txt``: one ``name1 name2`` line per pair (atomic)."""
-    data = "".join(f"{a} {b}\n" for a, b in pairs).encode()
-    atomic_write_bytes(Path(path), lambda f: f.write(data))
 
 
 def export_component(component: AlignedComponent, folder: ComponentLayout, index: int,
@@ -99,9 +86,9 @@ def export_reconstruction(recon: Reconstruction, out: Path, scene_graph_record: 
     layout = OutputLayout(out)
     layout.root.mkdir(parents=True, exist_ok=True)
     if scene_graph_record is not None:
-        scene_graph_record.write_json(layout.scene_graph_json)
-        scene_graph_record.write_csv(layout.scene_graph_csv)
-    write_pairs(layout.pairs, kept_pairs(recon, scene_graph_record))
+        write_scene_graph(scene_graph_record, layout.root)
+    else:
+        write_pairs_file(layout.pairs, [edge for comp in recon.components for edge in comp.edges])
     _remove_stale_components(layout, len(recon.components))
     dense_counts = []
     for k, comp in enumerate(tqdm(recon.components, desc="export", unit="component", leave=False)):

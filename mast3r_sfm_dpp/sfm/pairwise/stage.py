@@ -13,6 +13,7 @@ import hashlib
 import logging
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
+from typing import Literal, get_args
 
 import numpy as np
 import torch
@@ -21,7 +22,14 @@ from tqdm.auto import tqdm
 from backbone.inference import PairInference, PairResult
 from backbone.model import MASt3R
 from backbone.preprocess import PreprocessConfig, PreprocessedImage
-from heads.vote import DEFAULT_TAU, softmax_probs, vote_many
+from heads.vote import (
+    DEFAULT_TAU,
+    VOTE_RULES,
+    VoteRule,
+    keep,
+    softmax_probs,
+    vote_probs,
+)
 from mast3r_sfm_dpp.core.files import file_sha256
 from mast3r_sfm_dpp.sfm.images import ImageFile
 
@@ -30,8 +38,8 @@ from .matching import MatchingConfig, PassDescriptors, match_pair_symmetric
 
 log = logging.getLogger(__name__)
 
-VOTE_RULES = ("four", "two")
-GEOMETRY_POLICIES = ("kept", "all", "none")
+GeometryPolicy = Literal["kept", "all", "none"]
+GEOMETRY_POLICIES: tuple[str, ...] = get_args(GeometryPolicy)
 
 
 @dataclass
@@ -40,14 +48,14 @@ class PairwiseConfig:
 
     tau: float = DEFAULT_TAU
     """A pair is kept iff its score >= tau (higher = stricter). Default 0.8."""
-    vote: str = "four"
+    vote: VoteRule = "four"
     """'four': the paper's vote over both orders and both heads (default); 'two': the official
     MASt3R-SfM rule over the i->j order only."""
-    geometry: str = "kept"
+    geometry: GeometryPolicy = "kept"
     """Which pairs get point maps and matches: 'kept' (score >= tau; default), 'all', 'none'."""
     batch_size: int = 4
     """Unordered pairs per decoder call (two rows each) and images per encoder call."""
-    precision: str = "float16"
+    precision: Literal["float16", "float32"] = "float16"
     """Storage precision of point maps in artefacts: 'float16' (default, ~3.3 MB/pair at 512x384) or
     'float32'."""
     partner_stride: int = 8
@@ -56,7 +64,7 @@ class PairwiseConfig:
     """Reciprocal-NN matching parameters."""
     device: str | None = None
     """'cuda', 'mps', 'cpu' or None (auto)."""
-    autocast: str | None = None
+    autocast: Literal["bf16", "fp16"] | None = None
     """CUDA only: 'bf16' or 'fp16' autocast for encoder/decoder (heads stay float32); None = float32."""
 
     def __post_init__(self) -> None:
@@ -76,17 +84,6 @@ class PairwiseConfig:
 
 def autocast_dtype(name: str | None) -> torch.dtype | None:
     return {None: None, "bf16": torch.bfloat16, "fp16": torch.float16}[name]
-
-
-def pair_score(probs: np.ndarray, vote: str) -> tuple[np.ndarray, np.ndarray]:
-    """Scores and branches of ``(P, 4)`` positive-class probabilities under a vote rule.
-
-    ``probs`` columns are ``[head3(i,j), head4(i,j), head3(j,i), head4(j,i)]``.
-    """
-    probs = np.asarray(probs, np.float32).reshape(-1, 4)
-    used = probs if vote == "four" else probs[:, :2]
-    score, branch, _, _ = vote_many(np.stack([1.0 - used, used], -1))
-    return score, branch
 
 
 @dataclass
@@ -118,7 +115,7 @@ def run_pairwise(images: Sequence[ImageFile], pairs: Sequence[tuple[int, int]], 
     for k, (i, j) in enumerate(pairs):
         art = store.load_valid(pair_key(hashes[i], hashes[j], producer), hashes[i], hashes[j], need_geometry=False)
         if art is not None and _geometry_ok(art, config):
-            art.score, art.branch = (v.item() for v in pair_score(art.probs, config.vote))
+            art.score, art.branch = (v.item() for v in vote_probs(art.probs, config.vote))
             results[k] = art
         else:
             todo.append(k)
@@ -152,7 +149,7 @@ def _geometry_ok(art: PairArtefact, config: PairwiseConfig) -> bool:
         return True
     if config.geometry == "all":
         return False
-    return float(pair_score(art.probs, config.vote)[0][0]) < config.tau
+    return not keep(vote_probs(art.probs, config.vote)[0][0], config.tau)
 
 
 def _geometry_rule(config: PairwiseConfig, has_dg_heads: bool):
@@ -163,7 +160,7 @@ def _geometry_rule(config: PairwiseConfig, has_dg_heads: bool):
         return False
 
     def kept(logits: torch.Tensor) -> bool:
-        return bool(pair_score(_probs(logits), config.vote)[0][0] >= config.tau)
+        return bool(keep(vote_probs(_probs(logits), config.vote)[0][0], config.tau))
 
     return kept
 
@@ -182,7 +179,7 @@ def _artefact(res: PairResult, shapes: tuple[tuple[int, int], tuple[int, int]], 
     if res.logits is None:
         score, branch = np.float32(np.nan), ""
     else:
-        s, b = pair_score(probs, config.vote)
+        s, b = vote_probs(probs, config.vote)
         score, branch = s[0], str(b[0])
     geometry = None if res.geometry is None else _geometry_arrays(res.geometry, config)
     return PairArtefact(

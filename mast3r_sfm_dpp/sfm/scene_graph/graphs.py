@@ -17,6 +17,7 @@ import io
 import logging
 import os
 import re
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -194,13 +195,17 @@ def read_pairs_file(path: str | os.PathLike, names: list[str]) -> list[Pair]:
     return sorted(pairs)
 
 
-def write_pairs_file(path: str | os.PathLike, pairs: list[Pair], names: list[str]) -> None:
-    """Write index pairs as ``name1 name2`` lines (atomically)."""
-    for name in names:
-        if any(c.isspace() for c in name):
-            raise UserError(f"{path}: image name {name!r} contains white space and cannot go into a pairs file")
+def write_pairs_file(path: str | os.PathLike, pairs: Sequence[tuple[str, str]]) -> None:
+    """Write ``(name1, name2)`` pairs as ``name1 name2`` lines (atomically).
+
+    Raises:
+        UserError: a name contains white space (it could not be read back).
+    """
     buf = io.StringIO()
-    for i, j in pairs:
-        buf.write(f"{names[i]} {names[j]}\n")
+    for a, b in pairs:
+        for name in (a, b):
+            if any(c.isspace() for c in name):
+                raise UserError(f"{path}: image name {name!r} contains white space and cannot go into a pairs file")
+        buf.write(f"{a} {b}\n")
     atomic_write_bytes(Path(path), lambda f: f.write(buf.getvalue().encode("utf-8")))
     log.info("wrote %d pairs to %s", len(pairs), path)

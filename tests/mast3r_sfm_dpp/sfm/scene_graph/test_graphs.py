@@ -123,7 +123,7 @@ def test_pairs_file_roundtrip_and_cleanup(tmp_path):
     path.write_text("# hloc pairs\n\na.jpg b.jpg\nb.jpg a.jpg\n  sub/c.jpg   d.jpg  \nd.jpg d.jpg\na.jpg d.jpg\n")
     assert read_pairs_file(path, names) == [(0, 1), (0, 3), (2, 3)]
     out = tmp_path / "out" / "pairs.txt"
-    write_pairs_file(out, [(0, 1), (2, 3)], names)
+    write_pairs_file(out, [(names[0], names[1]), (names[2], names[3])])
     assert out.read_text() == "a.jpg b.jpg\nsub/c.jpg d.jpg\n"
     assert read_pairs_file(out, names) == [(0, 1), (2, 3)]
 

@@ -8,6 +8,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import logging
+import os
 import sys
 
 from mast3r_sfm_dpp.core import __version__
@@ -18,6 +19,7 @@ COMMANDS: dict[str, str] = {
     "run": "run",
     "score": "score",
     "pairwise": "pairwise",
+    "align": "align",
     "train": "train",
     "evaluate": "evaluate",
     "geo-eval": "geo_eval",
@@ -65,14 +67,13 @@ def _add_verbosity(parser: argparse.ArgumentParser, default) -> None:
 def configure_logging(verbose: bool, quiet: bool) -> None:
     level = logging.DEBUG if verbose else logging.WARNING if quiet else logging.INFO
     logging.basicConfig(level=level, format="%(asctime)s %(levelname)s %(name)s: %(message)s", datefmt="%H:%M:%S")
-    if quiet:
-        import os
-
-        os.environ.setdefault("TQDM_DISABLE", "1")
 
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
+    if "-q" in argv or "--quiet" in argv:
+        # tqdm reads TQDM_DISABLE when it is imported, i.e. with the command modules just below
+        os.environ["TQDM_DISABLE"] = "1"
     chosen = next((a for a in argv if not a.startswith("-")), None)
     parser = build_parser(chosen if chosen in COMMANDS else None)
     args = parser.parse_args(argv)
