@@ -1,5 +1,8 @@
 """Labelled image-pair sets for training and evaluating the Doppelgangers++ heads.
 
+About 420 lines: the safe ``.npy`` object-array reader, the CSV reader and the torch dataset share one row
+validation and one image-resolution rule, which is what keeps the two formats equivalent.
+
 Label convention: **1 = true match** (same surface), **0 = doppelganger** (different surfaces
 that look alike), matching the classifier's output index 1 = true match.
 

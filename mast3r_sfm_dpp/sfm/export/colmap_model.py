@@ -1,5 +1,8 @@
 """COLMAP sparse models (``cameras``, ``images``, ``points3D``): read and write, text and binary.
 
+One file format in one module (about 500 lines): the readers and writers of both encodings sit side by side so
+that they stay exact inverses of each other (the tests round-trip every field).
+
 Own implementation of the formats documented by COLMAP ("Output format" of its manual); pycolmap is not
 needed. Conventions of the files (not ours, see :mod:`mast3r_sfm_dpp.core.types`):
 
