@@ -79,8 +79,10 @@ def finished(photos, checkpoint, tmp_path_factory):
 
 def test_all_outputs_exist_and_parse(finished, photos):
     names = sorted(p.name for p in photos.glob("*.jpg"))
-    config = json.loads((finished / "config.json").read_text())
+    manifest = json.loads((finished / "config.json").read_text())
+    config = manifest["config"]
     assert config["tau"] == 0.0 and config["preprocess"]["size"] == SIZE
+    assert [name for name, _ in manifest["inputs"]] == names and len(manifest["pairs"]) == N_IMAGES * (N_IMAGES - 1) // 2
     graph = json.loads((finished / "scene_graph.json").read_text())
     assert len(graph["edges"]) == N_IMAGES * (N_IMAGES - 1) // 2
     for e in graph["edges"]:
@@ -131,3 +133,20 @@ def test_interrupted_run_resumes_without_recomputing(photos, checkpoint, finishe
         for a, b in zip(ours, ref):
             for key in ("K", "cam2world"):
                 np.testing.assert_allclose(a[key], b[key], rtol=1e-4, atol=1e-4)
+
+
+def test_align_reruns_the_later_stages_without_the_network(finished, tmp_path):
+    """`align OUT --tau T` on a finished run: re-filtered record, new components, no network (weights renamed away)."""
+    out = tmp_path / "out"
+    shutil.copytree(finished, out)
+    manifest = json.loads((out / "config.json").read_text())
+    manifest["config"]["weights"] = str(tmp_path / "gone.pth")  # loading the network would fail
+    (out / "config.json").write_text(json.dumps(manifest))
+    scores = sorted(e["score"] for e in json.loads((finished / "scene_graph.json").read_text())["edges"])
+    tau = (scores[0] + scores[1]) / 2  # drops exactly the lowest-scoring pair
+    proc = run([sys.executable, "-m", "mast3r_sfm_dpp", "-q", "align", str(out), "--tau", str(tau), "--level", "coarse"])
+    assert proc.returncode in (0, 3), proc.stderr
+    edges = json.loads((out / "scene_graph.json").read_text())["edges"]
+    assert [e["score"] >= tau for e in edges] == [e["kept"] or e["reason"].startswith("too few") for e in edges]
+    assert sum(not e["kept"] for e in edges) >= 1
+    assert json.loads((out / "config.json").read_text())["config"]["tau"] == tau
