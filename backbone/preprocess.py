@@ -17,6 +17,7 @@ from __future__ import annotations
 import os
 from dataclasses import dataclass
 from fractions import Fraction
+from typing import Literal, get_args
 
 import numpy as np
 import torch
@@ -41,7 +42,8 @@ sliver (or, at size 224, a huge resize)."""
 MAX_PIXELS = 100_000_000
 """Largest decoded image accepted (W x H), checked from the file header before decoding."""
 
-FRONTENDS = ("loader", "sfm")
+Frontend = Literal["loader", "sfm"]
+FRONTENDS: tuple[str, ...] = get_args(Frontend)
 """Names of the front-ends, as used by :class:`PreprocessConfig`."""
 
 ImageSource = str | os.PathLike | Image.Image
@@ -79,7 +81,7 @@ class PreprocessedImage:
 class PreprocessConfig:
     """Which front-end prepares the images, and at what size."""
 
-    frontend: str = "loader"
+    frontend: Frontend = "loader"
     """``'loader'`` (:func:`load_image`, the MASt3R-SfM demo loader, EXIF-aware) or ``'sfm'``
     (:func:`load_image_sfm`, the Doppelgangers++ MASt3R-SfM integration). Default ``'loader'``."""
     size: int = 512

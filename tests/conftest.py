@@ -6,6 +6,7 @@ with ``MAST3R_REFERENCE_DIR`` (same layout, driven by its ``manifest.json``). Ph
 """
 from __future__ import annotations
 
+import csv
 import json
 import os
 from pathlib import Path
@@ -22,6 +23,19 @@ def reference_dir() -> Path:
 
 def data_dir() -> Path:
     return Path(os.environ.get("MAST3R_DATA_DIR", REPO.parent / "shared" / "data"))
+
+
+FULLSIZE_ENV = "MAST3R_FULLSIZE_TESTS"
+
+
+def pytest_collection_modifyitems(config, items):
+    """Full-size (ViT-L) tests run only when ``MAST3R_FULLSIZE_TESTS=1`` (minutes and GBs on a CPU)."""
+    if os.environ.get(FULLSIZE_ENV) == "1":
+        return
+    skip = pytest.mark.skip(reason=f"full-size ViT-L test: opt in with {FULLSIZE_ENV}=1")
+    for item in items:
+        if "fullsize" in item.keywords:
+            item.add_marker(skip)
 
 
 @pytest.fixture(scope="session", autouse=True)
@@ -42,6 +56,14 @@ def reference() -> Path:
 @pytest.fixture(scope="session")
 def manifest(reference) -> dict:
     return json.loads((reference / "manifest.json").read_text())
+
+
+@pytest.fixture(scope="session")
+def reference_entries(reference, manifest) -> dict[str, dict]:
+    """The tiny model's state-dict listing (key -> row), independent of our code."""
+    with open(reference / manifest["state_dict"], newline="") as f:
+        rows = csv.DictReader((line for line in f if not line.startswith("#")), delimiter="\t")
+        return {row["key"]: row for row in rows}
 
 
 @pytest.fixture(scope="session")

@@ -21,11 +21,11 @@ from tqdm.auto import tqdm
 from backbone.inference import PairInference
 from backbone.model import MASt3R
 from backbone.preprocess import PreprocessConfig, PreprocessedImage
-from heads.vote import DEFAULT_TAU, keep, softmax_probs, vote_many
+from heads.vote import DEFAULT_TAU, VOTE_RULES, keep, softmax_probs, vote_rule
 from mast3r_sfm_dpp.core.checks import check_batch_size, check_tau
 from mast3r_sfm_dpp.core.errors import UserError
 from mast3r_sfm_dpp.core.files import atomic_write_bytes
-from mast3r_sfm_dpp.sfm.pairwise.stage import VOTE_RULES, autocast_dtype
+from mast3r_sfm_dpp.sfm.pairwise.stage import autocast_dtype
 
 log = logging.getLogger(__name__)
 
@@ -88,8 +88,7 @@ def score_pairs(images: Sequence[str | os.PathLike | PreprocessedImage], pairs: 
         raise UserError(f"the classifier output is not finite for {len(broken)} of {len(pairs)} pairs (e.g. "
                         f"{names[i]} / {names[j]}): damaged weights" + (f" or {autocast} overflow (run without "
                         "autocast)" if autocast else "") + "; no scores written")
-    used = softmax if vote == "four" else softmax[:, :2]
-    score, branch, pos, neg = vote_many(used)
+    score, branch, pos, neg = vote_rule(softmax, vote)
     return [PairScore(names[i], names[j], softmax[k, :, 1], float(score[k]), str(branch[k]), int(pos[k]),
                       int(neg[k]), bool(keep(score[k], tau))) for k, (i, j) in enumerate(pairs)]
 

@@ -5,7 +5,7 @@ import argparse
 from dataclasses import MISSING, fields
 
 from mast3r_sfm_dpp.classifier.train import LOSSES, TrainConfig, train
-from mast3r_sfm_dpp.cli.common import add_preprocess_options, add_weights_option
+from mast3r_sfm_dpp.cli.common import add_preprocess_options
 
 HELP = "train the Doppelgangers++ classifier heads on a frozen MASt3R backbone (checkpoint in the official layout)"
 
@@ -20,7 +20,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="folder the image names are relative to: once for all pair files or once per file "
                         "(default: each pair file's folder)")
     p.add_argument("--out", required=True, metavar="DIR", help="run folder (config, checkpoint-last.pth, loss log)")
-    add_weights_option(p, default=d["weights"])
+    p.add_argument("--weights", default=d["weights"],
+                   help="weights to start from: file or known name (dgpp, dgpp-dg, mast3r), downloaded into the "
+                        f"cache on first use (default: {d['weights']})")
     p.add_argument("--reinit-heads", action="store_true", help="start from fresh heads even if the weights have some")
     p.add_argument("--epochs", type=int, default=d["epochs"], help="epochs (default %(default)s, the paper's)")
     p.add_argument("--batch-size", type=int, default=d["batch_size"], help="pairs per step (default %(default)s)")

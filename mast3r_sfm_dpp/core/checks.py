@@ -43,6 +43,11 @@ def check_min_matches(value: Any) -> None:
     check_int("min_matches", "fewest matches of a kept pair", value, 0, MAX_MIN_MATCHES)
 
 
+def check_timeout_s(value: Any) -> None:
+    """How long a torchrun rank waits for the others: a finite number of seconds."""
+    check_finite("timeout_s", "how long a torchrun rank waits for the others, seconds", value, 1e-3, 1e9)
+
+
 def check_batch_size(value: Any) -> None:
     """A batch size in ``1..MAX_BATCH_SIZE``."""
     check_int("batch_size", "pairs or images per network call", value, 1, MAX_BATCH_SIZE)

@@ -154,11 +154,11 @@ class OutputLayout:
         return [self.scene_graph_json, self.scene_graph_csv, self.pairs, self.report_json, self.report_png,
                 self.viewer, self.components_dir, self.geo_eval.parent]
 
-    def remove_results(self) -> list[Path]:
-        """Delete :meth:`results` of an earlier run, so that a new run that fails cannot leave them looking
-        like its own; returns what was removed (the artefacts, the resume cache, are kept)."""
+    def remove_results(self, keep: tuple[Path, ...] = ()) -> list[Path]:
+        """Delete :meth:`results` of an earlier run (but ``keep``), so that a new run that fails cannot leave
+        them looking like its own; returns what was removed (the artefacts, the resume cache, are kept)."""
         removed = []
-        for path in self.results():
+        for path in (p for p in self.results() if p not in keep):
             if path.is_dir() and not path.is_symlink():
                 shutil.rmtree(path)
             elif path.exists() or path.is_symlink():

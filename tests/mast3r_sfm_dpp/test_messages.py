@@ -17,7 +17,7 @@ from PIL import Image
 
 from backbone.checkpoint import CheckpointError, load_model, save_checkpoint
 from mast3r_sfm_dpp.classifier.scoring import read_scores_csv
-from mast3r_sfm_dpp.cli.main import build_parser, main
+from mast3r_sfm_dpp.cli.app import build_parser, main
 from mast3r_sfm_dpp.core.errors import UserError
 from mast3r_sfm_dpp.sfm.images import discover_images, validate_images
 from mast3r_sfm_dpp.sfm.pairwise.artefact import ArtefactStore

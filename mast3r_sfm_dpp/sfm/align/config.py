@@ -7,8 +7,13 @@ independent of the scene's scale. Angles are radians, focal-related terms are re
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal, get_args
 
-LEVELS = ("coarse", "refine", "refine+depth")
+from mast3r_sfm_dpp.core.checks import check_finite, check_int
+from mast3r_sfm_dpp.distributed import resolve_device
+
+Level = Literal["coarse", "refine", "refine+depth"]
+LEVELS: tuple[str, ...] = get_args(Level)
 """``coarse``: 3D matching only; ``refine``: + 2D reprojection on poses and intrinsics;
 ``refine+depth``: + the anchor depths (with a prior tying them to the canonical depths). Because the
 reprojection error discounts the epipolar component that depth errors produce, depths move little and
@@ -20,7 +25,7 @@ degraded translations, focals and depths there)."""
 class AlignConfig:
     """How to align one component. Defaults are the ones validated on the §8.2 synthetic scenes."""
 
-    level: str = "refine"
+    level: Level = "refine"
     """One of :data:`LEVELS`. Default ``refine``: the best level on noisy data in the official code too."""
     subsample: int = 8
     """Anchor cell size (px); anchors sit at ``subsample//2 + k*subsample``."""
@@ -75,7 +80,7 @@ class AlignConfig:
     """Std of the prior tying each anchor depth to its canonical value (relative units, refine+depth)."""
     weiszfeld_iters: int = 10
     """Re-weighted iterations of the focal initialisation."""
-    dtype: str = "float32"
+    dtype: Literal["float32", "float64"] = "float32"
     """Optimisation dtype ('float32' or 'float64')."""
     device: str = "cpu"
     """Torch device of the optimisation."""
@@ -87,3 +92,11 @@ class AlignConfig:
     def __post_init__(self) -> None:
         if self.level not in LEVELS:
             raise ValueError(f"level must be one of {LEVELS}, got {self.level!r}")
+        for name in ("niter1", "niter2"):
+            check_int(name, "optimisation iterations", getattr(self, name), 0, 10**7)
+        check_int("subsample", "point-map sampling stride", self.subsample, 1, 1024)
+        if self.num_threads is not None:
+            check_int("num_threads", "CPU threads of the alignment", self.num_threads, 1, 10_000)
+        for name in ("lr1", "lr2", "pixel_sigma", "depth_sigma"):
+            check_finite(name, "a positive alignment parameter", getattr(self, name), 1e-12, 1e6)
+        resolve_device(self.device)

@@ -21,7 +21,7 @@ from tqdm.auto import tqdm
 from backbone.inference import PairInference
 from backbone.preprocess import PreprocessConfig, PreprocessedImage
 from backbone.weights import resolve_weights
-from mast3r_sfm_dpp.core.checks import check_finite
+from mast3r_sfm_dpp.core.checks import check_timeout_s
 from mast3r_sfm_dpp.core.errors import UserError
 from mast3r_sfm_dpp.core.outputs import check_output_folder
 from mast3r_sfm_dpp.distributed import (
@@ -82,8 +82,7 @@ class PairwiseJob:
     """torchrun only: how long a rank waits for the others (seconds; default 12 h)."""
 
     def __post_init__(self) -> None:
-        check_finite("timeout_s", "how long a torchrun rank waits for the others, seconds", self.timeout_s,
-                     1e-3, 1e9)
+        check_timeout_s(self.timeout_s)
 
 
 @dataclass

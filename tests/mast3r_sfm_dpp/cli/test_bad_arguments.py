@@ -11,7 +11,7 @@ import pytest
 import torch
 from PIL import Image
 
-from mast3r_sfm_dpp.cli.main import COMMANDS, main
+from mast3r_sfm_dpp.cli.app import COMMANDS, main
 
 GARBAGE = bytes(range(256)) * 8
 
@@ -35,11 +35,16 @@ def paths(tmp_path_factory, tiny_checkpoint):
     (root / "cameras.csv").write_text("name,lat,lon,heading,hfov_deg\nim0.png,45.0,7.0,0,60\n"
                                       "im1.png,45.00001,7.0,0,60\n")
     (root / "run_out").mkdir()
+    (root / "aligned").mkdir()  # a finished pairwise stage: config.json saved by `pairwise`
+    assert main(["pairwise", str(images), "--out", str(root / "aligned"), "--weights", str(tiny_checkpoint),
+                 "--size", "64", "-q"]) == 0
     return {"root": str(root), "images": str(images), "weights": str(tiny_checkpoint), "missing": str(root / "nope"),
             "garbage": str(root / "garbage.bin"), "file": str(root / "a_file.txt"), "dir": str(root / "a_dir"),
             "pairs": str(root / "pairs.txt"), "scores": str(root / "scores.csv"), "labels": str(root / "labels.csv"),
-            "geotags": str(root / "geotags.csv"), "cameras": str(root / "cameras.csv"), "out": str(root / "out"), "inside": str(images / "out"),
-            "under_file": str(root / "a_file.txt" / "out"), "recon": str(root / "run_out")}
+            "geotags": str(root / "geotags.csv"), "cameras": str(root / "cameras.csv"), "out": str(root / "out"),
+            "inside": str(images / "out"),
+            "under_file": str(root / "a_file.txt" / "out"), "recon": str(root / "run_out"),
+            "aligned": str(root / "aligned")}
 
 
 def _network_cases(cmd: str, p: dict, out: str) -> list[list[str]]:
@@ -92,7 +97,24 @@ def cases(p: dict) -> dict[str, list[list[str]]]:
             ["run", p["images"], "--out", out_folder, "--weights", p["weights"], "--pairs", p["garbage"]],
             ["run", p["images"], "--out", out_folder, "--weights", p["weights"], "--graph", "bogus-3"],
             ["run", p["images"], "--out", out_folder, "--weights", p["weights"], "--conf-threshold", "nan"],
-            ["run", p["images"], "--out", out_folder, "--weights", p["weights"], "--level", "nope"]],
+            ["run", p["images"], "--out", out_folder, "--weights", p["weights"], "--level", "nope"],
+            ["run", p["images"], "--out", out_folder, "--weights", p["weights"], "--min-matches", "-1"],
+            ["run", p["images"], "--out", out_folder, "--weights", p["weights"], "--dist-timeout-s", "-1"],
+            ["run", p["images"], "--out", out_folder, "--weights", p["weights"], "--align-device", "nodevice"],
+            ["run", p["images"], "--out", out_folder, "--weights", p["weights"], "--align-threads", "-5"],
+            ["run", p["images"], "--out", out_folder, "--weights", p["weights"], "--niter1", "-1"],
+            ["run", p["images"], "--out", out_folder, "--weights", p["weights"], "--config", p["missing"]],
+            ["run", p["images"], "--out", out_folder, "--weights", p["weights"], "--config", p["garbage"]],
+            ["run", p["images"], "--out", out_folder, "--weights", p["weights"], "--config", p["dir"]]],
+        "align": [
+            ["align", p["missing"]],
+            ["align", p["file"]],
+            ["align", p["dir"]],
+            ["align", p["recon"], "--tau", "nan"],
+            ["align", p["aligned"], "--tau", "nan"],
+            ["align", p["aligned"], "--min-matches", "-1"],
+            ["align", p["aligned"], "--conf-threshold", "nan"],
+            ["align", p["aligned"], "--align-device", "nodevice"]],
         "pairwise": _network_cases("pairwise", p, out_folder) + [
             ["pairwise", p["images"], "--out", p["file"], "--weights", p["weights"]],
             ["pairwise", p["images"], "--out", p["inside"], "--weights", p["weights"]],

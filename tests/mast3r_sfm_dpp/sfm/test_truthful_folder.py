@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mast3r_sfm_dpp.cli.main import main
+from mast3r_sfm_dpp.cli import main
 from mast3r_sfm_dpp.core.errors import NothingToDo
 from mast3r_sfm_dpp.core.files import atomic_write_bytes
 from mast3r_sfm_dpp.sfm.layout import OutputLayout

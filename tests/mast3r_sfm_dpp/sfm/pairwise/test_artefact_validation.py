@@ -14,7 +14,11 @@ import zipfile
 import numpy as np
 import pytest
 
-from mast3r_sfm_dpp.sfm.pairwise.artefact import ArtefactError, ArtefactStore, PairArtefact
+from mast3r_sfm_dpp.sfm.pairwise.artefact import (
+    ArtefactError,
+    ArtefactStore,
+    PairArtefact,
+)
 
 H, W, S, M = 48, 64, 8, 5
 KEY = "ab" + "0" * 38
