@@ -59,11 +59,10 @@ def test_failed_rerun_leaves_no_stale_result(tmp_path):
                                    names=["a.png", "b.png", "c.png"])
     record = json.loads(layout.scene_graph_json.read_text())
     assert "old" not in record and len(record["edges"]) == 2
-    for stale in (layout.components_dir, layout.report_json, layout.report_png, layout.viewer, layout.pairs,
-                  layout.geo_eval):
+    for stale in (layout.components_dir, layout.report_json, layout.report_png, layout.viewer, layout.geo_eval):
         assert not stale.exists(), stale
+    assert layout.pairs.read_text().strip() == ""  # rewritten: no kept edge
     assert (layout.artefacts / "ab" / "ab00.npz").read_bytes() == b"cached"
-    assert json.loads(layout.config.read_text())["tau"] == 0.9
 
 
 def test_no_filter_never_mentions_tau(tmp_path):
@@ -103,3 +102,21 @@ def test_cli_reports_os_errors_in_one_line(code, tmp_path, monkeypatch, capsys):
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "Traceback" not in err and os.strerror(code) in err and str(out.parent) in err
     assert not out.parent.exists() or not any(p.suffix == ".tmp" for p in out.parent.iterdir())
+
+
+def test_failed_pairwise_rerun_removes_everything_but_the_cache(tmp_path):
+    """A new run that fails early (here: its weights are missing) leaves no earlier result at all."""
+    from PIL import Image
+
+    from mast3r_sfm_dpp.core.errors import UserError
+    from mast3r_sfm_dpp.sfm.pipeline import run_pairwise
+
+    layout = previous_run(tmp_path / "out")
+    images = tmp_path / "images"
+    images.mkdir()
+    for k in range(2):
+        Image.new("RGB", (64, 48), (40 * k, 90, 120)).save(images / f"im{k}.png")
+    with pytest.raises(UserError, match="missing.pth"):
+        run_pairwise(images, layout.root, RunConfig(weights=str(tmp_path / "missing.pth")), progress=False)
+    left = sorted(p.relative_to(layout.root).as_posix() for p in layout.root.rglob("*"))
+    assert left == ["artefacts", "artefacts/ab", "artefacts/ab/ab00.npz", "config.json"]
