@@ -51,7 +51,7 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
     _add_verbosity(common, default=argparse.SUPPRESS)  # also accepted after the command name
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, mod in _available_commands(only).items():
-        p = sub.add_parser(name, help=mod.HELP, description=mod.HELP, parents=[common])
+        p = sub.add_parser(name, help=mod.HELP, description=mod.HELP, parents=[common], allow_abbrev=False)
         mod.add_arguments(p)
         p.set_defaults(_run=mod.run)
     return parser

@@ -174,7 +174,7 @@ def torchrun(job_inputs, out: Path, save_log: Path, crash_rank: int | None = Non
     cmd = [sys.executable, "-m", "torch.distributed.run", "--nnodes", "1", "--nproc_per_node", "2",
            "--master_addr", "127.0.0.1", "--master_port", str(free_port()), "--max_restarts", "0",
            "--monitor_interval", "0.5", "--start-method", "fork", str(root / "launch.py"), *args,
-           "--out", str(out), "--dist-timeout", "0.1"]
+           "--out", str(out), "--dist-timeout-s", "360"]
     proc = subprocess.Popen(cmd, env=env, cwd=root, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                             start_new_session=True)
     try:
