@@ -21,6 +21,7 @@ from backbone.inference import PairInference
 from backbone.model import MASt3R
 from backbone.preprocess import PreprocessConfig, PreprocessedImage
 from heads.vote import DEFAULT_TAU, keep, softmax_probs, vote_many
+from mast3r_sfm_dpp.classifier.score_cache import ScoreCache
 from mast3r_sfm_dpp.core.errors import UserError
 from mast3r_sfm_dpp.core.files import atomic_write_bytes
 from mast3r_sfm_dpp.sfm.pairwise.stage import VOTE_RULES, autocast_dtype
@@ -53,13 +54,15 @@ class PairScore:
 def score_pairs(images: Sequence[str | os.PathLike | PreprocessedImage], pairs: Sequence[tuple[int, int]],
                 model: MASt3R, names: Sequence[str] | None = None, tau: float = DEFAULT_TAU, vote: str = "four",
                 batch_size: int = 4, device: str | None = None, autocast: str | None = None,
-                preprocess: PreprocessConfig = PreprocessConfig(), progress: bool = True) -> list[PairScore]:
+                preprocess: PreprocessConfig = PreprocessConfig(), progress: bool = True,
+                cache: ScoreCache | None = None) -> list[PairScore]:
     """Doppelgangers++ scores of ``pairs`` (index pairs into ``images``), in the given order.
 
     ``images`` are file paths (prepared with ``preprocess``) or already prepared images. ``vote``:
     'four' (both orders, default) or 'two' (order image1->image2 only). ``device``: None picks cuda,
     then mps, then cpu. ``autocast`` ('bf16'/'fp16', CUDA only) runs encoder/decoder in reduced
-    precision; the classifier heads always run in float32.
+    precision; the classifier heads always run in float32. ``cache``: pairs found there are not scored
+    again and every newly scored pair is appended to it at once (``images`` must then be paths).
     """
     if vote not in VOTE_RULES:
         raise UserError(f"vote must be one of {VOTE_RULES}, got {vote!r}")
@@ -70,12 +73,21 @@ def score_pairs(images: Sequence[str | os.PathLike | PreprocessedImage], pairs: 
     names = list(names) if names is not None else [str(getattr(im, "name", im)) for im in images]
     runner = PairInference(model, device=device, batch_size=batch_size, autocast_dtype=autocast_dtype(autocast),
                            progress=False)
-    needed = sorted({i for pair in pairs for i in pair})
+    logits = cache.load(images, pairs) if cache is not None else {}
+    todo = [tuple(p) for p in pairs if tuple(p) not in logits]
+    if logits:
+        log.info("score: %d of %d pairs cached, computing %d", len(pairs) - len(todo), len(pairs), len(todo))
+    needed = sorted({i for pair in todo for i in pair})
     runner.encode_images({i: _prepared(images[i], preprocess) for i in tqdm(
         needed, desc="encode", unit="img", disable=not progress, leave=False)})
-    logits = {}
-    for res in tqdm(runner.iter_pairs(pairs), total=len(pairs), desc="score", unit="pair", disable=not progress):
-        logits[(res.i, res.j)] = res.logits.numpy()
+    try:
+        for res in tqdm(runner.iter_pairs(todo), total=len(todo), desc="score", unit="pair", disable=not progress):
+            logits[(res.i, res.j)] = res.logits.numpy()
+            if cache is not None:
+                cache.save(res.i, res.j, logits[(res.i, res.j)])
+    finally:
+        if cache is not None:
+            cache.close()
     stacked = np.stack([logits[tuple(p)] for p in pairs])  # (P, 2 orders, 2 heads, 2)
     softmax = softmax_probs(stacked).reshape(len(pairs), 4, 2)
     used = softmax if vote == "four" else softmax[:, :2]

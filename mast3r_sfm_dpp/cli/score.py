@@ -5,6 +5,7 @@ import argparse
 import logging
 from itertools import combinations
 
+from mast3r_sfm_dpp.classifier.score_cache import ScoreCache
 from mast3r_sfm_dpp.classifier.scoring import score_pairs, write_scores_csv
 from mast3r_sfm_dpp.cli.common import (
     add_device_options,
@@ -30,7 +31,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("images", help="folder of images")
     p.add_argument("--pairs", help="pair list, one 'name1 name2' per line (names relative to IMAGES); "
                                    "default: every pair of the folder")
-    p.add_argument("--out", required=True, help="CSV to write (written atomically at the end)")
+    p.add_argument("--out", required=True, help="CSV to write (atomically at the end); scored pairs are cached in "
+                                                "OUT.cache as they finish, so a rerun resumes")
     add_weights_option(p)
     add_tau_option(p)
     add_vote_option(p)
@@ -54,11 +56,13 @@ def run(args: argparse.Namespace) -> int:
     validate_images([files[i] for i in used], on_error="fail")
     paths = [f.path for f in files]
     with distributed_session(args.device) as session:  # one process unless started by torchrun
-        model, _ = load_network(args.weights)
+        model, wid = load_network(args.weights)
+        preprocess = preprocess_from_args(args)
+        cache = ScoreCache.beside(args.out, ScoreCache.producer_id(wid, preprocess, args.autocast), session.info.rank)
         scores = session.map_pairs(pairs, lambda share: score_pairs(
             paths, share, model, names=names, tau=args.tau, vote=args.vote, batch_size=args.batch_size,
-            device=str(session.device), autocast=args.autocast, preprocess=preprocess_from_args(args),
-            progress=session.is_main))
+            device=str(session.device), autocast=args.autocast, preprocess=preprocess,
+            progress=session.is_main, cache=cache))
     if not session.is_main:
         return 0
     write_scores_csv(args.out, scores)
