@@ -14,10 +14,13 @@ from mast3r_sfm_dpp.cli.common import (
     add_weights_option,
     preprocess_from_args,
 )
+from mast3r_sfm_dpp.integrations.colmap.backend import BACKENDS, ColmapBackendConfig, run_with_backend
+from mast3r_sfm_dpp.integrations.colmap.match_database import MatchDatabaseConfig
+from mast3r_sfm_dpp.integrations.colmap.stages import set_colmap_verbosity
 from mast3r_sfm_dpp.sfm.align.config import LEVELS, AlignConfig
 from mast3r_sfm_dpp.sfm.export.writer import DEFAULT_CONF_THRESHOLD
 from mast3r_sfm_dpp.sfm.pairwise.stage import PairwiseConfig
-from mast3r_sfm_dpp.sfm.pipeline import RunConfig, reconstruct
+from mast3r_sfm_dpp.sfm.pipeline import RunConfig
 
 HELP = "reconstruct a folder of images with the doppelganger filter (keep a pair iff score >= tau)"
 
@@ -42,6 +45,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--sparse-only", action="store_true", help="export sparse points only")
     p.add_argument("--glb", action="store_true", help="also write a GLB scene (points + camera frusta)")
     add_bad_image_option(p)
+    p.add_argument("--backend", choices=BACKENDS, default="mast3r",
+                   help="mast3r: MASt3R-SfM alignment (default); colmap: COLMAP (pycolmap) maps our matches; both: "
+                        "mast3r into OUT, colmap into OUT/colmap, report.json compares them")
+    p.add_argument("--colmap-mapper", choices=("incremental", "global"), default=ColmapBackendConfig.mapper,
+                   help="COLMAP back end: incremental mapper with bundle adjustment (default) or global")
+    p.add_argument("--two-view", choices=("estimate", "assume"), default=MatchDatabaseConfig.two_view,
+                   help="COLMAP back end: estimate two-view geometries with RANSAC (default) or take every match")
 
 
 def config_from_args(args: argparse.Namespace) -> RunConfig:
@@ -55,7 +65,11 @@ def config_from_args(args: argparse.Namespace) -> RunConfig:
 
 
 def run(args: argparse.Namespace) -> int:
-    result = reconstruct(args.images, args.out, config_from_args(args), progress=not args.quiet)
+    if args.backend != "mast3r":
+        set_colmap_verbosity(args.verbose, args.quiet)
+    colmap = ColmapBackendConfig(mapper=args.colmap_mapper, database=MatchDatabaseConfig(two_view=args.two_view))
+    result = run_with_backend(args.images, args.out, config_from_args(args), args.backend, colmap,
+                              progress=not args.quiet)
     if result is None:  # torchrun rank other than 0
         return 0
     recon = result.reconstruction

@@ -11,6 +11,7 @@ import json
 import logging
 import os
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -35,6 +36,11 @@ from mast3r_sfm_dpp.sfm.pairwise.job import PairwiseJob, run_pairwise_job
 from mast3r_sfm_dpp.sfm.pairwise.stage import PairwiseConfig
 
 log = logging.getLogger(__name__)
+
+Aligner = Callable[..., Reconstruction]
+"""The back end that turns the kept pairs into cameras: called as ``aligner(artefacts, images, graph=graph,
+config=align_config)`` like :func:`~mast3r_sfm_dpp.sfm.align.component.align_scene` (the default); e.g. the
+COLMAP back end of :mod:`mast3r_sfm_dpp.integrations.colmap.backend`."""
 
 
 @dataclass
@@ -87,14 +93,16 @@ class RunResult:
     report: dict
     skipped_images: dict[str, str]
     """Input files that were not used, with the reason."""
+    images: dict[str, ImageMeta] | None = None
+    """Metadata of every valid input image (None when the caller gave none)."""
 
 
 def reconstruct(images: str | os.PathLike, out: str | os.PathLike, config: RunConfig | None = None,
-                progress: bool = True) -> RunResult | None:
+                progress: bool = True, aligner: Aligner | None = None) -> RunResult | None:
     """Reconstruct the images of a folder into ``out`` (see :class:`RunConfig`).
 
     Under ``torchrun`` every rank computes its share of the pairs; rank 0 then filters, aligns and
-    exports alone and returns the result, the other ranks return ``None``.
+    exports alone and returns the result, the other ranks return ``None``. ``aligner``: see :data:`Aligner`.
     """
     cfg = config or RunConfig()
     cfg.pairwise.tau = cfg.tau
@@ -113,18 +121,19 @@ def reconstruct(images: str | os.PathLike, out: str | os.PathLike, config: RunCo
 
     metas = _image_metas(pw)
     result = reconstruct_from_artefacts(pw.artefacts, metas, layout.root, cfg, names=[f.name for f in pw.images],
-                                        skipped=pw.skipped, timings=timings)
+                                        skipped=pw.skipped, timings=timings, aligner=aligner)
     return result
 
 
 def reconstruct_from_artefacts(artefacts: list[PairArtefact], images: dict[str, ImageMeta] | None,
                                out: str | os.PathLike, config: RunConfig | None = None,
                                names: list[str] | None = None, skipped: dict[str, str] | None = None,
-                               timings: dict[str, float] | None = None) -> RunResult:
+                               timings: dict[str, float] | None = None, aligner: Aligner | None = None) -> RunResult:
     """Filtering, alignment and export from pair artefacts of any pairwise predictor.
 
     ``images``: per-image metadata (sizes, ``to_orig``, colours) by name, or None (derived from the
-    artefacts); ``names``: every input image, so that images in no pair are reported.
+    artefacts); ``names``: every input image, so that images in no pair are reported; ``aligner``: the back end
+    (:data:`Aligner`, default the MASt3R-SfM alignment).
     """
     cfg = config or RunConfig()
     layout = OutputLayout(Path(out))
@@ -135,7 +144,7 @@ def reconstruct_from_artefacts(artefacts: list[PairArtefact], images: dict[str, 
     if not graph.components:
         _stop(layout, graph, _nothing_kept_message(graph, cfg))
     t0 = time.perf_counter()
-    recon = align_scene(artefacts, images, graph=graph, config=cfg.align)
+    recon = (aligner or align_scene)(artefacts, images, graph=graph, config=cfg.align)
     timings["align"] = time.perf_counter() - t0
     if not recon.components:
         reasons = sorted(set(recon.unregistered.values()))
@@ -147,7 +156,7 @@ def reconstruct_from_artefacts(artefacts: list[PairArtefact], images: dict[str, 
                                    sparse_only=cfg.sparse_only, glb=cfg.glb, viewer=cfg.viewer, timings=timings)
     log.info("done: %d component(s), %d unregistered image(s); outputs in %s", len(recon.components),
              len(recon.unregistered), layout.root)
-    return RunResult(recon, graph, list(artefacts), layout, report, skipped)
+    return RunResult(recon, graph, list(artefacts), layout, report, skipped, images)
 
 
 def _stop(layout: OutputLayout, graph: FilteredGraph, message: str) -> None:

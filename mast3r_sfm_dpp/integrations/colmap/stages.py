@@ -126,11 +126,12 @@ def build_database(images: str | os.PathLike, database: str | os.PathLike, names
 
 
 def map_database(database: str | os.PathLike, images: str | os.PathLike, sparse: str | os.PathLike,
-                 config: ColmapConfig) -> list:
+                 config: ColmapConfig, extract_colors: bool = True) -> list:
     """Map ``database`` with COLMAP (on a scratch copy) into ``sparse/0, 1, ...``, largest model first.
 
     Models with fewer than ``config.min_model_size`` registered images are discarded. The folder is
-    replaced as a whole at the end. Returns the pycolmap reconstructions in folder order.
+    replaced as a whole at the end. Returns the pycolmap reconstructions in folder order. ``extract_colors``:
+    colour the points from the files in ``images`` (incremental mapper only).
     """
     pycolmap = require_pycolmap()
     sparse = Path(sparse)
@@ -146,6 +147,8 @@ def map_database(database: str | os.PathLike, images: str | os.PathLike, sparse:
         options.min_model_size = config.min_model_size
         options.random_seed = config.seed
         options.num_threads = config.num_threads
+        if incremental:
+            options.extract_colors = extract_colors
         mapping = pycolmap.incremental_mapping if incremental else pycolmap.global_mapping
         found = mapping(str(copy), str(images), raw, options)
         models = [r for r in found.values() if r.num_reg_images() >= config.min_model_size]
