@@ -29,9 +29,10 @@ from typing import Literal
 
 import numpy as np
 
+from mast3r_sfm_dpp.core.errors import NothingToDo
 from mast3r_sfm_dpp.core.files import atomic_write_bytes
 from mast3r_sfm_dpp.core.types import AlignedComponent, Reconstruction, RegisteredImage
-from mast3r_sfm_dpp.integrations.colmap.compare import compare_backends
+from mast3r_sfm_dpp.integrations.colmap.compare import compare_backends, summary
 from mast3r_sfm_dpp.integrations.colmap.convert import models_to_reconstruction
 from mast3r_sfm_dpp.integrations.colmap.database import require_pycolmap
 from mast3r_sfm_dpp.integrations.colmap.match_database import (
@@ -168,7 +169,8 @@ def _attach_depth(image: RegisteredImage, pixels: np.ndarray, xyz: np.ndarray, a
 # ---------------------------------------------------------------------------------------------- whole runs
 def run_with_backend(images: str | os.PathLike, out: str | os.PathLike, config: RunConfig, backend: str,
                      colmap: ColmapBackendConfig | None = None, progress: bool = True) -> RunResult | None:
-    """``run`` with ``backend`` (:data:`BACKENDS`); with 'both', the COLMAP result is the one returned.
+    """``run`` with ``backend`` (:data:`BACKENDS`); with 'both', the COLMAP result is the one returned
+    (the default one when COLMAP registered nothing).
 
     Returns ``None`` on torchrun ranks other than 0.
     """
@@ -192,10 +194,19 @@ def run_with_backend(images: str | os.PathLike, out: str | os.PathLike, config: 
 
 def compare_with_colmap(first: RunResult, out: str | os.PathLike, config: RunConfig,
                         colmap: ColmapBackendConfig) -> RunResult:
-    """The COLMAP back end on the artefacts of a finished default run, into ``out``; both reports compared."""
+    """The COLMAP back end on the artefacts of a finished default run, into ``out``; both reports compared.
+
+    Returns the COLMAP result, or ``first`` when COLMAP registered nothing (its report says so).
+    """
     names = sorted(set(first.images or {}) | set(first.graph.isolated))
-    second = reconstruct_from_artefacts(first.artefacts, first.images, out, config, names=names,
-                                        skipped=first.skipped_images, aligner=ColmapAligner(out, colmap))
+    try:
+        second = reconstruct_from_artefacts(first.artefacts, first.images, out, config, names=names,
+                                            skipped=first.skipped_images, aligner=ColmapAligner(out, colmap))
+    except NothingToDo as exc:  # the default back end's outputs stand; the report says why COLMAP has none
+        log.warning("COLMAP back end: %s", exc)
+        _add_to_report(first, {"backends": {"mast3r": summary(first.reconstruction),
+                                            "colmap": {"registered": 0, "error": str(exc)}}})
+        return first
     comparison = compare_backends({"mast3r": first.reconstruction, "colmap": second.reconstruction})
     comparison["folders"] = {"mast3r": ".", "colmap": os.path.relpath(out, first.out.root)}
     _add_to_report(first, {"backends": comparison})
