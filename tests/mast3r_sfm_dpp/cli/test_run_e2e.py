@@ -131,3 +131,38 @@ def test_interrupted_run_resumes_without_recomputing(photos, checkpoint, finishe
         for a, b in zip(ours, ref):
             for key in ("K", "cam2world"):
                 np.testing.assert_allclose(a[key], b[key], rtol=1e-4, atol=1e-4)
+
+
+def test_colmap_backend_on_the_same_artefacts(photos, checkpoint, finished, tmp_path):
+    """``run --backend colmap`` on real photos, resuming from the finished run's artefacts.
+
+    The random network's matches are mostly wrong, so COLMAP's RANSAC keeps few and its mapper may find
+    no model; what is checked is the database built from the real artefacts (original resolution, one
+    match list per kept pair) and that the outcome is either a consistent model or a clear stop.
+    """
+    pycolmap = pytest.importorskip("pycolmap")
+    out = tmp_path / "out"
+    shutil.copytree(finished, out)
+    done = {p: p.stat().st_mtime_ns for p in (out / "artefacts").glob("*/*.npz")}
+    proc = run(command(photos, out, checkpoint)[:-1] + ["--backend", "colmap"])
+    assert all(p.stat().st_mtime_ns == t for p, t in done.items())  # the pairwise stage was not run again
+    kept = [line.split() for line in (finished / "pairs.txt").read_text().splitlines()]
+    db = pycolmap.Database.open(str(out / "database.db"))
+    try:
+        images = {im.image_id: im.name for im in db.read_all_images()}
+        assert sorted(images.values()) == sorted(p.name for p in photos.glob("*.jpg"))
+        for image_id in images:
+            kp = db.read_keypoints(image_id)
+            assert len(kp) > 0 and (kp[:, 0] >= 0).all() and (kp[:, 0] <= 1067).all() and (kp[:, 1] <= 800).all()
+        assert db.num_matched_image_pairs() == len(kept)
+    finally:
+        db.close()
+    if proc.returncode == 3:
+        assert "not registered by the COLMAP mapper" in proc.stderr and "Traceback" not in proc.stderr
+        return
+    assert proc.returncode == 0, proc.stderr
+    report = json.loads((out / "report.json").read_text())
+    assert report["backend"]["name"] == "colmap"
+    for comp in report["components"]:
+        model = read_model(out / comp["folder"] / "sparse")
+        assert sorted(im.name for im in model.images.values()) == sorted(comp["images"])
