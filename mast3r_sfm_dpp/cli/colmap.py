@@ -62,7 +62,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     how.add_argument("--matcher", choices=("exhaustive", "sequential"), default="exhaustive",
                      help="exhaustive: every pair (default); sequential: each image with the next --overlap")
     how.add_argument("--pairs", help="match only the pairs of this file ('name1 name2' per line)")
-    how.add_argument("--scene-graph", help="match the pairs of a scene graph: complete, swin-N, logwin-N, oneref-K")
+    how.add_argument("--graph", "--scene-graph", dest="scene_graph",
+                     help="match only the pairs of a scene graph: complete, swin-N, logwin-N, oneref-K, or "
+                          "retrieval-Na-k (our retrieval on the encoder features; no O(N^2) matching)")
     m.add_argument("--overlap", type=int, default=d.overlap, help=f"sequential matching window (default {d.overlap})")
     m.add_argument("--max-image-size", type=int, default=d.max_image_size,
                    help=f"SIFT on images downscaled to this long side (default {d.max_image_size})")

@@ -10,7 +10,8 @@ score >= tau (:mod:`mast3r_sfm_dpp.core.types`); a dropped pair loses its ``two_
 Output folder of :func:`run_colmap` (the ``run`` layout of :mod:`mast3r_sfm_dpp.sfm.layout`, plus)::
 
     OUT/database.db            SIFT features and matches (pycolmap); written once, reused by a rerun
-    OUT/match_pairs.txt        the matched pairs, for --pairs / --scene-graph matching
+    OUT/match_pairs.txt        the matched pairs, for --pairs / --graph matching (retrieval-Na-k: our retrieval
+                               on the encoder features picks them; no O(N^2) matcher, no vocabulary tree)
     OUT/scores.csv             scores of every verified pair (columns of mast3r_sfm_dpp.classifier.scoring.CSV_COLUMNS)
     OUT/database_filtered.db   copy of database.db without the pairs scored < tau
     OUT/sparse/0, 1, ...       COLMAP models mapped from the filtered copy, largest first (exact COLMAP
@@ -33,6 +34,7 @@ import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+from backbone.inference import PairInference
 from backbone.model import MASt3R
 from backbone.preprocess import PreprocessConfig
 from heads.vote import DEFAULT_TAU
@@ -65,10 +67,12 @@ from mast3r_sfm_dpp.integrations.colmap.stages import (
 )
 from mast3r_sfm_dpp.sfm.export.writer import export_reconstruction
 from mast3r_sfm_dpp.sfm.filter import Edge, FilteredGraph, filter_graph
-from mast3r_sfm_dpp.sfm.images import discover_images, validate_images
+from mast3r_sfm_dpp.sfm.images import ImageFile, discover_images, validate_images
 from mast3r_sfm_dpp.sfm.layout import OutputLayout
+from mast3r_sfm_dpp.sfm.pairwise.job import PairwiseJob, PreparedImages, build_pairs
+from mast3r_sfm_dpp.sfm.pairwise.stage import autocast_dtype
 from mast3r_sfm_dpp.sfm.scene_graph.graphs import (
-    make_pairs,
+    parse_graph,
     read_pairs_file,
     write_pairs_file,
 )
@@ -164,17 +168,32 @@ class ColmapRunResult:
     summary: dict
 
 
-def _matching_pairs_file(layout_root: Path, names: list[str], config: ColmapConfig) -> Path | None:
+def _matching_pairs_file(layout_root: Path, images: str | os.PathLike, files: list[ImageFile], config: ColmapConfig,
+                         model: MASt3R | None, scoring: ScoringConfig, progress: bool) -> Path | None:
+    """The pair list of the 'pairs' and 'scene-graph' matchers as ``OUT/match_pairs.txt`` (None otherwise).
+
+    A ``retrieval-Na-k`` graph compares our global descriptors of the network's encoder features
+    (:func:`mast3r_sfm_dpp.sfm.pairwise.job.build_pairs`), so only those pairs are matched by SIFT.
+    """
+    names = [f.name for f in files]
     if config.matcher == "pairs":
         pairs = read_pairs_file(config.pairs_file, names)
     elif config.matcher == "scene-graph":
-        pairs = make_pairs(len(names), config.scene_graph)
+        runner = None
+        if parse_graph(config.scene_graph)[0] == "retrieval":
+            if model is None:
+                raise UserError(f"scene graph {config.scene_graph}: retrieval needs the network")
+            runner = PairInference(model, device=scoring.device, batch_size=scoring.batch_size,
+                                   autocast_dtype=autocast_dtype(scoring.autocast), progress=False)
+        job = PairwiseJob(images=images, out=layout_root, graph=config.scene_graph, preprocess=scoring.preprocess)
+        pairs, _ = build_pairs(files, job, runner, PreparedImages(files, scoring.preprocess), progress=progress)
     else:
         return None
     if not pairs:
         raise UserError(f"{config.pairs_file or config.scene_graph}: no pair to match")
     path = layout_root / MATCH_PAIRS
     write_pairs_file(path, pairs, names)
+    log.info("matching %d of the %d pairs of %d images", len(pairs), len(names) * (len(names) - 1) // 2, len(names))
     return path
 
 
@@ -203,7 +222,8 @@ def run_colmap(images: str | os.PathLike, out: str | os.PathLike, model: MASt3R,
         log.info("reusing %s (delete it to extract and match again)", database)
     else:
         t0 = time.perf_counter()
-        build_database(images, database, names, cfg.colmap, _matching_pairs_file(layout.root, names, cfg.colmap))
+        pairs_file = _matching_pairs_file(layout.root, images, files, cfg.colmap, model, cfg.scoring, progress)
+        build_database(images, database, names, cfg.colmap, pairs_file)
         timings["colmap_features_matching"] = time.perf_counter() - t0
     contents = read_database(database)
     if set(contents.names.values()) != set(names):

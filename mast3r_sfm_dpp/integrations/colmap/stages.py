@@ -43,8 +43,8 @@ class ColmapConfig:
     pairs_file: str | None = None
     """'pairs' matching: a pairs file ('name1 name2' per line, names relative to the image folder)."""
     scene_graph: str | None = None
-    """'scene-graph' matching: a graph string of :mod:`mast3r_sfm_dpp.sfm.scene_graph.graphs` without retrieval
-    (complete, swin-N, logwin-N, oneref-K) over the images in name order."""
+    """'scene-graph' matching: a graph string of :mod:`mast3r_sfm_dpp.sfm.scene_graph.graphs` (complete, swin-N,
+    logwin-N, oneref-K over the images in name order, or retrieval-Na-k on the network's encoder features)."""
     max_image_size: int = 3200
     """SIFT extraction: images are downscaled to this longest side first (COLMAP's default 3200)."""
     max_num_features: int = 8192
