@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 from pathlib import Path
 
 import pytest
@@ -58,6 +59,28 @@ def photo_sets() -> Path:
     if not root.is_dir():
         pytest.skip(f"photo sets not found at {root} (set MAST3R_DATA_DIR)")
     return root
+
+
+@pytest.fixture(scope="session")
+def photo_subset(photo_sets, tmp_path_factory):
+    """``make(name, n, size=None)``: a new folder with the first ``n`` photos of set ``name`` (in name order),
+    resized to ``size`` = (W, H) when given (EXIF kept); skips when the set is absent."""
+    def make(name: str, n: int, size: tuple[int, int] | None = None) -> Path:
+        from PIL import Image
+
+        src = photo_sets / name / "images"
+        if not src.is_dir():
+            pytest.skip(f"{src} missing")
+        folder = tmp_path_factory.mktemp(name)
+        for path in sorted(src.iterdir())[:n]:
+            if size is None:
+                shutil.copy(path, folder / path.name)
+                continue
+            with Image.open(path) as im:
+                im.resize(size, Image.LANCZOS).save(folder / path.name, quality=92, exif=im.info.get("exif", b""))
+        return folder
+
+    return make
 
 
 @pytest.fixture(scope="module")

@@ -7,7 +7,6 @@ resume end to end runs the ``score`` command in-process with the tiny reference 
 from __future__ import annotations
 
 import json
-import shutil
 
 import numpy as np
 import pytest
@@ -65,14 +64,8 @@ def test_damaged_lines_are_ignored_and_appending_goes_on(tmp_path, caplog):
 
 
 @pytest.fixture(scope="module")
-def four_photos(photo_sets, tmp_path_factory):
-    src = photo_sets / "nle_tower" / "images"
-    if not src.is_dir():
-        pytest.skip(f"{src} missing")
-    folder = tmp_path_factory.mktemp("tower4")
-    for p in sorted(src.iterdir())[:N_IMAGES]:
-        shutil.copy(p, folder / p.name)
-    return folder
+def four_photos(photo_subset):
+    return photo_subset("nle_tower", N_IMAGES)
 
 
 class _Injected:

@@ -9,8 +9,6 @@ from __future__ import annotations
 import json
 
 import pytest
-from PIL import Image
-
 from mast3r_sfm_dpp.cli import main
 from mast3r_sfm_dpp.sfm.export.colmap_model import read_model
 
@@ -32,15 +30,8 @@ def matched_pairs(database) -> set[frozenset]:
 
 
 @pytest.fixture(scope="module")
-def cup8(photo_sets, tmp_path_factory):
-    src = photo_sets / "yan2017_cup" / "images"
-    if not src.is_dir():
-        pytest.skip(f"{src} not found")
-    folder = tmp_path_factory.mktemp("cup8")
-    for path in sorted(src.glob("*.jpg"))[:N_IMAGES]:
-        with Image.open(path) as im:
-            im.resize((640, 480), Image.LANCZOS).save(folder / path.name, quality=92, exif=im.info.get("exif", b""))
-    return folder
+def cup8(photo_subset):
+    return photo_subset("yan2017_cup", N_IMAGES, (640, 480))
 
 
 def test_retrieval_graph_matches_fewer_pairs_and_registers_every_image(cup8, tiny_checkpoint, tmp_path):
