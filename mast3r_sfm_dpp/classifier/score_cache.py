@@ -58,7 +58,7 @@ class ScoreCache:
         return hashlib.sha256(text.encode()).hexdigest()[:16]
 
     @classmethod
-    def beside(cls, csv_path: str | os.PathLike, producer: str, rank: int = 0) -> "ScoreCache":
+    def beside(cls, csv_path: str | os.PathLike, producer: str, rank: int = 0) -> ScoreCache:
         """The cache folder of a scores CSV (``<csv>.cache``)."""
         csv_path = Path(csv_path)
         return cls(csv_path.with_name(csv_path.name + SUFFIX), producer, rank)

@@ -14,7 +14,11 @@ from mast3r_sfm_dpp.cli.common import (
     add_weights_option,
     preprocess_from_args,
 )
-from mast3r_sfm_dpp.integrations.colmap.backend import BACKENDS, ColmapBackendConfig, run_with_backend
+from mast3r_sfm_dpp.integrations.colmap.backend import (
+    BACKENDS,
+    ColmapBackendConfig,
+    run_with_backend,
+)
 from mast3r_sfm_dpp.integrations.colmap.match_database import MatchDatabaseConfig
 from mast3r_sfm_dpp.integrations.colmap.stages import set_colmap_verbosity
 from mast3r_sfm_dpp.sfm.align.config import LEVELS, AlignConfig

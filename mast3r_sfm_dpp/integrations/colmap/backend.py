@@ -34,19 +34,23 @@ from mast3r_sfm_dpp.core.files import atomic_write_bytes
 from mast3r_sfm_dpp.core.types import AlignedComponent, Reconstruction, RegisteredImage
 from mast3r_sfm_dpp.integrations.colmap.compare import compare_backends, summary
 from mast3r_sfm_dpp.integrations.colmap.convert import models_to_reconstruction
-from mast3r_sfm_dpp.integrations.colmap.database import require_pycolmap
 from mast3r_sfm_dpp.integrations.colmap.match_database import (
     MatchDatabaseConfig,
     network_pixels,
     write_match_database,
 )
-from mast3r_sfm_dpp.integrations.colmap.stages import ColmapConfig, map_database
+from mast3r_sfm_dpp.integrations.colmap.stages import ColmapConfig, check_mapper, map_database
 from mast3r_sfm_dpp.sfm.align.config import AlignConfig
 from mast3r_sfm_dpp.sfm.align.inputs import ImageMeta, metas_for
 from mast3r_sfm_dpp.sfm.filter import FilteredGraph
 from mast3r_sfm_dpp.sfm.layout import OutputLayout
 from mast3r_sfm_dpp.sfm.pairwise.artefact import PairArtefact
-from mast3r_sfm_dpp.sfm.pipeline import RunConfig, RunResult, reconstruct, reconstruct_from_artefacts
+from mast3r_sfm_dpp.sfm.pipeline import (
+    RunConfig,
+    RunResult,
+    reconstruct,
+    reconstruct_from_artefacts,
+)
 
 log = logging.getLogger(__name__)
 
@@ -88,8 +92,8 @@ class ColmapAligner:
     def __init__(self, out: str | os.PathLike, config: ColmapBackendConfig | None = None):
         self.out = Path(out)
         self.config = config or ColmapBackendConfig()
-        self.mapping = self.config.mapping()  # checks the mapper name before any work
-        require_pycolmap()
+        self.mapping = self.config.mapping()
+        check_mapper(self.mapping)  # before any work
 
     def __call__(self, artefacts: list[PairArtefact], images: dict[str, ImageMeta] | None, graph: FilteredGraph,
                  config: AlignConfig | None = None) -> Reconstruction:
@@ -98,7 +102,7 @@ class ColmapAligner:
         db_config = self.config.database
         if config is not None and config.shared_intrinsics:
             db_config = replace(db_config, camera_mode="single")
-        write_match_database(kept, metas, self.out / DATABASE, replace(db_config, seed=self.config.seed))
+        write_match_database(kept, metas, self.out / DATABASE, db_config, seed=self.config.seed)
         with tempfile.TemporaryDirectory(prefix=".no-images-", dir=self.out) as empty:  # colours: ours, below
             models = map_database(self.out / DATABASE, empty, self.out / SPARSE, self.mapping, extract_colors=False)
         names = sorted(set(metas) | set(graph.isolated))

@@ -22,7 +22,10 @@ from typing import Literal
 import numpy as np
 
 from mast3r_sfm_dpp.core.errors import UserError
-from mast3r_sfm_dpp.integrations.colmap.database import _remove_database, require_pycolmap
+from mast3r_sfm_dpp.integrations.colmap.database import (
+    _remove_database,
+    require_pycolmap,
+)
 from mast3r_sfm_dpp.sfm.align.inputs import ImageMeta
 from mast3r_sfm_dpp.sfm.pairwise.artefact import PairArtefact
 
@@ -43,8 +46,6 @@ class MatchDatabaseConfig:
     """'auto': images of the same original size share a camera (default); 'single'; 'per_image'."""
     camera_model: Literal["SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV"] = "SIMPLE_RADIAL"
     """COLMAP camera model of the cameras (default SIMPLE_RADIAL, as COLMAP's feature extractor)."""
-    seed: int = 0
-    """Random seed of the two-view RANSAC."""
 
 
 @dataclass
@@ -124,11 +125,11 @@ def _cameras(pycolmap, metas: dict[str, ImageMeta], config: MatchDatabaseConfig)
 
 
 def write_match_database(artefacts: list[PairArtefact], metas: dict[str, ImageMeta], path: str | os.PathLike,
-                         config: MatchDatabaseConfig | None = None) -> MatchDatabaseStats:
+                         config: MatchDatabaseConfig | None = None, seed: int = 0) -> MatchDatabaseStats:
     """Write the matches of ``artefacts`` (pairs with geometry) into a new COLMAP database at ``path``.
 
     Built in a partial file beside ``path`` and renamed at the end; an existing ``path`` is replaced.
-    Image ids follow the sorted names (from 1).
+    Image ids follow the sorted names (from 1); ``seed``: of the two-view RANSAC.
     """
     cfg = config or MatchDatabaseConfig()
     pycolmap = require_pycolmap()
@@ -143,7 +144,7 @@ def write_match_database(artefacts: list[PairArtefact], metas: dict[str, ImageMe
     stats = MatchDatabaseStats(images=len(names), keypoints={n: len(keypoints[n]) for n in names},
                                pairs=len(artefacts), matches=int(sum(len(m) for m in matches)))
     options = pycolmap.TwoViewGeometryOptions()
-    options.ransac.random_seed = cfg.seed
+    options.ransac.random_seed = seed
     try:
         db = pycolmap.Database.open(str(partial))
         try:

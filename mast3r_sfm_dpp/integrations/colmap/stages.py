@@ -125,6 +125,15 @@ def build_database(images: str | os.PathLike, database: str | os.PathLike, names
         _remove_database(partial)
 
 
+def check_mapper(config: ColmapConfig):
+    """The pycolmap module, once it is known to have ``config.mapper`` (:class:`UserError` if not)."""
+    pycolmap = require_pycolmap()
+    if config.mapper == "global" and not hasattr(pycolmap, "global_mapping"):
+        raise UserError(f"this pycolmap ({pycolmap.__version__}) has no global mapping: upgrade it "
+                        "(pip install -U pycolmap) or use the incremental mapper")
+    return pycolmap
+
+
 def map_database(database: str | os.PathLike, images: str | os.PathLike, sparse: str | os.PathLike,
                  config: ColmapConfig, extract_colors: bool = True) -> list:
     """Map ``database`` with COLMAP (on a scratch copy) into ``sparse/0, 1, ...``, largest model first.
@@ -133,12 +142,9 @@ def map_database(database: str | os.PathLike, images: str | os.PathLike, sparse:
     replaced as a whole at the end. Returns the pycolmap reconstructions in folder order. ``extract_colors``:
     colour the points from the files in ``images`` (incremental mapper only).
     """
-    pycolmap = require_pycolmap()
+    pycolmap = check_mapper(config)
     sparse = Path(sparse)
     sparse.parent.mkdir(parents=True, exist_ok=True)
-    if config.mapper == "global" and not hasattr(pycolmap, "global_mapping"):
-        raise UserError(f"this pycolmap ({pycolmap.__version__}) has no global mapping: upgrade it "
-                        "(pip install -U pycolmap) or use the incremental mapper")
     pycolmap.set_random_seed(config.seed)
     with scratch_copy(database) as copy, tempfile.TemporaryDirectory(prefix=".mapping-", dir=sparse.parent) as raw:
         log.info("COLMAP %s mapping of %s", config.mapper, database)

@@ -10,9 +10,16 @@ import json
 import numpy as np
 import pytest
 
-from mast3r_sfm_dpp.integrations.colmap.backend import ColmapAligner, ColmapBackendConfig, compare_with_colmap
+from mast3r_sfm_dpp.integrations.colmap.backend import (
+    ColmapAligner,
+    ColmapBackendConfig,
+    compare_with_colmap,
+)
 from mast3r_sfm_dpp.integrations.colmap.database import read_database
-from mast3r_sfm_dpp.integrations.colmap.match_database import MatchDatabaseConfig, write_match_database
+from mast3r_sfm_dpp.integrations.colmap.match_database import (
+    MatchDatabaseConfig,
+    write_match_database,
+)
 from mast3r_sfm_dpp.sfm.align.config import AlignConfig
 from mast3r_sfm_dpp.sfm.export.colmap_model import read_model
 from mast3r_sfm_dpp.sfm.pipeline import RunConfig, reconstruct_from_artefacts

@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 
 import pytest
+
 from mast3r_sfm_dpp.cli import main
 from mast3r_sfm_dpp.sfm.export.colmap_model import read_model
 
