@@ -10,10 +10,10 @@ import json
 import numpy as np
 import pytest
 
+from mast3r_sfm_dpp.integrations.colmap import backend
 from mast3r_sfm_dpp.integrations.colmap.backend import (
     ColmapAligner,
     ColmapBackendConfig,
-    compare_with_colmap,
 )
 from mast3r_sfm_dpp.integrations.colmap.database import read_database
 from mast3r_sfm_dpp.integrations.colmap.match_database import (
@@ -104,12 +104,22 @@ def test_shared_intrinsics_give_one_camera(scene, tmp_path):
     assert len(read_model(out / "sparse" / "0").cameras) == 1
 
 
-def test_both_backends_are_compared_in_the_reports(scene, tmp_path):
+@pytest.fixture
+def synthetic_pairwise(scene, monkeypatch):
+    """``run_with_backend`` with the synthetic scene as the pairwise predictor (its exact artefacts)."""
+    def from_scene(images, out, config, progress=True, aligner=None):
+        return reconstruct_from_artefacts(scene.artefacts, scene.images, out, config, names=scene.names,
+                                          aligner=aligner)
+
+    monkeypatch.setattr(backend, "reconstruct", from_scene)
+
+
+def test_both_backends_are_compared_in_the_reports(scene, tmp_path, synthetic_pairwise):
     out = tmp_path / "out"
     cfg = RunConfig(tau=TAU, viewer=False, sparse_only=True, align=AlignConfig(level="coarse"))
-    first = reconstruct_from_artefacts(scene.artefacts, scene.images, out, cfg, names=scene.names)
-    second = compare_with_colmap(first, out / "colmap", cfg, ColmapBackendConfig())
+    second = backend.run_with_backend("unused", out, cfg, "both")
     assert second.out.root == out / "colmap"
+    assert (out / "components" / "000" / "cameras.json").is_file() and (out / "colmap" / "sparse" / "0").is_dir()
     for report_path in (out / "report.json", out / "colmap" / "report.json"):
         backends = json.loads(report_path.read_text())["backends"]
         assert backends["mast3r"]["registered"] == backends["colmap"]["registered"] == len(scene.names)
@@ -118,3 +128,13 @@ def test_both_backends_are_compared_in_the_reports(scene, tmp_path):
         assert agreement["common_images"] == len(scene.names)
         # both recover the true cameras, so they agree with each other after Sim(3)
         assert agreement["rms_relative"] < 0.02, agreement
+    assert json.loads((out / "colmap" / "report.json").read_text())["backend"]["mapper"] == "incremental"
+
+
+def test_colmap_backend_alone_records_itself(tmp_path, synthetic_pairwise):
+    out = tmp_path / "out"
+    result = backend.run_with_backend("unused", out, RunConfig(tau=TAU, viewer=False, sparse_only=True), "colmap",
+                                      ColmapBackendConfig(mapper="global"))
+    report = json.loads((out / "report.json").read_text())
+    assert report["backend"]["name"] == "colmap" and report["backend"]["mapper"] == "global"
+    assert "backends" not in report and result.report == report
