@@ -13,6 +13,7 @@ Output folder of :func:`run_colmap` (the ``run`` layout of :mod:`mast3r_sfm_dpp.
     OUT/match_pairs.txt        the matched pairs, for --pairs / --graph matching (retrieval-Na-k: our retrieval
                                on the encoder features picks them; no O(N^2) matcher, no vocabulary tree)
     OUT/scores.csv             scores of every verified pair (columns of mast3r_sfm_dpp.classifier.scoring.CSV_COLUMNS)
+    OUT/scores.csv.cache/      the resume cache of the scores (:mod:`mast3r_sfm_dpp.classifier.score_cache`)
     OUT/database_filtered.db   copy of database.db without the pairs scored < tau
     OUT/sparse/0, 1, ...       COLMAP models mapped from the filtered copy, largest first (exact COLMAP
                                cameras, with distortion)
@@ -38,6 +39,7 @@ from backbone.inference import PairInference
 from backbone.model import MASt3R
 from backbone.preprocess import PreprocessConfig
 from heads.vote import DEFAULT_TAU
+from mast3r_sfm_dpp.classifier.score_cache import ScoreCache
 from mast3r_sfm_dpp.classifier.scoring import (
     PairScore,
     read_scores_csv,
@@ -108,8 +110,10 @@ class ScoringConfig:
 
 # ---------------------------------------------------------------------------------------------- scoring
 def score_verified_pairs(images: str | os.PathLike, pairs: list[VerifiedPair], model: MASt3R,
-                         scoring: ScoringConfig, progress: bool = True) -> list[PairScore]:
-    """Doppelgangers++ scores of ``pairs``, the images read from the folder ``images`` by database name.
+                         scoring: ScoringConfig, progress: bool = True, cache: ScoreCache | None = None
+                         ) -> list[PairScore]:
+    """Doppelgangers++ scores of ``pairs``, the images read from the folder ``images`` by database name
+    (``cache``: the resume cache of :func:`~mast3r_sfm_dpp.classifier.scoring.score_pairs`).
 
     Raises:
         UserError: an image of the database is not in the folder.
@@ -124,7 +128,7 @@ def score_verified_pairs(images: str | os.PathLike, pairs: list[VerifiedPair], m
     return score_pairs([root / n for n in names], [(index[p.image1], index[p.image2]) for p in pairs], model,
                        names=names, tau=scoring.tau, vote=scoring.vote, batch_size=scoring.batch_size,
                        device=scoring.device, autocast=scoring.autocast, preprocess=scoring.preprocess,
-                       progress=progress)
+                       progress=progress, cache=cache)
 
 
 def _edges(pairs: list[VerifiedPair], scores: list[PairScore]) -> list[Edge]:
@@ -206,8 +210,9 @@ def run_colmap(images: str | os.PathLike, out: str | os.PathLike, model: MASt3R,
                progress: bool = True) -> ColmapRunResult:
     """SIFT database, scores of the verified pairs, filtered copy and COLMAP mapping (module docstring).
 
-    A rerun in the same ``out`` reuses ``database.db`` (delete it to extract and match again) and
-    scores again; to try another tau without the network, use :func:`filter_db` with ``scores.csv``.
+    A rerun in the same ``out`` reuses ``database.db`` (delete it to extract and match again) and, when
+    ``config.weights_id`` is set, the scores cached in ``scores.csv.cache`` (an interrupted scoring resumes);
+    to try another tau without the network, use :func:`filter_db` with ``scores.csv``.
     """
     require_pycolmap()
     cfg = config
@@ -233,7 +238,9 @@ def run_colmap(images: str | os.PathLike, out: str | os.PathLike, model: MASt3R,
         raise NothingToDo(f"{database}: no verified image pair (the images do not overlap, or are too few)")
 
     t0 = time.perf_counter()
-    scores = score_verified_pairs(images, contents.pairs, model, cfg.scoring, progress)
+    cache = None if not cfg.weights_id else ScoreCache.beside(layout.root / SCORES, ScoreCache.producer_id(
+        cfg.weights_id, cfg.scoring.preprocess, cfg.scoring.autocast))
+    scores = score_verified_pairs(images, contents.pairs, model, cfg.scoring, progress, cache)
     write_scores_csv(layout.root / SCORES, scores)
     atomic_write_bytes(layout.config, lambda f: f.write(json.dumps(cfg.to_dict(), indent=2, default=str).encode()))
     timings["scoring"] = time.perf_counter() - t0

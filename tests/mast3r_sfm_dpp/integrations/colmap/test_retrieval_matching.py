@@ -49,6 +49,8 @@ def test_retrieval_graph_matches_fewer_pairs_and_registers_every_image(cup8, tin
     assert sorted(im.name for im in model.images.values()) == names
     summary = json.loads((out / "summary.json").read_text())
     assert summary["filtered"]["models"][0]["num_images"] == N_IMAGES
+    cached = (out / "scores.csv.cache" / "scores-r0.jsonl").read_text().splitlines()
+    assert len(cached) == summary["verified_pairs"]  # a rerun would score none of them again
 
 
 def test_bad_retrieval_string_fails_before_sift(cup8, tiny_checkpoint, tmp_path, capsys):
