@@ -39,7 +39,11 @@ from mast3r_sfm_dpp.integrations.colmap.match_database import (
     network_pixels,
     write_match_database,
 )
-from mast3r_sfm_dpp.integrations.colmap.stages import ColmapConfig, check_mapper, map_database
+from mast3r_sfm_dpp.integrations.colmap.stages import (
+    ColmapConfig,
+    check_mapper,
+    map_database,
+)
 from mast3r_sfm_dpp.sfm.align.config import AlignConfig
 from mast3r_sfm_dpp.sfm.align.inputs import ImageMeta, metas_for
 from mast3r_sfm_dpp.sfm.filter import FilteredGraph
