@@ -32,15 +32,16 @@ GIVEN = "_given_options"
 """Namespace attribute: the destinations of the generated options the user gave."""
 
 
-def option_name(path: str) -> str:
-    """``"pairwise.batch_size"`` -> ``"batch-size"`` (see :data:`OPTION_NAMES`)."""
+def option_name(path: str, prefix: str = "") -> str:
+    """``"pairwise.batch_size"`` -> ``"batch-size"`` (see :data:`OPTION_NAMES`); ``prefix`` goes in front
+    (``"colmap-"``: options of a second config on the same command)."""
     leaf = path.rpartition(".")[2]
-    return OPTION_NAMES.get(path, OPTION_NAMES.get(leaf, leaf.replace("_", "-")))
+    return prefix + OPTION_NAMES.get(path, OPTION_NAMES.get(leaf, leaf.replace("_", "-")))
 
 
-def dest_of(path: str) -> str:
+def dest_of(path: str, prefix: str = "") -> str:
     """The argparse destination of a field path (the option name with underscores: ``args.batch_size``)."""
-    return option_name(path).replace("-", "_")
+    return option_name(path, prefix).replace("-", "_")
 
 
 def _mark(namespace: argparse.Namespace, dest: str) -> None:
@@ -66,14 +67,14 @@ class _BooleanGiven(argparse.BooleanOptionalAction):
 
 
 def add_config_options(parser: argparse.ArgumentParser | argparse._ArgumentGroup, root: type,
-                       paths: Sequence[str]) -> None:
+                       paths: Sequence[str], prefix: str = "") -> None:
     """One option per dotted field of ``root`` in ``paths``, with the field's default (see :func:`apply_options`)."""
     for path in paths:
         owner, name = resolve_path(root, path)
         default = _default(owner, name)
         tp = field_types(owner)[name]
         doc = plain_text(field_docs(owner).get(name, ""))
-        kwargs: dict[str, Any] = {"dest": dest_of(path), "default": default, "action": _StoreGiven}
+        kwargs: dict[str, Any] = {"dest": dest_of(path, prefix), "default": default, "action": _StoreGiven}
         base, optional = _unwrap_optional(tp)
         if base is bool:
             kwargs["action"] = _BooleanGiven
@@ -88,20 +89,21 @@ def add_config_options(parser: argparse.ArgumentParser | argparse._ArgumentGroup
             shown = "none" if default is None else f"{default:g}" if isinstance(default, float) else str(default)
             kwargs["metavar"] = None if "choices" in kwargs else name.upper()
         kwargs["help"] = f"{doc} (default: {shown})".replace("%", "%%").strip()
-        parser.add_argument(f"--{option_name(path)}", **kwargs)
+        parser.add_argument(f"--{option_name(path, prefix)}", **kwargs)
 
 
-def apply_options(config: T, args: argparse.Namespace, paths: Sequence[str], only_given: bool = True) -> T:
+def apply_options(config: T, args: argparse.Namespace, paths: Sequence[str], only_given: bool = True,
+                  prefix: str = "") -> T:
     """``config`` with the options of ``paths`` set: those the user gave (``only_given``) or all of them."""
     for path in paths:
-        if not only_given or given(args, path):
-            config = replace_path(config, path, getattr(args, dest_of(path)))
+        if not only_given or given(args, path, prefix):
+            config = replace_path(config, path, getattr(args, dest_of(path, prefix)))
     return config
 
 
-def given(args: argparse.Namespace, path: str) -> bool:
+def given(args: argparse.Namespace, path: str, prefix: str = "") -> bool:
     """Whether the option of ``path`` was given on the command line."""
-    return dest_of(path) in getattr(args, GIVEN, set())
+    return dest_of(path, prefix) in getattr(args, GIVEN, set())
 
 
 def plain_text(doc: str) -> str:

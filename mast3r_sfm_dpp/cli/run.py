@@ -13,11 +13,20 @@ from mast3r_sfm_dpp.cli.common import (
     add_option_groups,
     run_config,
 )
-from mast3r_sfm_dpp.sfm.pipeline import RunResult, reconstruct
+from mast3r_sfm_dpp.cli.options import add_config_options, apply_options
+from mast3r_sfm_dpp.integrations.colmap.backend import (
+    BACKENDS,
+    ColmapBackendConfig,
+    run_with_backend,
+)
+from mast3r_sfm_dpp.integrations.colmap.stages import set_colmap_verbosity
+from mast3r_sfm_dpp.sfm.pipeline import RunResult
 
 HELP = "reconstruct a folder of images with the doppelganger filter (keep a pair iff score >= tau)"
 OPTIONS = {"pairwise stage": PAIRWISE_OPTIONS, "doppelganger filter": FILTER_OPTIONS,
            "alignment": ALIGN_OPTIONS, "export": EXPORT_OPTIONS}
+COLMAP_OPTIONS = ["mapper", "database.two_view", "database.camera_model"]
+"""Options of the COLMAP back end (:class:`ColmapBackendConfig` fields), prefixed ``--colmap-``."""
 
 log = logging.getLogger(__name__)
 
@@ -27,11 +36,19 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", required=True, help="output folder; rerunning with the same folder resumes")
     add_config_file_option(p)
     add_option_groups(p, OPTIONS)
+    group = p.add_argument_group("back end")
+    group.add_argument("--backend", choices=BACKENDS, default="mast3r",
+                       help="mast3r: MASt3R-SfM alignment (default); colmap: COLMAP (pycolmap) maps our matches; "
+                            "both: mast3r into OUT, colmap into OUT/colmap, report.json compares them")
+    add_config_options(group, ColmapBackendConfig, COLMAP_OPTIONS, prefix="colmap-")
 
 
 def run(args: argparse.Namespace) -> int:
     config = run_config(args, [path for paths in OPTIONS.values() for path in paths])
-    result = reconstruct(args.images, args.out, config, progress=not args.quiet)
+    if args.backend != "mast3r":
+        set_colmap_verbosity(args.verbose, args.quiet)
+    colmap = apply_options(ColmapBackendConfig(), args, COLMAP_OPTIONS, prefix="colmap-")
+    result = run_with_backend(args.images, args.out, config, args.backend, colmap, progress=not args.quiet)
     if result is not None:  # None: a torchrun rank other than 0
         print_summary(result)
     return 0

@@ -43,8 +43,8 @@ class ColmapConfig:
     pairs_file: str | None = None
     """'pairs' matching: a pairs file ('name1 name2' per line, names relative to the image folder)."""
     scene_graph: str | None = None
-    """'scene-graph' matching: a graph string of :mod:`mast3r_sfm_dpp.sfm.scene_graph.graphs` without retrieval
-    (complete, swin-N, logwin-N, oneref-K) over the images in name order."""
+    """'scene-graph' matching: a graph string of :mod:`mast3r_sfm_dpp.sfm.scene_graph.graphs` (complete, swin-N,
+    logwin-N, oneref-K over the images in name order, or retrieval-Na-k on the network's encoder features)."""
     max_image_size: int = 3200
     """SIFT extraction: images are downscaled to this longest side first (COLMAP's default 3200)."""
     max_num_features: int = 8192
@@ -125,19 +125,26 @@ def build_database(images: str | os.PathLike, database: str | os.PathLike, names
         _remove_database(partial)
 
 
-def map_database(database: str | os.PathLike, images: str | os.PathLike, sparse: str | os.PathLike,
-                 config: ColmapConfig) -> list:
-    """Map ``database`` with COLMAP (on a scratch copy) into ``sparse/0, 1, ...``, largest model first.
-
-    Models with fewer than ``config.min_model_size`` registered images are discarded. The folder is
-    replaced as a whole at the end. Returns the pycolmap reconstructions in folder order.
-    """
+def check_mapper(config: ColmapConfig):
+    """The pycolmap module, once it is known to have ``config.mapper`` (:class:`UserError` if not)."""
     pycolmap = require_pycolmap()
-    sparse = Path(sparse)
-    sparse.parent.mkdir(parents=True, exist_ok=True)
     if config.mapper == "global" and not hasattr(pycolmap, "global_mapping"):
         raise UserError(f"this pycolmap ({pycolmap.__version__}) has no global mapping: upgrade it "
                         "(pip install -U pycolmap) or use the incremental mapper")
+    return pycolmap
+
+
+def map_database(database: str | os.PathLike, images: str | os.PathLike, sparse: str | os.PathLike,
+                 config: ColmapConfig, extract_colors: bool = True) -> list:
+    """Map ``database`` with COLMAP (on a scratch copy) into ``sparse/0, 1, ...``, largest model first.
+
+    Models with fewer than ``config.min_model_size`` registered images are discarded. The folder is
+    replaced as a whole at the end. Returns the pycolmap reconstructions in folder order. ``extract_colors``:
+    colour the points from the files in ``images`` (incremental mapper only).
+    """
+    pycolmap = check_mapper(config)
+    sparse = Path(sparse)
+    sparse.parent.mkdir(parents=True, exist_ok=True)
     pycolmap.set_random_seed(config.seed)
     with scratch_copy(database) as copy, tempfile.TemporaryDirectory(prefix=".mapping-", dir=sparse.parent) as raw:
         log.info("COLMAP %s mapping of %s", config.mapper, database)
@@ -146,6 +153,8 @@ def map_database(database: str | os.PathLike, images: str | os.PathLike, sparse:
         options.min_model_size = config.min_model_size
         options.random_seed = config.seed
         options.num_threads = config.num_threads
+        if incremental:
+            options.extract_colors = extract_colors
         mapping = pycolmap.incremental_mapping if incremental else pycolmap.global_mapping
         found = mapping(str(copy), str(images), raw, options)
         models = [r for r in found.values() if r.num_reg_images() >= config.min_model_size]

@@ -7,7 +7,13 @@ import dataclasses
 import pytest
 
 from mast3r_sfm_dpp.cli import app, common
-from mast3r_sfm_dpp.cli.options import add_config_options, apply_options, dest_of, option_name, plain_text
+from mast3r_sfm_dpp.cli.options import (
+    add_config_options,
+    apply_options,
+    dest_of,
+    option_name,
+    plain_text,
+)
 from mast3r_sfm_dpp.core.config import field_docs, resolve_path
 from mast3r_sfm_dpp.sfm.pipeline import RunConfig
 
