@@ -5,6 +5,7 @@ import argparse
 import logging
 from itertools import combinations
 
+from mast3r_sfm_dpp.classifier.score_cache import ScoreCache
 from mast3r_sfm_dpp.classifier.scoring import score_pairs, write_scores_csv
 from mast3r_sfm_dpp.cli.common import (
     add_device_options,
@@ -31,7 +32,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("images", help="folder of images")
     p.add_argument("--pairs", help="pair list, one 'name1 name2' per line (names relative to IMAGES); "
                                    "default: every pair of the folder")
-    p.add_argument("--out", required=True, help="CSV to write (written atomically at the end)")
+    p.add_argument("--out", required=True, help="CSV to write (atomically at the end); scored pairs are cached in "
+                                                "OUT.cache as they finish, so a rerun resumes")
     add_weights_option(p)
     add_tau_option(p)
     add_vote_option(p)
@@ -57,11 +59,13 @@ def run(args: argparse.Namespace) -> int:
     validate_images([files[i] for i in used], on_error="fail", preprocess=config.preprocess)
     paths = [f.path for f in files]
     with distributed_session(args.device) as session:  # one process unless started by torchrun
-        model, _ = load_network(args.weights)
+        model, wid = load_network(args.weights)
+        cache = ScoreCache.beside(args.out, ScoreCache.producer_id(wid, config.preprocess, config.autocast),
+                                  session.info.rank)
         scores = session.map_pairs(pairs, lambda share: score_pairs(
             paths, share, model, names=names, tau=config.tau, vote=config.vote, batch_size=config.batch_size,
             device=str(session.device), autocast=config.autocast, preprocess=config.preprocess,
-            progress=session.is_main and not args.quiet))
+            progress=session.is_main and not args.quiet, cache=cache))
     if not session.is_main:
         return 0
     write_scores_csv(args.out, scores)

@@ -8,8 +8,8 @@ import pytest
 from mast3r_sfm_dpp import network
 from mast3r_sfm_dpp.cli import main
 from mast3r_sfm_dpp.cli import run as run_command
-from mast3r_sfm_dpp.cli.common import run_config
 from mast3r_sfm_dpp.cli.app import build_parser
+from mast3r_sfm_dpp.cli.common import run_config
 from mast3r_sfm_dpp.sfm.align.config import AlignConfig
 from mast3r_sfm_dpp.sfm.layout import OutputLayout
 from mast3r_sfm_dpp.sfm.pairwise.artefact import ArtefactStore, pair_key

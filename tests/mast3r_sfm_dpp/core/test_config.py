@@ -7,7 +7,13 @@ from typing import Literal
 
 import pytest
 
-from mast3r_sfm_dpp.core.config import config_from_dict, config_to_dict, field_docs, replace_path, resolve_path
+from mast3r_sfm_dpp.core.config import (
+    config_from_dict,
+    config_to_dict,
+    field_docs,
+    replace_path,
+    resolve_path,
+)
 from mast3r_sfm_dpp.core.errors import UserError
 from mast3r_sfm_dpp.sfm.align.config import AlignConfig
 from mast3r_sfm_dpp.sfm.pipeline import RunConfig
