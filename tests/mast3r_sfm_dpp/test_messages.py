@@ -137,7 +137,8 @@ EXTERNAL = re.compile(r"--(nproc|nnodes|disable-|enable-|headless|no-sandbox|no-
 
 
 def test_messages_name_only_existing_options():
-    """Every ``--option`` in a string of the library is an option of some command."""
+    """Every ``--option`` in a string of the library is an option of some command (a prefix such as
+    ``--colmap-``, naming a family of options, is not an option)."""
     known = _options_of_every_command()
     unknown = []
     for root in ("mast3r_sfm_dpp", "backbone", "heads"):
@@ -146,7 +147,7 @@ def test_messages_name_only_existing_options():
                 continue
             for node in ast.walk(ast.parse(path.read_text())):
                 if isinstance(node, ast.Constant) and isinstance(node.value, str):
-                    for option in re.findall(r"(?<![\w-])--[a-z][a-z0-9-]*", node.value):
+                    for option in re.findall(r"(?<![\w-])--[a-z][a-z0-9-]*[a-z0-9](?![\w-])", node.value):
                         if option not in known and not EXTERNAL.match(option):
                             unknown.append(f"{path.relative_to(REPO)}: {option}")
     assert not unknown, unknown
