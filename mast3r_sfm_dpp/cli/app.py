@@ -96,7 +96,9 @@ def main(argv: list[str] | None = None) -> int:
     except UserError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return exc.exit_code
-    except OSError as exc:  # disk full, permissions, ...: what and where, not a traceback
+    except OSError as exc:  # disk full, permissions, ...: what and where, not a traceback (-v shows it)
+        if args.verbose:
+            raise
         print(f"error: {os_error_message(exc)}", file=sys.stderr)
         return UserError.exit_code
     except KeyboardInterrupt:
