@@ -4,10 +4,17 @@ Written from ``shared/reference/ARCHITECTURE.md`` §8. The paper describes a pre
 the released code (and therefore the released weights) uses PyTorch's default
 ``nn.TransformerEncoderLayer``, which is **post-LN** (``x = norm(x + sublayer(x))``) with ReLU and
 LayerNorm eps 1e-5. We follow the code: a pre-LN head would not reproduce the released weights.
+
+In evaluation mode the three layers run through :func:`encoder_layer`, the same arithmetic written with
+:func:`torch.nn.functional.scaled_dot_product_attention`: on the CPU PyTorch's fused inference kernel
+for ``nn.TransformerEncoderLayer`` computes this attention over 4N = 3,072 tokens noticeably slower than
+the SDPA kernel (``examples/benchmarks/scoring.py`` prints both). Training mode (dropout) uses the
+``nn.TransformerEncoder`` module itself.
 """
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 NUM_LAYERS = 3
@@ -19,6 +26,20 @@ DROPOUT = 0.1
 def head_hooks(dec_depth: int) -> tuple[int, int, int, int]:
     """Indices of the token groups taken from the per-branch list of ``dec_depth + 1`` tensors."""
     return (0, dec_depth * 2 // 4, dec_depth * 3 // 4, dec_depth)
+
+
+def encoder_layer(layer: nn.TransformerEncoderLayer, x: torch.Tensor) -> torch.Tensor:
+    """Inference of one post-LN ``nn.TransformerEncoderLayer`` (ReLU, no mask, batch first) via SDPA.
+
+    ``x`` (B, T, D) -> (B, T, D): ``x = norm1(x + attn(x))``, then ``x = norm2(x + linear2(relu(linear1(x))))``.
+    """
+    attn = layer.self_attn
+    B, T, D = x.shape
+    heads = attn.num_heads
+    qkv = F.linear(x, attn.in_proj_weight, attn.in_proj_bias).view(B, T, 3, heads, D // heads).permute(2, 0, 3, 1, 4)
+    mixed = F.scaled_dot_product_attention(qkv[0], qkv[1], qkv[2]).transpose(1, 2).reshape(B, T, D)
+    x = layer.norm1(x + attn.out_proj(mixed))
+    return layer.norm2(x + layer.linear2(F.relu(layer.linear1(x))))
 
 
 class DoppelgangerHead(nn.Module):
@@ -54,7 +75,11 @@ class DoppelgangerHead(nn.Module):
 
     def pooled(self, sequence: torch.Tensor) -> torch.Tensor:
         """``(B, 4N, D)`` sequence -> ``(B, D)`` max-pooled transformer output."""
-        return self.transformer_encoder(sequence).amax(dim=1)
+        if self.training:
+            return self.transformer_encoder(sequence).amax(dim=1)
+        for layer in self.transformer_encoder.layers:
+            sequence = encoder_layer(layer, sequence)
+        return sequence.amax(dim=1)
 
     def forward(self, tokens: list[torch.Tensor]) -> torch.Tensor:
         """Per-branch token list -> ``(B, 2)`` logits (index 1 = true match)."""
