@@ -17,13 +17,13 @@ from pathlib import Path
 import numpy as np
 from tqdm.auto import tqdm
 
-from backbone.inference import PairInference
 from backbone.model import MASt3R
 from backbone.preprocess import PreprocessConfig, PreprocessedImage
 from heads.vote import DEFAULT_TAU, keep, softmax_probs, vote_many
 from mast3r_sfm_dpp.core.errors import UserError
 from mast3r_sfm_dpp.core.files import atomic_write_bytes
-from mast3r_sfm_dpp.sfm.pairwise.stage import VOTE_RULES, autocast_dtype
+from mast3r_sfm_dpp.sfm.pairwise.precision import guarded_runner
+from mast3r_sfm_dpp.sfm.pairwise.stage import VOTE_RULES, autocast_dtype, pair_score
 
 log = logging.getLogger(__name__)
 
@@ -53,13 +53,15 @@ class PairScore:
 def score_pairs(images: Sequence[str | os.PathLike | PreprocessedImage], pairs: Sequence[tuple[int, int]],
                 model: MASt3R, names: Sequence[str] | None = None, tau: float = DEFAULT_TAU, vote: str = "four",
                 batch_size: int = 4, device: str | None = None, autocast: str | None = None,
-                preprocess: PreprocessConfig = PreprocessConfig(), progress: bool = True) -> list[PairScore]:
+                preprocess: PreprocessConfig = PreprocessConfig(), progress: bool = True,
+                fast_cpu: bool = False) -> list[PairScore]:
     """Doppelgangers++ scores of ``pairs`` (index pairs into ``images``), in the given order.
 
     ``images`` are file paths (prepared with ``preprocess``) or already prepared images. ``vote``:
     'four' (both orders, default) or 'two' (order image1->image2 only). ``device``: None picks cuda,
     then mps, then cpu. ``autocast`` ('bf16'/'fp16', CUDA only) runs encoder/decoder in reduced
-    precision; the classifier heads always run in float32.
+    precision; the classifier heads always run in float32. ``fast_cpu``: the opt-in int8 CPU mode behind
+    its accuracy guard (:mod:`mast3r_sfm_dpp.sfm.pairwise.precision`).
     """
     if vote not in VOTE_RULES:
         raise UserError(f"vote must be one of {VOTE_RULES}, got {vote!r}")
@@ -68,11 +70,14 @@ def score_pairs(images: Sequence[str | os.PathLike | PreprocessedImage], pairs: 
     if not model.has_dg_heads:
         raise UserError("these weights have no Doppelgangers++ classifier heads (plain MASt3R): use dgpp weights")
     names = list(names) if names is not None else [str(getattr(im, "name", im)) for im in images]
-    runner = PairInference(model, device=device, batch_size=batch_size, autocast_dtype=autocast_dtype(autocast),
-                           progress=False)
-    needed = sorted({i for pair in pairs for i in pair})
-    runner.encode_images({i: _prepared(images[i], preprocess) for i in tqdm(
-        needed, desc="encode", unit="img", disable=not progress, leave=False)})
+    def load(i: int) -> PreprocessedImage:
+        return _prepared(images[i], preprocess)
+
+    runner, _ = guarded_runner(model, load, pairs, score=lambda p: pair_score(p, vote)[0], tau=tau, device=device,
+                               batch_size=batch_size, autocast=autocast_dtype(autocast), fast_cpu=fast_cpu)
+    needed = sorted({i for pair in pairs for i in pair} - set(runner.encodings))
+    runner.encode_images({i: load(i) for i in tqdm(needed, desc="encode", unit="img", disable=not progress,
+                                                       leave=False)})
     logits = {}
     for res in tqdm(runner.iter_pairs(pairs), total=len(pairs), desc="score", unit="pair", disable=not progress):
         logits[(res.i, res.j)] = res.logits.numpy()

@@ -21,12 +21,13 @@ from tqdm.auto import tqdm
 from backbone.inference import PairInference, PairResult
 from backbone.model import MASt3R
 from backbone.preprocess import PreprocessConfig, PreprocessedImage
-from heads.vote import DEFAULT_TAU, softmax_probs, vote_many
+from heads.vote import DEFAULT_TAU, vote_many
 from mast3r_sfm_dpp.core.files import file_sha256
 from mast3r_sfm_dpp.sfm.images import ImageFile
 
 from .artefact import FORMAT_VERSION, ArtefactStore, PairArtefact, pair_key
 from .matching import MatchingConfig, PassDescriptors, match_pair_symmetric
+from .precision import guarded_runner, positive_probs
 
 log = logging.getLogger(__name__)
 
@@ -58,6 +59,9 @@ class PairwiseConfig:
     """'cuda', 'mps', 'cpu' or None (auto)."""
     autocast: str | None = None
     """CUDA only: 'bf16' or 'fp16' autocast for encoder/decoder (heads stay float32); None = float32."""
+    fast_cpu: bool = False
+    """Opt-in int8 fast CPU mode (encoder, decoder and classifier feed-forward linears), used only if a probe
+    of the first pairs keeps every score within 0.01 of float32 and on the same side of tau; else float32."""
 
     def __post_init__(self) -> None:
         if self.vote not in VOTE_RULES:
@@ -125,12 +129,20 @@ def run_pairwise(images: Sequence[ImageFile], pairs: Sequence[tuple[int, int]], 
     stats.loaded = len(results)
     if todo:
         log.info("pairwise: %d of %d pairs cached, computing %d", len(results), len(pairs), len(todo))
-        runner = inference or PairInference(model, device=config.device, batch_size=config.batch_size,
-                                            autocast_dtype=autocast_dtype(config.autocast), progress=False)
         needed = sorted({i for k in todo for i in pairs[k]})
-        runner.encode_images({i: prepared[i] if prepared is not None else preprocess.load(images[i].path)
-                              for i in tqdm(needed, desc="load images", unit="img", disable=not progress,
-                                            leave=False) if i not in runner.encodings})
+
+        def load(i: int) -> PreprocessedImage:
+            return prepared[i] if prepared is not None else preprocess.load(images[i].path)
+
+        runner = inference
+        if runner is None:
+            runner, _ = guarded_runner(model, load, [pairs[k] for k in todo],
+                                       score=lambda p: pair_score(p, config.vote)[0], tau=config.tau,
+                                       device=config.device, batch_size=config.batch_size,
+                                       autocast=autocast_dtype(config.autocast), fast_cpu=config.fast_cpu)
+        missing = [i for i in needed if i not in runner.encodings]
+        runner.encode_images({i: load(i) for i in tqdm(missing, desc="load images", unit="img", disable=not progress,
+                                                       leave=False)})
         index = {pairs[k]: k for k in todo}
         wants = _geometry_rule(config, model.has_dg_heads)
         with tqdm(total=len(todo), desc="pairs", unit="pair", disable=not progress) as bar:
@@ -172,7 +184,7 @@ def _probs(logits: torch.Tensor | None) -> np.ndarray:
     """(2 orders, 2 heads, 2) logits -> (4,) positive-class probabilities (NaN without heads)."""
     if logits is None:
         return np.full(4, np.nan, np.float32)
-    return softmax_probs(logits)[..., 1].reshape(4)
+    return positive_probs(logits)
 
 
 def _artefact(res: PairResult, shapes: tuple[tuple[int, int], tuple[int, int]], images: Sequence[ImageFile],

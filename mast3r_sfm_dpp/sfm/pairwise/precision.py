@@ -1,0 +1,119 @@
+"""The pair runner of a run: float32 (default), or the opt-in int8 fast CPU mode behind an accuracy guard.
+
+Fast CPU mode (``PairwiseConfig.fast_cpu``, ``--fast-cpu`` of ``score``, ``pairwise`` and ``run``): the
+linear layers of the encoder, the decoders and the Doppelgangers++ feed-forward layers run as int8
+dynamic-quantised linears (:func:`backbone.quantize.quantized_copy`); everything else stays float32.
+
+Bound and check: int8 rounding moves scores by an amount that depends on the weights and the images,
+so it is measured on the run's own data before it is used. The first :data:`PROBE_PAIRS` pairs are
+scored in both precisions; the fast mode is used only if every probed score moves by at most
+:data:`MAX_SCORE_DEVIATION` **and** no probed pair changes side of tau. Otherwise the run falls back to
+float32 with a warning (the float32 encodings of the probe are kept). The mode is CPU-only: asking for it
+with another device, or together with autocast, is an error.
+"""
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable, Hashable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+
+from backbone.inference import PairInference
+from backbone.model import MASt3R
+from backbone.quantize import quantization_available, quantized_copy
+from heads.vote import softmax_probs
+from mast3r_sfm_dpp.core.errors import UserError
+
+log = logging.getLogger(__name__)
+
+MAX_SCORE_DEVIATION = 0.01
+"""Largest accepted |score(int8) - score(float32)| on a probed pair."""
+PROBE_PAIRS = 2
+"""Pairs scored in both precisions before the fast mode is accepted."""
+
+Loader = Callable[[Hashable], Any]
+"""Image id -> prepared image (anything :meth:`PairInference.encode_images` takes)."""
+ScoreFn = Callable[[np.ndarray], np.ndarray]
+"""``(P, 4)`` positive-class probabilities -> ``(P,)`` scores under the run's vote rule."""
+
+
+@dataclass(frozen=True)
+class FastModeCheck:
+    """Outcome of the fast-mode guard on the probe pairs."""
+
+    probed: int
+    """Number of pairs scored in both precisions."""
+    max_deviation: float
+    """Largest |score difference| among them."""
+    flipped: int
+    """Probed pairs on the other side of tau in int8."""
+    accepted: bool
+    """Whether the run uses the fast mode."""
+
+
+def positive_probs(logits: torch.Tensor | np.ndarray) -> np.ndarray:
+    """(..., 2 orders, 2 heads, 2) logits -> (..., 4) positive-class probabilities."""
+    probs = softmax_probs(logits)[..., 1]
+    return probs.reshape(*probs.shape[:-2], 4)
+
+
+def pair_runner(model: MASt3R, *, device: str | None = None, batch_size: int = 4, autocast: torch.dtype | None = None,
+                fast_cpu: bool = False) -> PairInference:
+    """A runner in the requested precision (no guard): float32 / autocast, or int8 on the CPU."""
+    if not fast_cpu:
+        return PairInference(model, device=device, batch_size=batch_size, autocast_dtype=autocast, progress=False)
+    if device is not None and torch.device(device).type != "cpu":
+        raise UserError(f"the fast CPU mode (int8) runs on the CPU only, not on {device!r}: drop --fast-cpu "
+                        "or use --device cpu")
+    if autocast is not None:
+        raise UserError("the fast CPU mode (int8) and autocast cannot be combined")
+    if not quantization_available():
+        raise UserError("this PyTorch build has no CPU quantisation engine: the fast CPU mode is unavailable")
+    return PairInference(quantized_copy(model.cpu()), device="cpu", batch_size=batch_size, progress=False)
+
+
+def probe_scores(runner: PairInference, load: Loader, pairs: Sequence[tuple[Hashable, Hashable]],
+                 score: ScoreFn) -> np.ndarray:
+    """(P,) scores of ``pairs`` with ``runner`` (encoding the images it lacks, from ``load``)."""
+    runner.encode_images({i: load(i) for i in {i for pair in pairs for i in pair} - set(runner.encodings)})
+    logits = np.stack([res.logits.numpy() for res in runner.run_pairs(pairs)])
+    return score(positive_probs(logits))
+
+
+def check_fast_mode(fast: PairInference, exact: PairInference, load: Loader,
+                    pairs: Sequence[tuple[Hashable, Hashable]], score: ScoreFn, tau: float) -> FastModeCheck:
+    """Score ``pairs`` with both runners and apply the bound (:data:`MAX_SCORE_DEVIATION`, no side change)."""
+    s_fast, s_exact = probe_scores(fast, load, pairs, score), probe_scores(exact, load, pairs, score)
+    deviation = float(np.abs(s_fast - s_exact).max())
+    flipped = int(((s_fast >= tau) != (s_exact >= tau)).sum())
+    return FastModeCheck(len(pairs), deviation, flipped, deviation <= MAX_SCORE_DEVIATION and flipped == 0)
+
+
+def guarded_runner(model: MASt3R, load: Loader, pairs: Sequence[tuple[Hashable, Hashable]], *,
+                   score: ScoreFn, tau: float, device: str | None = None, batch_size: int = 4,
+                   autocast: torch.dtype | None = None, fast_cpu: bool = False
+                   ) -> tuple[PairInference, FastModeCheck | None]:
+    """The runner for a run over ``pairs`` (image ids; ``load(id)`` gives the prepared image) and, in fast mode, the guard's outcome.
+
+    Without ``fast_cpu`` this is the plain float32 (or autocast) runner and ``None``. With it, the first
+    :data:`PROBE_PAIRS` pairs are probed (:func:`check_fast_mode`) and the int8 runner is returned if they pass,
+    else the float32 one (with a warning). Without DG heads there is no score to check: the fast mode is refused.
+    """
+    if not fast_cpu:
+        return pair_runner(model, device=device, batch_size=batch_size, autocast=autocast), None
+    if not model.has_dg_heads:
+        raise UserError("the fast CPU mode is checked on classifier scores: it needs Doppelgangers++ weights")
+    fast = pair_runner(model, device=device, batch_size=batch_size, autocast=autocast, fast_cpu=True)
+    exact = pair_runner(model, device="cpu", batch_size=batch_size)
+    check = check_fast_mode(fast, exact, load, list(pairs[:PROBE_PAIRS]), score, tau)
+    if check.accepted:
+        log.info("fast CPU mode (int8): probe of %d pairs, max score deviation %.2g (bound %.2g), none across tau",
+                 check.probed, check.max_deviation, MAX_SCORE_DEVIATION)
+        return fast, check
+    log.warning("fast CPU mode refused: on %d probe pairs the int8 scores differ by up to %.3g (bound %.2g) and %d "
+                "pair(s) change side of tau=%.3g; continuing in float32", check.probed, check.max_deviation,
+                MAX_SCORE_DEVIATION, check.flipped, tau)
+    return exact, check
