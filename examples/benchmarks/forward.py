@@ -20,29 +20,19 @@ import time
 from collections.abc import Callable
 
 import torch
-from torch.utils.flop_counter import (
-    FlopCounterMode,
-    register_flop_formula,
-    sdpa_flop_count,
-)
+from measure import gflop_of, matmul_peak  # same folder
 
-from backbone.config import DGPP_VITL_512
+from backbone.config import DGPP_VITL_512, ModelConfig
 from backbone.model import MASt3R
 
 AUTHORS_SECONDS = {"encode": 4.8 / 2, "decode": 5.0 / 2, "head_3d": 4.0 / 4, "dg_head": 3.1 / 4}
 """The authors' implementation, same machine class (performance.md), per unit."""
 
 
-@register_flop_formula(torch.ops.aten._scaled_dot_product_flash_attention_for_cpu)
-def _sdpa_cpu_flops(query_shape, key_shape, value_shape, *args, out_shape=None, **kwargs) -> int:
-    """The CPU attention kernel is not in the flop counter's table: same count as the CUDA kernels."""
-    return sdpa_flop_count(query_shape, key_shape, value_shape)
-
-
-def random_model() -> MASt3R:
-    """Full-size model with cheap random weights (N(0, 0.02^2), LayerNorm weights 1), in eval mode."""
+def random_model(config: ModelConfig = DGPP_VITL_512) -> MASt3R:
+    """Model (full size by default) with cheap random weights (N(0, 0.02^2), LayerNorm weights 1), in eval mode."""
     with torch.device("meta"):
-        model = MASt3R(DGPP_VITL_512)
+        model = MASt3R(config)
     model = model.to_empty(device="cpu")
     with torch.no_grad():
         for module in model.modules():
@@ -56,30 +46,13 @@ def random_model() -> MASt3R:
 
 def measure(fn: Callable[[], object], repeats: int) -> tuple[float, float]:
     """(median seconds over ``repeats`` runs, GFLOP of one run counted on a warm-up run)."""
-    counter = FlopCounterMode(display=False)
-    fastpath = torch.backends.mha.get_fastpath_enabled()
-    torch.backends.mha.set_fastpath_enabled(False)  # the fused transformer-layer kernel is invisible to the counter
-    try:
-        with counter:
-            fn()
-    finally:
-        torch.backends.mha.set_fastpath_enabled(fastpath)
+    gflop = gflop_of(fn)
     times = []
     for _ in range(repeats):
         start = time.perf_counter()
         fn()
         times.append(time.perf_counter() - start)
-    return statistics.median(times), counter.get_total_flops() / 1e9
-
-
-def matmul_gflops(n: int = 2048, repeats: int = 5) -> float:
-    """This process's float32 matrix-multiply rate (the machine yardstick of performance.md)."""
-    a, b = torch.randn(n, n), torch.randn(n, n)
-    a @ b
-    start = time.perf_counter()
-    for _ in range(repeats):
-        a @ b
-    return 2 * n**3 * repeats / (time.perf_counter() - start) / 1e9
+    return statistics.median(times), gflop
 
 
 def peak_rss_gb() -> float:
@@ -102,7 +75,7 @@ def main() -> None:
     model = random_model()
     print(f"model: DGPP_VITL_512, {sum(p.numel() for p in model.parameters()) / 1e6:.1f} M parameters, "
           f"random init {time.perf_counter() - start:.1f} s, {args.threads} threads, {args.height}x{args.width}")
-    rate = matmul_gflops()
+    rate = matmul_peak()[0]
     print(f"matmul rate in this process: {rate:.0f} GFLOP/s (idle machine: about 238)")
     H, W = args.height, args.width
     img = torch.rand(2, 1, 3, H, W) * 2 - 1

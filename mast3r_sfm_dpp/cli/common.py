@@ -26,6 +26,12 @@ def add_device_options(p: argparse.ArgumentParser) -> None:
                    help="reduced-precision encoder/decoder (for CUDA; bf16 also on CPU); the heads stay float32")
 
 
+def add_fast_cpu_option(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--fast-cpu", action="store_true",
+                   help="opt-in int8 CPU mode (encoder, decoders, classifier feed-forward); used only if the first "
+                        "pairs score within 0.01 of float32 and on the same side of tau, else float32 with a warning")
+
+
 def add_vote_option(p: argparse.ArgumentParser) -> None:
     p.add_argument("--vote", choices=("four", "two"), default="four",
                    help="four: both pair orders x both heads (paper, default); two: one order (official MASt3R-SfM)")

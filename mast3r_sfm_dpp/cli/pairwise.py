@@ -13,6 +13,7 @@ import logging
 from mast3r_sfm_dpp.cli.common import (
     add_bad_image_option,
     add_device_options,
+    add_fast_cpu_option,
     add_graph_options,
     add_preprocess_options,
     add_tau_option,
@@ -49,6 +50,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_bad_image_option(p)
     add_preprocess_options(p)
     add_device_options(p)
+    add_fast_cpu_option(p)
     p.add_argument("--dist-timeout", type=float, default=DEFAULT_TIMEOUT_S / 3600, metavar="HOURS",
                    help="torchrun only: how long ranks wait for each other (default %(default)g h)")
 
@@ -56,7 +58,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def job_from_args(args: argparse.Namespace) -> PairwiseJob:
     """The :class:`PairwiseJob` of the command line."""
     stage = PairwiseConfig(tau=args.tau, vote=args.vote, geometry=args.geometry, batch_size=args.batch_size,
-                           device=args.device, autocast=args.autocast)
+                           device=args.device, autocast=args.autocast, fast_cpu=args.fast_cpu)
     return PairwiseJob(images=args.images, out=args.out, weights=args.weights, graph=args.graph,
                        pairs_file=args.pairs, preprocess=preprocess_from_args(args), pairwise=stage,
                        on_bad_image=args.on_bad_image, seed=args.seed, progress=not args.quiet,

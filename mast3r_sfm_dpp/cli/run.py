@@ -7,6 +7,7 @@ import logging
 from mast3r_sfm_dpp.cli.common import (
     add_bad_image_option,
     add_device_options,
+    add_fast_cpu_option,
     add_graph_options,
     add_preprocess_options,
     add_tau_option,
@@ -34,6 +35,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_preprocess_options(p)
     add_vote_option(p)
     add_device_options(p)
+    add_fast_cpu_option(p)
     p.add_argument("--level", choices=LEVELS, default=AlignConfig.level,
                    help=f"alignment level (default {AlignConfig.level})")
     p.add_argument("--shared-intrinsics", action="store_true", help="one focal/principal point for all images")
@@ -49,7 +51,7 @@ def config_from_args(args: argparse.Namespace) -> RunConfig:
         weights=args.weights, graph=args.graph, pairs_file=args.pairs, tau=args.tau, filter_enabled=not args.no_filter,
         on_bad_image=args.on_bad_image, preprocess=preprocess_from_args(args),
         pairwise=PairwiseConfig(tau=args.tau, vote=args.vote, batch_size=args.batch_size, device=args.device,
-                                autocast=args.autocast),
+                                autocast=args.autocast, fast_cpu=args.fast_cpu),
         align=AlignConfig(level=args.level, shared_intrinsics=args.shared_intrinsics),
         conf_threshold=args.conf_threshold, sparse_only=args.sparse_only, glb=args.glb)
 

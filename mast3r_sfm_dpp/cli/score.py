@@ -8,6 +8,7 @@ from itertools import combinations
 from mast3r_sfm_dpp.classifier.scoring import score_pairs, write_scores_csv
 from mast3r_sfm_dpp.cli.common import (
     add_device_options,
+    add_fast_cpu_option,
     add_preprocess_options,
     add_tau_option,
     add_vote_option,
@@ -35,6 +36,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_tau_option(p)
     add_vote_option(p)
     add_device_options(p)
+    add_fast_cpu_option(p)
     add_preprocess_options(p)
 
 
@@ -57,7 +59,7 @@ def run(args: argparse.Namespace) -> int:
         model, _ = load_network(args.weights)
         scores = session.map_pairs(pairs, lambda share: score_pairs(
             paths, share, model, names=names, tau=args.tau, vote=args.vote, batch_size=args.batch_size,
-            device=str(session.device), autocast=args.autocast, preprocess=preprocess_from_args(args),
+            device=str(session.device), autocast=args.autocast, preprocess=preprocess_from_args(args), fast_cpu=args.fast_cpu,
             progress=session.is_main))
     if not session.is_main:
         return 0

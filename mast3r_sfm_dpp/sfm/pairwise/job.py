@@ -46,7 +46,7 @@ from mast3r_sfm_dpp.sfm.scene_graph.retrieval import (
 )
 
 from .artefact import ArtefactStore, PairArtefact, pair_key
-from .stage import PairwiseConfig, PairwiseStats, autocast_dtype, run_pairwise
+from .stage import PairwiseConfig, PairwiseStats, autocast_dtype, run_pairwise, stage_runner
 
 log = logging.getLogger(__name__)
 
@@ -167,6 +167,7 @@ def _run(job: PairwiseJob, session: Session) -> PairwiseOutput | None:
                            autocast_dtype=autocast_dtype(config.autocast), progress=False)
     prepared = PreparedImages(files, job.preprocess)
     pairs, graph = build_pairs(files, job, runner, prepared, session, progress)
+    runner = stage_runner(model, config, prepared.__getitem__, pairs, exact=runner)  # fast CPU mode: probed here
     store = ArtefactStore(OutputLayout(Path(job.out)).artefacts)
     rank_stats: list[PairwiseStats] = []
     if session.info.is_distributed:

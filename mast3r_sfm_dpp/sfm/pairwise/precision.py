@@ -94,26 +94,29 @@ def check_fast_mode(fast: PairInference, exact: PairInference, load: Loader,
 
 def guarded_runner(model: MASt3R, load: Loader, pairs: Sequence[tuple[Hashable, Hashable]], *,
                    score: ScoreFn, tau: float, device: str | None = None, batch_size: int = 4,
-                   autocast: torch.dtype | None = None, fast_cpu: bool = False
+                   autocast: torch.dtype | None = None, fast_cpu: bool = False, exact: PairInference | None = None
                    ) -> tuple[PairInference, FastModeCheck | None]:
     """The runner for a run over ``pairs`` (image ids; ``load(id)`` gives the prepared image) and, in fast mode, the guard's outcome.
 
     Without ``fast_cpu`` this is the plain float32 (or autocast) runner and ``None``. With it, the first
     :data:`PROBE_PAIRS` pairs are probed (:func:`check_fast_mode`) and the int8 runner is returned if they pass,
     else the float32 one (with a warning). Without DG heads there is no score to check: the fast mode is refused.
+    ``exact``: a float32 runner to use (and to probe with), e.g. one that already holds encodings.
     """
     if not fast_cpu:
-        return pair_runner(model, device=device, batch_size=batch_size, autocast=autocast), None
+        return exact or pair_runner(model, device=device, batch_size=batch_size, autocast=autocast), None
     if not model.has_dg_heads:
         raise UserError("the fast CPU mode is checked on classifier scores: it needs Doppelgangers++ weights")
     fast = pair_runner(model, device=device, batch_size=batch_size, autocast=autocast, fast_cpu=True)
-    exact = pair_runner(model, device="cpu", batch_size=batch_size)
+    exact = exact or pair_runner(model, device="cpu", batch_size=batch_size)
     check = check_fast_mode(fast, exact, load, list(pairs[:PROBE_PAIRS]), score, tau)
     if check.accepted:
+        exact.forget(list(exact.encodings))
         log.info("fast CPU mode (int8): probe of %d pairs, max score deviation %.2g (bound %.2g), none across tau",
                  check.probed, check.max_deviation, MAX_SCORE_DEVIATION)
         return fast, check
     log.warning("fast CPU mode refused: on %d probe pairs the int8 scores differ by up to %.3g (bound %.2g) and %d "
                 "pair(s) change side of tau=%.3g; continuing in float32", check.probed, check.max_deviation,
                 MAX_SCORE_DEVIATION, check.flipped, tau)
+    fast.forget(list(fast.encodings))
     return exact, check

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import hashlib
 import logging
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
@@ -134,12 +134,7 @@ def run_pairwise(images: Sequence[ImageFile], pairs: Sequence[tuple[int, int]], 
         def load(i: int) -> PreprocessedImage:
             return prepared[i] if prepared is not None else preprocess.load(images[i].path)
 
-        runner = inference
-        if runner is None:
-            runner, _ = guarded_runner(model, load, [pairs[k] for k in todo],
-                                       score=lambda p: pair_score(p, config.vote)[0], tau=config.tau,
-                                       device=config.device, batch_size=config.batch_size,
-                                       autocast=autocast_dtype(config.autocast), fast_cpu=config.fast_cpu)
+        runner = inference or stage_runner(model, config, load, [pairs[k] for k in todo])
         missing = [i for i in needed if i not in runner.encodings]
         runner.encode_images({i: load(i) for i in tqdm(missing, desc="load images", unit="img", disable=not progress,
                                                        leave=False)})
@@ -156,6 +151,15 @@ def run_pairwise(images: Sequence[ImageFile], pairs: Sequence[tuple[int, int]], 
                 stats.with_geometry += art.has_geometry
                 bar.update()
     return [results[k] for k in range(len(pairs))], stats
+
+
+def stage_runner(model: MASt3R, config: PairwiseConfig, load: Callable[[int], PreprocessedImage],
+                 pairs: Sequence[tuple[int, int]], exact: PairInference | None = None) -> PairInference:
+    """The runner of the stage in ``config``'s precision (:func:`~.precision.guarded_runner`: the fast CPU
+    mode is probed on the first ``pairs``; ``exact`` is a float32 runner to reuse)."""
+    return guarded_runner(model, load, pairs, score=lambda p: pair_score(p, config.vote)[0], tau=config.tau,
+                          device=config.device, batch_size=config.batch_size, autocast=autocast_dtype(config.autocast),
+                          fast_cpu=config.fast_cpu, exact=exact)[0]
 
 
 def _geometry_ok(art: PairArtefact, config: PairwiseConfig) -> bool:
