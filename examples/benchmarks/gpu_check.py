@@ -81,6 +81,11 @@ def gpu_count() -> int:
     return torch.cuda.device_count() if torch.cuda.is_available() else 0
 
 
+def wants_two_processes(device: torch.device, quick: bool) -> bool:
+    """The 2-process section runs with two GPUs, or as a gloo dry run in ``--quick`` CPU mode."""
+    return (device.type == "cuda" and gpu_count() >= 2) or (device.type == "cpu" and quick)
+
+
 def describe(device: torch.device) -> str:
     if device.type == "cuda":
         props = torch.cuda.get_device_properties(device)
@@ -143,7 +148,7 @@ def reference_deviation(device: torch.device, reference: Path = REFERENCE) -> li
 
 def alignment(device: torch.device, quick: bool) -> list[str]:
     """A synthetic scene aligned on ``device`` and on the CPU: timings, pose errors, centre difference."""
-    scene = make_scene(SyntheticConfig(n_images=4 if quick else 8, preset="clean" if quick else "realistic"))
+    scene = make_scene(SyntheticConfig(n_images=4 if quick else 8, preset="clean" if quick else "mild"))
     iters = dict(niter1=30, niter2=10) if quick else {}
     results = {}
     for name, dev in (("cpu", "cpu"), (device.type, str(device))):
@@ -248,7 +253,7 @@ def run_checks(device: torch.device, quick: bool, budget_s: float) -> None:
                                        if len(scores) == 2 else ["needs both score runs"])
             + (reference_deviation(device) or ["reference pair: ../shared/reference not found, skipped"]), deadline)
     section("alignment", lambda: alignment(device, quick), deadline)
-    if gpu_count() >= 2 or (device.type == "cpu" and quick):
+    if wants_two_processes(device, quick):
         with tempfile.TemporaryDirectory() as tmp:
             section("2 processes", lambda: nccl_run(device, quick, Path(tmp)), deadline)
     else:
