@@ -38,9 +38,8 @@ import numpy as np
 import torch
 from forward import random_model  # same folder
 from measure import Timing, matmul_peak, timed
-from scoring import REFERENCE, TAU, example_images
+from scoring import TAU, example_images, reference_scores
 
-from backbone.checkpoint import load_model
 from backbone.config import DGPP_VITL_512
 from backbone.preprocess import PreprocessConfig
 from mast3r_sfm_dpp.classifier.scoring import score_pairs
@@ -130,26 +129,17 @@ def deviation(label: str, bf16: np.ndarray, fp32: np.ndarray) -> str:
             f"{flips} change side of tau={TAU}")
 
 
-def reference_deviation(device: torch.device, reference: Path = REFERENCE) -> list[str]:
+def reference_deviation(device: torch.device) -> list[str]:
     """bf16 vs float32 on the reference pair (tiny checkpoint) at 224 and 512; empty without the reference set."""
-    ckpt = reference / "tiny_dpp_checkpoint.pth"
-    if not ckpt.is_file():
-        return []
-    tiny = load_model(ckpt)
-    paths = [reference / "images" / "nle_tower_landscape.jpg", reference / "images" / "cup_0000.jpg"]
-    out = []
-    for size in (224, 512):
-        pre = PreprocessConfig(size=size)
-        got = {name: score_pairs(paths, [(0, 1)], tiny, device=str(device), autocast=ac, preprocess=pre,
-                                 progress=False)[0].score for name, ac in PRECISIONS.items()}
-        out.append(deviation(f"reference pair at {size}", np.array([got["bf16"]]), np.array([got["float32"]])))
-    return out
+    scores = reference_scores({name: {"device": str(device), "autocast": ac} for name, ac in PRECISIONS.items()})
+    return [deviation(f"reference pair at {size}", np.array([got["bf16"]]), np.array([got["float32"]]))
+            for size, got in scores.items()]
 
 
 def alignment(device: torch.device, quick: bool) -> list[str]:
     """A synthetic scene aligned on ``device`` and on the CPU: timings, pose errors, centre difference."""
     scene = make_scene(SyntheticConfig(n_images=4 if quick else 8, preset="clean" if quick else "mild"))
-    iters = dict(niter1=30, niter2=10) if quick else {}
+    iters = {"niter1": 30, "niter2": 10} if quick else {}
     results = {}
     for name, dev in (("cpu", "cpu"), (device.type, str(device))):
         if name in results:

@@ -28,6 +28,7 @@ from __future__ import annotations
 import argparse
 import logging
 import tempfile
+from collections.abc import Mapping
 from pathlib import Path
 
 import numpy as np
@@ -43,7 +44,12 @@ from mast3r_sfm_dpp.classifier.scoring import score_pairs
 from mast3r_sfm_dpp.sfm.images import discover_images, validate_images
 from mast3r_sfm_dpp.sfm.pairwise.artefact import ArtefactStore
 from mast3r_sfm_dpp.sfm.pairwise.matching import PassDescriptors, match_pair_symmetric
-from mast3r_sfm_dpp.sfm.pairwise.precision import MAX_SCORE_DEVIATION, positive_probs
+from mast3r_sfm_dpp.sfm.pairwise.precision import (
+    MAX_SCORE_DEVIATION,
+    PROBE_PAIRS,
+    guarded_runner,
+    positive_probs,
+)
 from mast3r_sfm_dpp.sfm.pairwise.stage import PairwiseConfig, pair_score, run_pairwise
 from mast3r_sfm_dpp.sfm.scene_graph.graphs import make_pairs
 
@@ -173,19 +179,30 @@ def attention_kernels(model, list1) -> None:
 
 
 # ---------------------------------------------------------------------------------------------- deviation
-def reference_deviation() -> None:
-    """int8 vs float32 on the reference pair (tiny reference checkpoint), against the official score."""
+def reference_scores(variants: Mapping[str, dict]) -> dict[int, dict[str, float]]:
+    """Four-vote score of the reference pair (tiny reference checkpoint) at 224 and 512, per variant (keyword
+    arguments of ``score_pairs``), with the official score under 'official'; empty without the reference set."""
     ckpt = REFERENCE / "tiny_dpp_checkpoint.pth"
     if not ckpt.is_file():
-        print(f"reference pair: {ckpt} not found, skipped")
-        return
+        return {}
     tiny = load_model(ckpt)
+    paths = [REFERENCE / "images" / "nle_tower_landscape.jpg", REFERENCE / "images" / "cup_0000.jpg"]
+    out = {}
     for size, npz in ((224, "tiny_dpp_224.npz"), (512, "tiny_dpp_512.npz")):
-        official = float(np.load(REFERENCE / npz)["score_four_score"])
         pre = PreprocessConfig(size=size)
-        paths = [REFERENCE / "images" / "nle_tower_landscape.jpg", REFERENCE / "images" / "cup_0000.jpg"]
-        exact = score_pairs(paths, [(0, 1)], tiny, preprocess=pre, progress=False)[0].score
-        fast = score_pairs(paths, [(0, 1)], tiny, preprocess=pre, progress=False, fast_cpu=True)[0].score
+        out[size] = {"official": float(np.load(REFERENCE / npz)["score_four_score"])}
+        out[size].update({name: score_pairs(paths, [(0, 1)], tiny, preprocess=pre, progress=False, **kwargs)[0].score
+                          for name, kwargs in variants.items()})
+    return out
+
+
+def reference_deviation() -> None:
+    """int8 vs float32 on the reference pair, against the official score."""
+    scores = reference_scores({"float32": {}, "int8": {"fast_cpu": True}})
+    if not scores:
+        print(f"reference pair: {REFERENCE} not found, skipped")
+    for size, got in scores.items():
+        official, exact, fast = got["official"], got["float32"], got["int8"]
         print(f"reference pair at {size} (tiny checkpoint): official {official:.6f}, float32 {exact:.6f} "
               f"(|diff| {abs(exact - official):.1e}), int8 {fast:.6f} (|diff| {abs(fast - official):.1e}); "
               f"same side of tau={TAU}: {(fast >= TAU) == (official >= TAU)}")
@@ -242,6 +259,11 @@ def main() -> None:
     if not args.skip_fast:
         t_fast, fast = timed(lambda: score_pairs(images, pairs, model, tau=TAU, progress=False, fast_cpu=True))
         line("score, fast CPU mode (int8)", t_fast, t_naive, f"  ({t_score.wall / t_fast.wall:.2f}x vs float32)")
+        t_probe, _ = timed(lambda: guarded_runner(model, images.__getitem__, pairs, tau=TAU, fast_cpu=True,
+                                                  score=lambda p: pair_score(p, "four")[0]))
+        steady = Timing(t_fast.wall - t_probe.wall, t_fast.cpu - t_probe.cpu, t_fast.threads)
+        line("  without the one-time probe", steady, t_naive,
+             f"  (probe of {PROBE_PAIRS} pairs: {t_probe.wall:.1f} s, paid once per run)")
         print(score_deviation("vs float32", np.array([s.score for s in fast]), exact)
               + f"; guard bound {MAX_SCORE_DEVIATION}")
         reference_deviation()

@@ -6,6 +6,7 @@ import logging
 import numpy as np
 import pytest
 import torch
+from PIL import Image
 from torch import nn
 
 from backbone.checkpoint import load_model
@@ -13,8 +14,10 @@ from backbone.preprocess import PreprocessConfig
 from backbone.quantize import QUANTIZED_PARTS, quantized_copy
 from mast3r_sfm_dpp.classifier.scoring import score_pairs
 from mast3r_sfm_dpp.core.errors import UserError
+from mast3r_sfm_dpp.sfm.images import discover_images, validate_images
 from mast3r_sfm_dpp.sfm.pairwise import precision
-from mast3r_sfm_dpp.sfm.pairwise.stage import pair_score
+from mast3r_sfm_dpp.sfm.pairwise.artefact import ArtefactStore
+from mast3r_sfm_dpp.sfm.pairwise.stage import PairwiseConfig, pair_score, run_pairwise
 
 QLinear = torch.ao.nn.quantized.dynamic.Linear
 
@@ -98,3 +101,21 @@ def test_score_pairs_fast_cpu(model, case):
     fast = score_pairs(prepared, [(0, 1)], model, progress=False, fast_cpu=True)[0]
     assert abs(exact.score - float(z["score_four_score"])) <= 1e-5
     assert 0 < abs(fast.score - exact.score) <= precision.MAX_SCORE_DEVIATION
+
+
+def test_pairwise_stage_fast_cpu(model, reference, manifest, tmp_path):
+    """run_pairwise with ``fast_cpu``: same artefact set, scores within the bound of float32, geometry present."""
+    src = Image.open(reference / manifest["cases"][0]["q"]).convert("RGB").resize((160, 120))
+    for k in range(3):
+        src.crop((12 * k, 7 * k, 12 * k + 64, 7 * k + 48)).save(tmp_path / f"view{k}.png")
+    images = validate_images(discover_images(tmp_path))[0]
+    pairs, pre = [(0, 1), (1, 2), (0, 2)], PreprocessConfig(size=64)
+    out = {}
+    for fast in (False, True):
+        store = ArtefactStore(tmp_path / f"store{fast}")
+        arts, stats = run_pairwise(images, pairs, model, "w", store, PairwiseConfig(geometry="all", fast_cpu=fast),
+                                   pre, progress=False)
+        assert stats.computed == 3 and stats.with_geometry == 3
+        out[fast] = np.array([a.score for a in arts])
+    assert np.abs(out[True] - out[False]).max() <= precision.MAX_SCORE_DEVIATION
+    assert not np.array_equal(out[True], out[False])
