@@ -95,9 +95,9 @@ def describe(device: torch.device) -> str:
 
 # ---------------------------------------------------------------------------------------------- sections
 def matmul_rates(device: torch.device) -> dict[str, float]:
-    """GFLOP/s of a 4096^3 (CPU: 1024^3) product in float32 and bf16."""
-    n = 4096 if device.type == "cuda" else 1024
-    return {name: matmul_peak(n, 10, device, dtype, sync_of(device))[0]
+    """GFLOP/s of a 4096^3 product (CPU dry run: 256^3) in float32 and bf16."""
+    n, repeats = (4096, 10) if device.type == "cuda" else (256, 2)
+    return {name: matmul_peak(n, repeats, device, dtype, sync_of(device))[0]
             for name, dtype in (("float32", torch.float32), ("bf16", torch.bfloat16))}
 
 

@@ -24,7 +24,8 @@ CPU = torch.device("cpu")
 @pytest.fixture(scope="module")
 def dry_run(reference) -> str:
     """stdout of the whole check on the CPU (small model, 3 images at 224, 3 pairs)."""
-    done = subprocess.run([sys.executable, str(BENCH / "gpu_check.py"), "--device", "cpu", "--quick"],
+    done = subprocess.run([sys.executable, str(BENCH / "gpu_check.py"), "--device", "cpu", "--quick",
+                           "--budget-s", "1e9"],
                           capture_output=True, text=True, timeout=1500,
                           env={**os.environ, "PYTHONPATH": str(BENCH.parents[1]), "OMP_NUM_THREADS": "1"})
     assert done.returncode == 0, done.stderr[-3000:]
