@@ -20,10 +20,11 @@ from torch import nn
 
 from .model import MASt3R
 
-QUANTIZED_PARTS = ("enc_blocks", "decoder_embed", "dec_blocks", "dec_blocks2", "head3", "head4")
-"""Top-level modules whose ``nn.Linear`` layers become int8: the encoder and decoder blocks and the
-feed-forward layers of the Doppelgangers++ heads (their attention projections are not ``nn.Linear``
-modules and stay float32). The 3D/descriptor heads stay float32."""
+QUANTIZED_PARTS = ("enc_blocks", "decoder_embed", "dec_blocks", "dec_blocks2", "head3.transformer_encoder",
+                   "head4.transformer_encoder")
+"""Modules whose ``nn.Linear`` layers become int8: the encoder and decoder blocks and the feed-forward
+layers of the Doppelgangers++ transformers (their attention projections are not ``nn.Linear`` modules,
+and ``feat_proj``/``proj`` are outside these parts: all stay float32). The 3D/descriptor heads stay float32."""
 
 
 def quantization_available() -> bool:
@@ -43,7 +44,8 @@ def quantized_copy(model: MASt3R, parts: tuple[str, ...] = QUANTIZED_PARTS) -> M
         raise ValueError("int8 dynamic quantisation runs on the CPU only; move the model to the CPU first")
     clone = copy.deepcopy(model, memo={id(p): p for p in model.parameters()})
     quant = torch.ao.quantization
-    spec = {name: quant.per_channel_dynamic_qconfig for name in parts if hasattr(clone, name)}
+    present = {name for name, _ in clone.named_modules()}
+    spec = {name: quant.per_channel_dynamic_qconfig for name in parts if name in present}
     with warnings.catch_warnings():  # the eager quantisation API is deprecated in favour of torchao
         warnings.simplefilter("ignore")
         quant.quantize_dynamic(clone.eval(), spec, dtype=torch.qint8, mapping={nn.Linear: torch.ao.nn.quantized.dynamic.Linear},

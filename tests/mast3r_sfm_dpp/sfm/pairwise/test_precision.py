@@ -42,11 +42,12 @@ def _four(p: np.ndarray) -> np.ndarray:
 def test_quantized_copy_shares_floats_and_leaves_the_original(model):
     q = quantized_copy(model)
     for part in QUANTIZED_PARTS:
-        linears = [m for m in getattr(q, part).modules() if type(m) is nn.Linear]
+        linears = [m for m in q.get_submodule(part).modules() if type(m) is nn.Linear]
         assert not linears, f"{part}: float linears left"
-        assert any(isinstance(m, QLinear) for m in getattr(q, part).modules())
-        assert not any(isinstance(m, QLinear) for m in getattr(model, part).modules())
+        assert any(isinstance(m, QLinear) for m in q.get_submodule(part).modules())
+        assert not any(isinstance(m, QLinear) for m in model.get_submodule(part).modules())
     assert type(q.downstream_head1.head_local_features.fc1) is nn.Linear  # 3D/descriptor heads stay float32
+    assert type(q.head3.proj) is nn.Linear and type(q.head4.feat_proj) is nn.Linear
     assert q.enc_blocks[0].norm1.weight is model.enc_blocks[0].norm1.weight
     assert q.head3.transformer_encoder.layers[0].self_attn.in_proj_weight is \
         model.head3.transformer_encoder.layers[0].self_attn.in_proj_weight
