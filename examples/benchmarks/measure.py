@@ -41,6 +41,13 @@ class Timing:
         """CPU seconds / wall seconds / threads (1.0 = every thread busy all the time)."""
         return self.cpu / self.wall / self.threads if self.wall > 0 else 0.0
 
+    def __add__(self, other: Timing) -> Timing:
+        return Timing(self.wall + other.wall, self.cpu + other.cpu, self.threads)
+
+    def scaled(self, factor: float) -> Timing:
+        """The timing of ``factor`` times the work (a measured subset extrapolated)."""
+        return Timing(self.wall * factor, self.cpu * factor, self.threads)
+
     def __str__(self) -> str:
         return f"{self.wall:8.2f} s (CPU share {self.share:4.2f})"
 
