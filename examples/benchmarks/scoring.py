@@ -47,7 +47,7 @@ from mast3r_sfm_dpp.sfm.pairwise.matching import PassDescriptors, match_pair_sym
 from mast3r_sfm_dpp.sfm.pairwise.precision import (
     MAX_SCORE_DEVIATION,
     PROBE_PAIRS,
-    guarded_runner,
+    pair_runner,
     positive_probs,
 )
 from mast3r_sfm_dpp.sfm.pairwise.stage import PairwiseConfig, pair_score, run_pairwise
@@ -100,6 +100,12 @@ def _both_orders(model, a: PreprocessedImage, b: PreprocessedImage):
         logits.append(torch.stack((lg3[0], lg4[0])))
         outs.append((res1, res2))
     return torch.stack(logits), outs
+
+
+def _logits(runner, images, pairs) -> list:
+    """What ``score_pairs`` does with a runner: encode every image once, decode the pairs (logits)."""
+    runner.encode_images(dict(enumerate(images)))
+    return [res.logits for res in runner.run_pairs(pairs)]
 
 
 def line(label: str, t: Timing, base: Timing | None = None, extra: str = "") -> None:
@@ -259,11 +265,11 @@ def main() -> None:
     if not args.skip_fast:
         t_fast, fast = timed(lambda: score_pairs(images, pairs, model, tau=TAU, progress=False, fast_cpu=True))
         line("score, fast CPU mode (int8)", t_fast, t_naive, f"  ({t_score.wall / t_fast.wall:.2f}x vs float32)")
-        t_probe, _ = timed(lambda: guarded_runner(model, images.__getitem__, pairs, tau=TAU, fast_cpu=True,
-                                                  score=lambda p: pair_score(p, "four")[0]))
-        steady = Timing(t_fast.wall - t_probe.wall, t_fast.cpu - t_probe.cpu, t_fast.threads)
-        line("  without the one-time probe", steady, t_naive,
-             f"  (probe of {PROBE_PAIRS} pairs: {t_probe.wall:.1f} s, paid once per run)")
+        t_setup, fast_runner = timed(lambda: pair_runner(model, fast_cpu=True))
+        t_steady, _ = timed(lambda: _logits(fast_runner, images, pairs))
+        line("  steady state (runner built)", t_steady, t_naive,
+             f"  ({t_score.wall / t_steady.wall:.2f}x vs float32; one-time costs per run: int8 copy "
+             f"{t_setup.wall:.1f} s + float32 probe of {PROBE_PAIRS} pairs)")
         print(score_deviation("vs float32", np.array([s.score for s in fast]), exact)
               + f"; guard bound {MAX_SCORE_DEVIATION}")
         reference_deviation()

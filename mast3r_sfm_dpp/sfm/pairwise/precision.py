@@ -10,6 +10,10 @@ scored in both precisions; the fast mode is used only if every probed score move
 :data:`MAX_SCORE_DEVIATION` **and** no probed pair changes side of tau. Otherwise the run falls back to
 float32 with a warning (the float32 encodings of the probe are kept). The mode is CPU-only: asking for it
 with another device, or together with autocast, is an error.
+
+The bound holds for the probed pairs; the others are not re-checked (that would cost the float32 run the
+mode saves). Measured: the reference pair with the tiny reference checkpoint moves by 1e-3 (224) and 4e-3
+(512); the full-size architecture with random weights moved 3 example pairs at 224x224 by up to 1.1e-2.
 """
 from __future__ import annotations
 
