@@ -19,8 +19,10 @@ Before that, a profile of the parts (encoder, decoders, DG heads, 3D/descriptor 
 GFLOP/s against the float32 matmul peak measured in this process, and the attention kernels are compared
 on the model's attention shapes. Every timing prints its CPU share (see ``measure.py``).
 
-    python examples/benchmarks/scoring.py            # full size: about 12 min on an idle 2-core machine
-    python examples/benchmarks/scoring.py --quick    # 3 images at 224, 3 pairs: about 2 min
+    PYTHONPATH=. python examples/benchmarks/scoring.py          # full size: roughly 35 min on an idle 2-core CPU
+    PYTHONPATH=. python examples/benchmarks/scoring.py --quick  # 3 images at 224, 3 pairs: roughly 8 min idle
+
+(the naive baseline is about 10 min of the full run: ``--naive-pairs 4`` times it on 4 pairs and scales it).
     options: --images N --window W --size S --threads T --naive-pairs N --skip-fast --skip-pairwise
 """
 from __future__ import annotations
