@@ -42,6 +42,7 @@ from measure import Timing, gflop_of, matmul_peak, timed
 from backbone.checkpoint import load_model
 from backbone.preprocess import PreprocessConfig, PreprocessedImage
 from heads.doppelganger import encoder_layer
+from heads.vote import vote_probs
 from mast3r_sfm_dpp.classifier.scoring import score_pairs
 from mast3r_sfm_dpp.sfm.images import discover_images, validate_images
 from mast3r_sfm_dpp.sfm.pairwise.artefact import ArtefactStore
@@ -52,7 +53,7 @@ from mast3r_sfm_dpp.sfm.pairwise.precision import (
     pair_runner,
     positive_probs,
 )
-from mast3r_sfm_dpp.sfm.pairwise.stage import PairwiseConfig, pair_score, run_pairwise
+from mast3r_sfm_dpp.sfm.pairwise.stage import PairwiseConfig, run_pairwise
 from mast3r_sfm_dpp.sfm.scene_graph.graphs import make_pairs
 
 REPO = Path(__file__).resolve().parents[2]
@@ -263,7 +264,7 @@ def main() -> None:
     t_score, scores = timed(lambda: score_pairs(images, pairs, model, tau=TAU, progress=False))
     exact = np.array([s.score for s in scores])
     line("score, float32", t_score, t_naive)
-    print(score_deviation("vs naive", exact[: len(subset)], pair_score(naive_probs, "four")[0]))
+    print(score_deviation("vs naive", exact[: len(subset)], vote_probs(naive_probs, "four")[0]))
     if not args.skip_fast:
         t_fast, fast = timed(lambda: score_pairs(images, pairs, model, tau=TAU, progress=False, fast_cpu=True))
         line("score, fast CPU mode (int8)", t_fast, t_naive, f"  ({t_score.wall / t_fast.wall:.2f}x vs float32)")

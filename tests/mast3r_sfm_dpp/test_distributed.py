@@ -46,7 +46,7 @@ LAUNCHER = textwrap.dedent('''\
     import os
     import sys
 
-    from mast3r_sfm_dpp import cli
+    from mast3r_sfm_dpp.cli import app
     from mast3r_sfm_dpp.sfm.pairwise.artefact import ArtefactStore
 
     rank = os.environ["RANK"]
@@ -62,8 +62,8 @@ LAUNCHER = textwrap.dedent('''\
         return path
 
     ArtefactStore.save = logged_save
-    cli.COMMANDS = {"pairwise": "pairwise"}  # import only this command: faster start
-    sys.exit(cli.main(sys.argv[1:]))
+    app.COMMANDS = {"pairwise": "pairwise"}  # import only this command: faster start
+    sys.exit(app.main(sys.argv[1:]))
 ''')
 
 
@@ -174,7 +174,7 @@ def torchrun(job_inputs, out: Path, save_log: Path, crash_rank: int | None = Non
     cmd = [sys.executable, "-m", "torch.distributed.run", "--nnodes", "1", "--nproc_per_node", "2",
            "--master_addr", "127.0.0.1", "--master_port", str(free_port()), "--max_restarts", "0",
            "--monitor_interval", "0.5", "--start-method", "fork", str(root / "launch.py"), *args,
-           "--out", str(out), "--dist-timeout", "0.1"]
+           "--out", str(out), "--dist-timeout-s", "360"]
     proc = subprocess.Popen(cmd, env=env, cwd=root, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                             start_new_session=True)
     try:

@@ -12,12 +12,13 @@ from torch import nn
 from backbone.checkpoint import load_model
 from backbone.preprocess import PreprocessConfig
 from backbone.quantize import QUANTIZED_PARTS, quantized_copy
+from heads.vote import vote_probs
 from mast3r_sfm_dpp.classifier.scoring import score_pairs
 from mast3r_sfm_dpp.core.errors import UserError
 from mast3r_sfm_dpp.sfm.images import discover_images, validate_images
 from mast3r_sfm_dpp.sfm.pairwise import precision
 from mast3r_sfm_dpp.sfm.pairwise.artefact import ArtefactStore
-from mast3r_sfm_dpp.sfm.pairwise.stage import PairwiseConfig, pair_score, run_pairwise
+from mast3r_sfm_dpp.sfm.pairwise.stage import PairwiseConfig, run_pairwise
 
 QLinear = torch.ao.nn.quantized.dynamic.Linear
 
@@ -36,7 +37,7 @@ def case(reference, manifest):
 
 
 def _four(p: np.ndarray) -> np.ndarray:
-    return pair_score(p, "four")[0]
+    return vote_probs(p, "four")[0]
 
 
 def test_quantized_copy_shares_floats_and_leaves_the_original(model):
