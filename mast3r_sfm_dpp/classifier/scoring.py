@@ -18,14 +18,14 @@ from pathlib import Path
 import numpy as np
 from tqdm.auto import tqdm
 
-from backbone.inference import PairInference
 from backbone.model import MASt3R
 from backbone.preprocess import PreprocessConfig, PreprocessedImage
-from heads.vote import DEFAULT_TAU, VOTE_RULES, keep, softmax_probs, vote_rule
+from heads.vote import DEFAULT_TAU, VOTE_RULES, keep, softmax_probs, vote_probs, vote_rule
 from mast3r_sfm_dpp.classifier.score_cache import ScoreCache
 from mast3r_sfm_dpp.core.checks import check_batch_size, check_tau
 from mast3r_sfm_dpp.core.errors import UserError
 from mast3r_sfm_dpp.core.files import atomic_write_bytes
+from mast3r_sfm_dpp.sfm.pairwise.precision import guarded_runner
 from mast3r_sfm_dpp.sfm.pairwise.stage import autocast_dtype
 
 log = logging.getLogger(__name__)
@@ -57,7 +57,7 @@ def score_pairs(images: Sequence[str | os.PathLike | PreprocessedImage], pairs: 
                 model: MASt3R, names: Sequence[str] | None = None, tau: float = DEFAULT_TAU, vote: str = "four",
                 batch_size: int = 4, device: str | None = None, autocast: str | None = None,
                 preprocess: PreprocessConfig = PreprocessConfig(), progress: bool = True,
-                cache: ScoreCache | None = None) -> list[PairScore]:
+                cache: ScoreCache | None = None, fast_cpu: bool = False) -> list[PairScore]:
     """Doppelgangers++ scores of ``pairs`` (index pairs into ``images``), in the given order.
 
     ``images`` are file paths (prepared with ``preprocess``) or already prepared images. ``vote``:
@@ -65,6 +65,7 @@ def score_pairs(images: Sequence[str | os.PathLike | PreprocessedImage], pairs: 
     then mps, then cpu. ``autocast`` ('bf16'/'fp16', CUDA only) runs encoder/decoder in reduced
     precision; the classifier heads always run in float32. ``cache``: pairs found there are not scored
     again and every newly scored pair is appended to it at once (``images`` must then be paths).
+    ``fast_cpu``: the opt-in int8 CPU mode behind its accuracy guard (:mod:`mast3r_sfm_dpp.sfm.pairwise.precision`).
     """
     if vote not in VOTE_RULES:
         raise UserError(f"vote must be one of {VOTE_RULES}, got {vote!r}")
@@ -75,20 +76,27 @@ def score_pairs(images: Sequence[str | os.PathLike | PreprocessedImage], pairs: 
     if not model.has_dg_heads:
         raise UserError("these weights have no Doppelgangers++ classifier heads (plain MASt3R): use dgpp weights")
     names = list(names) if names is not None else [str(getattr(im, "name", im)) for im in images]
-    runner = PairInference(model, device=device, batch_size=batch_size, autocast_dtype=autocast_dtype(autocast),
-                           progress=False)
     logits = cache.load(images, pairs) if cache is not None else {}
     todo = [tuple(p) for p in pairs if tuple(p) not in logits]
     if logits:
         log.info("score: %d of %d pairs cached, computing %d", len(pairs) - len(todo), len(pairs), len(todo))
-    needed = sorted({i for pair in todo for i in pair})
-    runner.encode_images({i: _prepared(images[i], preprocess) for i in tqdm(
-        needed, desc="encode", unit="img", disable=not progress, leave=False)})
+
+    def load(i: int) -> PreprocessedImage:
+        return _prepared(images[i], preprocess)
+
     try:
-        for res in tqdm(runner.iter_pairs(todo), total=len(todo), desc="score", unit="pair", disable=not progress):
-            logits[(res.i, res.j)] = res.logits.numpy()
-            if cache is not None:
-                cache.save(res.i, res.j, logits[(res.i, res.j)])
+        if todo:
+            runner, _ = guarded_runner(model, load, todo, score=lambda p: vote_probs(p, vote)[0], tau=tau,
+                                       device=device, batch_size=batch_size, autocast=autocast_dtype(autocast),
+                                       fast_cpu=fast_cpu)
+            needed = sorted({i for pair in todo for i in pair} - set(runner.encodings))
+            runner.encode_images({i: load(i) for i in tqdm(needed, desc="encode", unit="img", disable=not progress,
+                                                           leave=False)})
+            for res in tqdm(runner.iter_pairs(todo), total=len(todo), desc="score", unit="pair",
+                            disable=not progress):
+                logits[(res.i, res.j)] = res.logits.numpy()
+                if cache is not None:
+                    cache.save(res.i, res.j, logits[(res.i, res.j)])
     finally:
         if cache is not None:
             cache.close()

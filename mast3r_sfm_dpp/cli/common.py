@@ -18,11 +18,12 @@ from mast3r_sfm_dpp.sfm.pipeline import RunConfig, RunManifest
 WEIGHTS_OPTIONS = ["weights"]
 PREPROCESS_OPTIONS = ["preprocess.size", "preprocess.frontend"]
 DEVICE_OPTIONS = ["pairwise.device", "pairwise.batch_size", "pairwise.autocast"]
+FAST_CPU_OPTIONS = ["pairwise.fast_cpu"]
 VOTE_OPTIONS = ["pairwise.vote"]
 TAU_OPTIONS = ["tau"]
 GRAPH_OPTIONS = ["graph", "pairs_file", "seed"]
 PAIRWISE_OPTIONS = [*WEIGHTS_OPTIONS, *GRAPH_OPTIONS, "on_bad_image", *PREPROCESS_OPTIONS, *VOTE_OPTIONS,
-                    "pairwise.geometry", "pairwise.precision", *DEVICE_OPTIONS, "timeout_s"]
+                    "pairwise.geometry", "pairwise.precision", *DEVICE_OPTIONS, *FAST_CPU_OPTIONS, "timeout_s"]
 FILTER_OPTIONS = [*TAU_OPTIONS, "filter_enabled", "min_matches"]
 ALIGN_OPTIONS = ["align.level", "align.shared_intrinsics", "align.known_intrinsics", "align.niter1", "align.niter2",
                  "align.device", "align.num_threads"]
@@ -56,6 +57,10 @@ def add_weights_option(p: argparse.ArgumentParser) -> None:
 
 def add_tau_option(p: argparse.ArgumentParser) -> None:
     add_config_options(p, RunConfig, TAU_OPTIONS)
+
+
+def add_fast_cpu_option(p: argparse.ArgumentParser) -> None:
+    add_config_options(p, RunConfig, FAST_CPU_OPTIONS)
 
 
 def add_vote_option(p: argparse.ArgumentParser) -> None:

@@ -9,6 +9,7 @@ from mast3r_sfm_dpp.classifier.score_cache import ScoreCache
 from mast3r_sfm_dpp.classifier.scoring import score_pairs, write_scores_csv
 from mast3r_sfm_dpp.cli.common import (
     add_device_options,
+    add_fast_cpu_option,
     add_preprocess_options,
     add_tau_option,
     add_vote_option,
@@ -38,6 +39,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_tau_option(p)
     add_vote_option(p)
     add_device_options(p)
+    add_fast_cpu_option(p)
     add_preprocess_options(p)
 
 
@@ -60,12 +62,12 @@ def run(args: argparse.Namespace) -> int:
     paths = [f.path for f in files]
     with distributed_session(args.device) as session:  # one process unless started by torchrun
         model, wid = load_network(args.weights)
-        cache = ScoreCache.beside(args.out, ScoreCache.producer_id(wid, config.preprocess, config.autocast),
-                                  session.info.rank)
+        precision = "int8" if args.fast_cpu else config.autocast  # fast-mode scores are cached apart
+        cache = ScoreCache.beside(args.out, ScoreCache.producer_id(wid, config.preprocess, precision), session.info.rank)
         scores = session.map_pairs(pairs, lambda share: score_pairs(
             paths, share, model, names=names, tau=config.tau, vote=config.vote, batch_size=config.batch_size,
             device=str(session.device), autocast=config.autocast, preprocess=config.preprocess,
-            progress=session.is_main and not args.quiet, cache=cache))
+            progress=session.is_main and not args.quiet, cache=cache, fast_cpu=args.fast_cpu))
     if not session.is_main:
         return 0
     write_scores_csv(args.out, scores)

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import hashlib
 import logging
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field, replace
 from typing import Literal, get_args
 
@@ -27,7 +27,6 @@ from heads.vote import (
     VOTE_RULES,
     VoteRule,
     keep,
-    softmax_probs,
     vote_probs,
 )
 from mast3r_sfm_dpp.core.checks import check_batch_size, check_tau
@@ -38,6 +37,7 @@ from mast3r_sfm_dpp.sfm.images import ImageFile
 
 from .artefact import FORMAT_VERSION, ArtefactStore, PairArtefact, pair_key
 from .matching import MatchingConfig, PassDescriptors, match_pair_symmetric
+from .precision import guarded_runner, positive_probs
 
 log = logging.getLogger(__name__)
 
@@ -69,6 +69,9 @@ class PairwiseConfig:
     """'cuda', 'mps', 'cpu' or None (auto)."""
     autocast: Literal["bf16", "fp16"] | None = None
     """CUDA only: 'bf16' or 'fp16' autocast for encoder/decoder (heads stay float32); None = float32."""
+    fast_cpu: bool = False
+    """Opt-in int8 fast CPU mode (encoder, decoder and classifier feed-forward linears), used only if a probe
+    of the first pairs keeps every score within 0.01 of float32 and on the same side of tau; else float32."""
 
     def __post_init__(self) -> None:
         if self.vote not in VOTE_RULES:
@@ -85,6 +88,12 @@ class PairwiseConfig:
         """Everything an artefact's content depends on besides the two images."""
         parts = dict(weights=weights_id, preprocess=preprocess.id(), precision=self.precision,
                      stride=self.partner_stride, matching=asdict(self.matching), format=FORMAT_VERSION)
+        # reduced-precision network outputs are other outputs: never reused for (or from) a float32 run
+        # (only added when set, so that float32 artefacts keep their keys)
+        if self.fast_cpu:
+            parts["compute"] = "int8"
+        elif self.autocast:
+            parts["compute"] = self.autocast
         return hashlib.sha256(repr(sorted(parts.items())).encode()).hexdigest()[:16]
 
 
@@ -130,12 +139,15 @@ def run_pairwise(images: Sequence[ImageFile], pairs: Sequence[tuple[int, int]], 
     stats.loaded = len(results)
     if todo:
         log.info("pairwise: %d of %d pairs cached, computing %d", len(results), len(pairs), len(todo))
-        runner = inference or PairInference(model, device=config.device, batch_size=config.batch_size,
-                                            autocast_dtype=autocast_dtype(config.autocast), progress=False)
         needed = sorted({i for k in todo for i in pairs[k]})
-        runner.encode_images({i: prepared[i] if prepared is not None else preprocess.load(images[i].path)
-                              for i in tqdm(needed, desc="load images", unit="img", disable=not progress,
-                                            leave=False) if i not in runner.encodings})
+
+        def load(i: int) -> PreprocessedImage:
+            return prepared[i] if prepared is not None else preprocess.load(images[i].path)
+
+        runner = inference or stage_runner(model, config, load, [pairs[k] for k in todo])
+        missing = [i for i in needed if i not in runner.encodings]
+        runner.encode_images({i: load(i) for i in tqdm(missing, desc="load images", unit="img", disable=not progress,
+                                                       leave=False)})
         index = {pairs[k]: k for k in todo}
         wants = _geometry_rule(config, model.has_dg_heads)
         with tqdm(total=len(todo), desc="pairs", unit="pair", disable=not progress) as bar:
@@ -149,6 +161,15 @@ def run_pairwise(images: Sequence[ImageFile], pairs: Sequence[tuple[int, int]], 
                 stats.with_geometry += art.has_geometry
                 bar.update()
     return [results[k] for k in range(len(pairs))], stats
+
+
+def stage_runner(model: MASt3R, config: PairwiseConfig, load: Callable[[int], PreprocessedImage],
+                 pairs: Sequence[tuple[int, int]], exact: PairInference | None = None) -> PairInference:
+    """The runner of the stage in ``config``'s precision (:func:`~.precision.guarded_runner`: the fast CPU
+    mode is probed on the first ``pairs``; ``exact`` is a float32 runner to reuse)."""
+    return guarded_runner(model, load, pairs, score=lambda p: vote_probs(p, config.vote)[0], tau=config.tau,
+                          device=config.device, batch_size=config.batch_size, autocast=autocast_dtype(config.autocast),
+                          fast_cpu=config.fast_cpu, exact=exact)[0]
 
 
 def _geometry_ok(art: PairArtefact, config: PairwiseConfig) -> bool:
@@ -177,7 +198,7 @@ def _probs(logits: torch.Tensor | None) -> np.ndarray:
     """(2 orders, 2 heads, 2) logits -> (4,) positive-class probabilities (NaN without heads)."""
     if logits is None:
         return np.full(4, np.nan, np.float32)
-    return softmax_probs(logits)[..., 1].reshape(4)
+    return positive_probs(logits)
 
 
 def _artefact(res: PairResult, shapes: tuple[tuple[int, int], tuple[int, int]], images: Sequence[ImageFile],
