@@ -41,6 +41,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help=f"export dense points with confidence > this (default {DEFAULT_CONF_THRESHOLD})")
     p.add_argument("--sparse-only", action="store_true", help="export sparse points only")
     p.add_argument("--glb", action="store_true", help="also write a GLB scene (points + camera frusta)")
+    p.add_argument("--no-clean", action="store_true",
+                   help="keep the dense points that another view sees through (no depth clean-up before points.ply)")
+    p.add_argument("--tsdf", type=float, default=None, metavar="VOXEL",
+                   help="also fuse the depth maps into mesh.ply / mesh.glb on a TSDF grid of this voxel size "
+                        "(world units of each component)")
+    p.add_argument("--no-depth-maps", action="store_true",
+                   help="do not write the per-image depth/confidence maps (components/NNN/depth/)")
     add_bad_image_option(p)
 
 
@@ -51,7 +58,8 @@ def config_from_args(args: argparse.Namespace) -> RunConfig:
         pairwise=PairwiseConfig(tau=args.tau, vote=args.vote, batch_size=args.batch_size, device=args.device,
                                 autocast=args.autocast),
         align=AlignConfig(level=args.level, shared_intrinsics=args.shared_intrinsics),
-        conf_threshold=args.conf_threshold, sparse_only=args.sparse_only, glb=args.glb)
+        conf_threshold=args.conf_threshold, sparse_only=args.sparse_only, glb=args.glb,
+        clean_depth=not args.no_clean, tsdf_voxel=args.tsdf, depth_maps=not args.no_depth_maps)
 
 
 def run(args: argparse.Namespace) -> int:

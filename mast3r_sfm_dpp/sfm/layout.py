@@ -15,6 +15,9 @@ Layout of ``OUT`` (written by ``run``; everything but ``config.json`` and ``arte
     OUT/components/000/cameras.json       per image: K (network and original resolution), cam2world, sizes
     OUT/components/000/sparse/            COLMAP model (binary); sparse/text/ holds the same model as text
     OUT/components/000/scene.glb          optional: point cloud + camera frusta (trimesh)
+    OUT/components/000/depth/NAME.npz     per image: depth, confidence, kept mask (points.ply), K, cam2world
+    OUT/components/000/depth/NAME.png     preview of the same: depth | confidence (dimmed where not kept)
+    OUT/components/000/mesh.ply, mesh.glb optional (--tsdf VOXEL): TSDF-fused surface mesh, vertex colours
     OUT/geo/geo_eval.json                 written by ``geo-eval`` when run on OUT (geotag inliers/outliers)
 
 Components are numbered from 000 by decreasing size; each has its own world frame (gauge) and
@@ -43,6 +46,9 @@ CAMERAS_JSON = "cameras.json"
 SPARSE_MODEL = "sparse"
 SPARSE_TEXT = "text"
 SCENE_GLB = "scene.glb"
+DEPTH_DIR = "depth"
+MESH_PLY = "mesh.ply"
+MESH_GLB = "mesh.glb"
 
 _COMPONENT_NAME = re.compile(r"^\d{3,}$")
 
@@ -82,6 +88,35 @@ class ComponentLayout:
     @property
     def scene_glb(self) -> Path:
         return self.root / SCENE_GLB
+
+    @property
+    def depth_dir(self) -> Path:
+        """Per-image depth and confidence maps."""
+        return self.root / DEPTH_DIR
+
+    def depth_npz(self, image_name: str) -> Path:
+        """Depth map file of image ``image_name`` (:func:`depth_map_stem` + ``.npz``)."""
+        return self.depth_dir / f"{depth_map_stem(image_name)}.npz"
+
+    def depth_png(self, image_name: str) -> Path:
+        """Preview picture of :meth:`depth_npz`."""
+        return self.depth_dir / f"{depth_map_stem(image_name)}.png"
+
+    @property
+    def mesh_ply(self) -> Path:
+        """TSDF mesh (PLY, component frame)."""
+        return self.root / MESH_PLY
+
+    @property
+    def mesh_glb(self) -> Path:
+        """TSDF mesh (GLB, y-up like ``scene.glb``)."""
+        return self.root / MESH_GLB
+
+
+def depth_map_stem(image_name: str) -> str:
+    """File stem of an image's depth map: its name (extension kept, so ``a.jpg`` and ``a.png`` differ) with
+    folder separators replaced by ``__`` (``sub/a.jpg`` -> ``sub__a.jpg``)."""
+    return image_name.replace("\\", "/").replace("/", "__")
 
 
 @dataclass(frozen=True)

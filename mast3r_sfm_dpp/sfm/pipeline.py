@@ -70,6 +70,14 @@ class RunConfig:
     """Also write a GLB scene (points + camera frusta) per component."""
     viewer: bool = True
     """Write viewer.html (needs plotly: pip install .[viz])."""
+    clean_depth: bool = True
+    """Drop the dense points that another view of the component sees through (in front of its depth map
+    and less confident there; method notes §5.2) before writing points.ply; False exports them all."""
+    tsdf_voxel: float | None = None
+    """Also fuse each component's depth maps into a mesh (mesh.ply, mesh.glb) on a TSDF grid of this voxel
+    size, in the component's world units; None = no mesh."""
+    depth_maps: bool = True
+    """Write per-image depth and confidence maps (depth/NAME.npz and a PNG preview) in each component folder."""
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -144,7 +152,8 @@ def reconstruct_from_artefacts(artefacts: list[PairArtefact], images: dict[str, 
         recon.unregistered.setdefault(name, why)
 
     report = export_reconstruction(recon, layout.root, graph.record, conf_threshold=cfg.conf_threshold,
-                                   sparse_only=cfg.sparse_only, glb=cfg.glb, viewer=cfg.viewer, timings=timings)
+                                   sparse_only=cfg.sparse_only, glb=cfg.glb, viewer=cfg.viewer, timings=timings,
+                                   clean_depth=cfg.clean_depth, tsdf_voxel=cfg.tsdf_voxel, depth_maps=cfg.depth_maps)
     log.info("done: %d component(s), %d unregistered image(s); outputs in %s", len(recon.components),
              len(recon.unregistered), layout.root)
     return RunResult(recon, graph, list(artefacts), layout, report, skipped)

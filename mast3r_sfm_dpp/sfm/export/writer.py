@@ -1,9 +1,9 @@
 """Write every output of a reconstruction into ``OUT`` (layout: :mod:`mast3r_sfm_dpp.sfm.layout`).
 
 Everything but ``config.json`` and ``artefacts/`` (which ``run`` writes itself): the scene graph
-record and ``pairs.txt``, per component ``points.ply`` (unless ``sparse_only``), ``sparse.ply``,
-``cameras.json``, the COLMAP model (binary in ``sparse/``, text in ``sparse/text/``) and optionally
-``scene.glb``, then ``report.json`` / ``report.png`` and ``viewer.html`` (skipped with a warning when
+record and ``pairs.txt``, per component ``points.ply`` (cleaned across views) and the depth maps
+``depth/`` (unless ``sparse_only``), ``sparse.ply``, ``cameras.json``, the COLMAP model (binary in
+``sparse/``, text in ``sparse/text/``) and optionally ``scene.glb`` and the TSDF mesh, then ``report.json`` / ``report.png`` and ``viewer.html`` (skipped with a warning when
 plotly is not installed). Each file is written atomically; component folders and files that a
 previous export left and this one does not rewrite are removed, so ``OUT`` always describes one
 reconstruction.
@@ -13,6 +13,7 @@ from __future__ import annotations
 import importlib.util
 import logging
 import shutil
+from dataclasses import replace
 from pathlib import Path
 
 from tqdm import tqdm
@@ -21,6 +22,8 @@ from mast3r_sfm_dpp.core.files import atomic_write_bytes
 from mast3r_sfm_dpp.core.types import AlignedComponent, Reconstruction
 from mast3r_sfm_dpp.sfm.export.cameras import write_cameras
 from mast3r_sfm_dpp.sfm.export.colmap_model import component_to_model, write_model
+from mast3r_sfm_dpp.sfm.export.depth_clean import clean_images
+from mast3r_sfm_dpp.sfm.export.depth_maps import kept_mask, write_depth_maps
 from mast3r_sfm_dpp.sfm.export.glb import write_glb
 from mast3r_sfm_dpp.sfm.export.ply import (
     DEFAULT_CONF_THRESHOLD,
@@ -29,6 +32,7 @@ from mast3r_sfm_dpp.sfm.export.ply import (
     write_ply,
 )
 from mast3r_sfm_dpp.sfm.export.report import write_report
+from mast3r_sfm_dpp.sfm.export.tsdf import fuse_tsdf, write_mesh
 from mast3r_sfm_dpp.sfm.export.viewer import write_viewer
 from mast3r_sfm_dpp.sfm.filter import SceneGraphRecord
 from mast3r_sfm_dpp.sfm.layout import ComponentLayout, OutputLayout
@@ -51,31 +55,57 @@ def write_pairs(path: Path, pairs: list[tuple[str, str]]) -> None:
 
 def export_component(component: AlignedComponent, folder: ComponentLayout, index: int,
                      conf_threshold: float = DEFAULT_CONF_THRESHOLD, sparse_only: bool = False,
-                     glb: bool = False, dense_stride: int = 1) -> int | None:
-    """Write one component folder; returns the number of dense points written (``None`` if sparse only)."""
+                     glb: bool = False, dense_stride: int = 1, clean_depth: bool = True,
+                     tsdf_voxel: float | None = None, depth_maps: bool = True) -> int | None:
+    """Write one component folder; returns the number of dense points written (``None`` if sparse only).
+
+    Dense outputs (not with ``sparse_only``): ``points.ply`` after the clean-up across views
+    (:mod:`~mast3r_sfm_dpp.sfm.export.depth_clean`, unless ``clean_depth`` is False), the per-image depth
+    maps (``depth_maps``) and, with ``tsdf_voxel``, the TSDF mesh.
+    """
     comment = f"mast3r_sfm_dpp component {index:03d}"
     write_cameras(folder.cameras_json, component.images)
     sparse = sparse_point_cloud(component)
     write_ply(folder.sparse_ply, sparse, comment=f"{comment}: sparse points")
     dense = None
+    mesh = False
     if not sparse_only:
-        dense = dense_point_cloud(component, conf_threshold, dense_stride)
-        write_ply(folder.points_ply, dense, comment=f"{comment}: dense points, confidence > {conf_threshold:g}")
+        images, removed = clean_images(component.images) if clean_depth else (component.images, 0)
+        if clean_depth:
+            log.info("component %03d: clean-up set %d dense point(s) seen through by another view to confidence 0",
+                     index, removed)
+        dense = dense_point_cloud(replace(component, images=images), conf_threshold, dense_stride)
+        cleaned = f", {removed} seen through by another view removed" if clean_depth else ", no clean-up"
+        write_ply(folder.points_ply, dense,
+                  comment=f"{comment}: dense points, confidence > {conf_threshold:g}{cleaned}")
+        if depth_maps:
+            kept = [None if im.depth is None else kept_mask(im, conf_threshold) for im in images]
+            write_depth_maps(folder, component.images, kept, conf_threshold)
+        if tsdf_voxel is not None:
+            write_mesh(fuse_tsdf(images, tsdf_voxel, conf_threshold), folder.mesh_ply, folder.mesh_glb)
+            mesh = True
+    elif tsdf_voxel is not None:
+        log.warning("component %03d: no TSDF mesh with sparse_only (it fuses the dense depth maps)", index)
     model = component_to_model(component)
     write_model(model, folder.sparse_model, binary=True)
     write_model(model, folder.sparse_text, binary=False)
     if glb:
         write_glb(folder.scene_glb, dense if dense is not None else sparse, component.images)
-    _remove_stale_files(folder, sparse_only, glb)
+    _remove_stale_files(folder, sparse_only, glb, mesh, depth_maps and not sparse_only)
     return None if dense is None else len(dense)
 
 
-def _remove_stale_files(folder: ComponentLayout, sparse_only: bool, glb: bool) -> None:
-    stale = ([folder.points_ply] if sparse_only else []) + ([] if glb else [folder.scene_glb])
+def _remove_stale_files(folder: ComponentLayout, sparse_only: bool, glb: bool, mesh: bool = False,
+                        depth_maps: bool = False) -> None:
+    stale = (([folder.points_ply] if sparse_only else []) + ([] if glb else [folder.scene_glb])
+             + ([] if mesh else [folder.mesh_ply, folder.mesh_glb]))
     for path in stale:
         if path.is_file():
             path.unlink()
             log.info("removed %s (left by an earlier export)", path)
+    if not depth_maps and folder.depth_dir.is_dir():
+        shutil.rmtree(folder.depth_dir)
+        log.info("removed %s (left by an earlier export)", folder.depth_dir)
 
 
 def _remove_stale_components(layout: OutputLayout, count: int) -> None:
@@ -88,13 +118,17 @@ def _remove_stale_components(layout: OutputLayout, count: int) -> None:
 def export_reconstruction(recon: Reconstruction, out: Path, scene_graph_record: SceneGraphRecord | None = None,
                           conf_threshold: float = DEFAULT_CONF_THRESHOLD, sparse_only: bool = False,
                           glb: bool = False, viewer: bool = True, dense_stride: int = 1,
-                          timings: dict[str, float] | None = None) -> dict:
+                          timings: dict[str, float] | None = None, clean_depth: bool = True,
+                          tsdf_voxel: float | None = None, depth_maps: bool = True) -> dict:
     """Write all outputs of ``recon`` into ``out`` (see the module docstring); returns the report.
 
     ``conf_threshold``: dense points are kept iff confidence > it (default 1.5, the MASt3R demo's);
-    ``sparse_only``: no ``points.ply``; ``glb``: also ``scene.glb``; ``viewer``: also ``viewer.html``;
-    ``dense_stride``: dense points from every k-th pixel row/column; ``timings``: stage -> seconds,
-    copied into the report.
+    ``sparse_only``: no ``points.ply`` (nor depth maps, nor mesh); ``glb``: also ``scene.glb``;
+    ``viewer``: also ``viewer.html``; ``dense_stride``: dense points from every k-th pixel row/column;
+    ``timings``: stage -> seconds, copied into the report; ``clean_depth``: drop the dense points that
+    another view sees through (:mod:`~mast3r_sfm_dpp.sfm.export.depth_clean`); ``tsdf_voxel``: also
+    ``mesh.ply`` / ``mesh.glb`` fused at this voxel size (world units of each component);
+    ``depth_maps``: also ``depth/NAME.npz`` and ``.png`` per image.
     """
     layout = OutputLayout(out)
     layout.root.mkdir(parents=True, exist_ok=True)
@@ -106,7 +140,7 @@ def export_reconstruction(recon: Reconstruction, out: Path, scene_graph_record: 
     dense_counts = []
     for k, comp in enumerate(tqdm(recon.components, desc="export", unit="component", leave=False)):
         dense_counts.append(export_component(comp, layout.component(k), k, conf_threshold, sparse_only, glb,
-                                             dense_stride))
+                                             dense_stride, clean_depth, tsdf_voxel, depth_maps))
     report = write_report(layout.root, recon, scene_graph_record, dense_counts, timings)
     if viewer and importlib.util.find_spec("plotly") is None:
         log.warning("viewer.html not written: plotly is missing (pip install 'mast3r_sfm_dpp[viz]')")

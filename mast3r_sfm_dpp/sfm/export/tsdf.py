@@ -1,0 +1,221 @@
+"""TSDF fusion of a component's depth maps into a surface mesh (``run --tsdf VOXEL``; ``mesh.ply``, ``mesh.glb``).
+
+A truncated signed distance field on a voxel grid of side ``voxel`` (world units of the component),
+integrated the classic way (Curless & Levoy; KinectFusion's projective distance): each voxel centre is
+projected into every image; where it lands on a kept pixel (confidence > the threshold, after the
+clean-up), ``sdf = D(pixel) - z`` (positive in front of the surface) counts if ``sdf >= -truncation``,
+as ``min(1, sdf / truncation)`` with weight 1. The field is the weighted mean; voxels no image
+observed stay undefined. Only a band of voxels around the dense points is stored (each point's ray
+sampled over ``[-truncation, truncation]``), so memory follows the surface area, not the volume. The
+zero level set is meshed by :func:`mast3r_sfm_dpp.sfm.export.marching.marching_tetrahedra` (no
+dependency); vertex colours come from the nearest dense point.
+
+This is not the demo's ``TSDFPostProcess`` (method notes §5.5), which refines each pixel's depth by sampling
+candidate depths; it is the standard fusion that turns the depth maps into one watertight-where-seen surface.
+"""
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from mast3r_sfm_dpp.core.files import atomic_write_bytes
+from mast3r_sfm_dpp.core.types import RegisteredImage
+from mast3r_sfm_dpp.sfm.export.depth_maps import kept_mask
+from mast3r_sfm_dpp.sfm.export.glb import OPENCV_TO_GLTF
+from mast3r_sfm_dpp.sfm.export.marching import CORNER_OFFSETS, marching_tetrahedra
+from mast3r_sfm_dpp.sfm.export.ply import GREY
+from mast3r_sfm_dpp.sfm.export.projection import lift, project, transform
+
+log = logging.getLogger(__name__)
+
+TRUNCATION_VOXELS = 4.0
+"""Truncation distance, in voxels."""
+
+MAX_BAND_VOXELS = 30_000_000
+"""Band size above which the voxel is doubled (with a warning) until the band fits (about 0.5 GB)."""
+
+_CHUNK = 2_000_000
+"""Voxels projected at a time."""
+
+
+@dataclass
+class Mesh:
+    """A triangle mesh with optional vertex colours."""
+
+    vertices: np.ndarray
+    """(V, 3) float32 world coordinates (the component's frame)."""
+    faces: np.ndarray
+    """(F, 3) int64 vertex indices; normals (right-hand rule) point to the side the cameras saw."""
+    colors: np.ndarray | None = None
+    """(V, 3) uint8 vertex colours."""
+    voxel: float = 0.0
+    """Voxel size actually used."""
+
+
+def _band_keys(images: list[RegisteredImage], kept: list[np.ndarray | None], origin: np.ndarray,
+               dims: np.ndarray, voxel: float, truncation: float, limit: int) -> np.ndarray | None:
+    """Sorted linear indices of the voxels near the dense points (``None`` if more than ``limit``)."""
+    steps = np.arange(-np.ceil(truncation / voxel), np.ceil(truncation / voxel) + 1) * voxel
+    parts: list[np.ndarray] = []
+    pending = 0
+    for image, mask in zip(images, kept):
+        if mask is None or not mask.any():
+            continue
+        v, u = np.nonzero(mask)
+        pixels = np.stack([u, v, np.ones_like(u)], 1)
+        rays = transform(transform(pixels, np.linalg.inv(image.K)), image.cam2world[:3, :3])  # world step per unit z
+        depth = np.asarray(image.depth, np.float64)[v, u]
+        per_chunk = max(1, _CHUNK // len(steps))
+        for start in range(0, len(u), per_chunk):
+            sl = slice(start, start + per_chunk)
+            z = depth[sl, None] + steps[None] / np.linalg.norm(rays[sl], axis=1, keepdims=True)
+            world = image.cam2world[:3, 3] + z[..., None] * rays[sl, None, :]
+            grid = np.rint((world.reshape(-1, 3) - origin) / voxel).astype(np.int64)
+            inside = ((grid >= 0) & (grid < dims - 1)).all(1)
+            parts.append(np.unique(_linear(grid[inside], dims)))
+            pending += len(parts[-1])
+            if pending > 2 * limit:
+                parts = [np.unique(np.concatenate(parts))]
+                pending = len(parts[0])
+                if pending > limit:
+                    return None
+    if not parts:
+        return np.zeros(0, np.int64)
+    keys = np.unique(np.concatenate(parts))
+    keys = np.unique((keys[:, None] + _linear(CORNER_OFFSETS, dims)[None]).reshape(-1))
+    return None if len(keys) > limit else keys
+
+
+def _linear(grid: np.ndarray, dims: np.ndarray) -> np.ndarray:
+    return (grid[..., 2] * dims[1] + grid[..., 1]) * dims[0] + grid[..., 0]
+
+
+def _unlinear(keys: np.ndarray, dims: np.ndarray) -> np.ndarray:
+    x = keys % dims[0]
+    y = (keys // dims[0]) % dims[1]
+    return np.stack([x, y, keys // (dims[0] * dims[1])], -1)
+
+
+def _integrate(images: list[RegisteredImage], kept: list[np.ndarray | None], centres: np.ndarray,
+               truncation: float) -> tuple[np.ndarray, np.ndarray]:
+    """Weighted mean truncated SDF (NaN where unobserved) and weight at the (M, 3) voxel centres."""
+    total = np.zeros(len(centres))
+    weight = np.zeros(len(centres))
+    for image, mask in zip(images, kept):
+        if mask is None:
+            continue
+        H, W = mask.shape
+        depth = np.asarray(image.depth, np.float64)
+        for start in range(0, len(centres), _CHUNK):
+            sl = slice(start, start + _CHUNK)
+            z, u, v = project(image, centres[sl])
+            u, v = np.rint(u), np.rint(v)
+            seen = (z > 0) & (u >= 0) & (u < W) & (v >= 0) & (v < H)
+            index = np.flatnonzero(seen)
+            ui, vi = u[index].astype(np.int64), v[index].astype(np.int64)
+            ok = mask[vi, ui]
+            index, ui, vi = index[ok], ui[ok], vi[ok]
+            sdf = depth[vi, ui] - z[index]
+            near = sdf >= -truncation
+            index, sdf = index[near], sdf[near]
+            total[start + index] += np.minimum(1.0, sdf / truncation)
+            weight[start + index] += 1.0
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(weight > 0, total / weight, np.nan), weight
+
+
+def _bounds(images: list[RegisteredImage], kept: list[np.ndarray | None]) -> tuple[np.ndarray, np.ndarray] | None:
+    """Robust box (0.1 and 99.9 percentiles) of the kept dense points."""
+    points = [lift(im)[m] for im, m in zip(images, kept) if m is not None and m.any()]
+    if not points:
+        return None
+    points = np.concatenate(points).astype(np.float64)
+    if len(points) > 1_000_000:
+        points = points[np.random.default_rng(0).choice(len(points), 1_000_000, replace=False)]
+    lo, hi = np.percentile(points, [0.1, 99.9], axis=0)
+    return lo, hi
+
+
+def fuse_tsdf(images: list[RegisteredImage], voxel: float, conf_threshold: float,
+              truncation: float | None = None, max_band_voxels: int = MAX_BAND_VOXELS) -> Mesh:
+    """TSDF fusion of the images' kept depth pixels and its zero level set (see the module docstring).
+
+    ``voxel``: grid step in world units (doubled, with a warning, while the band would hold more than
+    ``max_band_voxels`` voxels); ``truncation`` defaults to :data:`TRUNCATION_VOXELS` voxels.
+    """
+    if not voxel > 0:
+        raise ValueError(f"voxel must be > 0, got {voxel}")
+    kept = [None if im.depth is None else kept_mask(im, conf_threshold) for im in images]
+    box = _bounds(images, kept)
+    if box is None:
+        return Mesh(np.zeros((0, 3), np.float32), np.zeros((0, 3), np.int64), voxel=voxel)
+    requested = voxel
+    while True:
+        trunc = truncation if truncation is not None else TRUNCATION_VOXELS * voxel
+        margin = trunc + 2 * voxel
+        origin = box[0] - margin
+        dims = np.ceil((box[1] + margin - origin) / voxel).astype(np.int64) + 2
+        keys = _band_keys(images, kept, origin, dims, voxel, trunc, max_band_voxels)
+        if keys is not None:
+            break
+        voxel *= 2
+    if voxel != requested:
+        log.warning("TSDF voxel %g is too fine for this component (band over %d voxels): using %g",
+                    requested, max_band_voxels, voxel)
+    grid = _unlinear(keys, dims)
+    tsdf, _ = _integrate(images, kept, origin + grid * voxel, trunc)
+    corner_keys = keys[:, None] + _linear(CORNER_OFFSETS, dims)[None]
+    pos = np.minimum(np.searchsorted(keys, corner_keys), len(keys) - 1)
+    values = np.where(keys[pos] == corner_keys, tsdf[pos], np.nan)
+    vertices, faces = marching_tetrahedra(grid, values)
+    vertices = (origin + vertices * voxel).astype(np.float32)
+    mesh = Mesh(vertices, faces, _vertex_colours(images, kept, vertices), voxel=voxel)
+    log.info("TSDF: voxel %g, %d band voxels, mesh of %d vertices and %d faces", voxel, len(keys),
+             len(vertices), len(faces))
+    return mesh
+
+
+def _vertex_colours(images: list[RegisteredImage], kept: list[np.ndarray | None], vertices: np.ndarray
+                    ) -> np.ndarray:
+    """Colour of the nearest kept dense point of each vertex (grey without colours)."""
+    from scipy.spatial import cKDTree
+
+    xyz, rgb = [], []
+    for image, mask in zip(images, kept):
+        if mask is None or image.colors is None or not mask.any():
+            continue
+        xyz.append(lift(image)[mask])
+        rgb.append(np.asarray(image.colors, np.uint8)[mask])
+    if not xyz or not len(vertices):
+        return np.full((len(vertices), 3), GREY, np.uint8)
+    xyz, rgb = np.concatenate(xyz), np.concatenate(rgb)
+    if len(xyz) > 2_000_000:
+        pick = np.random.default_rng(0).choice(len(xyz), 2_000_000, replace=False)
+        xyz, rgb = xyz[pick], rgb[pick]
+    _, nearest = cKDTree(xyz).query(vertices, workers=-1)
+    return rgb[nearest]
+
+
+def _trimesh(mesh: Mesh):
+    import trimesh
+
+    colours = None if mesh.colors is None else np.hstack([mesh.colors, np.full((len(mesh.colors), 1), 255, np.uint8)])
+    return trimesh.Trimesh(mesh.vertices, mesh.faces, vertex_colors=colours, process=False)
+
+
+def write_mesh(mesh: Mesh, ply_path: Path | None = None, glb_path: Path | None = None) -> None:
+    """Write ``mesh`` as binary PLY (component frame) and/or GLB (turned y-up like ``scene.glb``), atomically."""
+    if ply_path is not None:
+        data = _trimesh(mesh).export(file_type="ply", encoding="binary")
+        atomic_write_bytes(Path(ply_path), lambda f: f.write(data))
+    if glb_path is not None:
+        import trimesh
+
+        scene = trimesh.Scene()
+        scene.add_geometry(_trimesh(mesh), geom_name="mesh")
+        scene.apply_transform(OPENCV_TO_GLTF)
+        data = scene.export(file_type="glb")
+        atomic_write_bytes(Path(glb_path), lambda f: f.write(data))
