@@ -41,6 +41,8 @@ from mast3r_sfm_dpp.sfm.export.viewer_scene import (
     ViewerScene,
     load_scene,
 )
+from mast3r_sfm_dpp.sfm.export.viewer_tau import INIT as TAU_INIT
+from mast3r_sfm_dpp.sfm.export.viewer_tau import SliderTraces, page_parts, slider_data
 from mast3r_sfm_dpp.sfm.filter import (
     EdgeRecord,
 )
@@ -163,17 +165,29 @@ def _score_colourscale(tau: float | None) -> list:
     return [[0, "#67000d"], [tau, "#fc9272"], [tau, "#a1d99b"], [1, "#00441b"]]
 
 
-def _edge_hover(edge: EdgeRecord, tau: float | None) -> str:
+def _edge_hover_parts(edge: EdgeRecord) -> tuple[str, str]:
+    """Hover text of an edge before and after its verdict (the tau slider rewrites the verdict)."""
     p = ["n/a" if not np.isfinite(v) else f"{v:.3f}" for v in np.asarray(edge.probs, float)]
+    return (f"{edge.image_i} - {edge.image_j}<br>score {edge.score:.3f}",
+            f"<br>head3(i,j) {p[0]}, head4(i,j) {p[1]}<br>head3(j,i) {p[2]}, head4(j,i) {p[3]}")
+
+
+def _edge_hover(edge: EdgeRecord, tau: float | None) -> str:
+    before, after = _edge_hover_parts(edge)
     verdict = "kept" if edge.kept else "dropped"
     rule = "" if tau is None else f" (tau {tau:.2f})"
-    return (f"{edge.image_i} - {edge.image_j}<br>score {edge.score:.3f}: {verdict}{rule}<br>"
-            f"head3(i,j) {p[0]}, head4(i,j) {p[1]}<br>head3(j,i) {p[2]}, head4(j,i) {p[3]}")
+    return f"{before}: {verdict}{rule}{after}"
 
 
 def build_figure(scene: ViewerScene, max_points: int = DEFAULT_MAX_POINTS, seed: int = 0,
                  side_by_side: bool = True):
     """The plotly figure of ``scene`` (see the module docstring)."""
+    return _build(scene, max_points, seed, side_by_side)[0]
+
+
+def _build(scene: ViewerScene, max_points: int, seed: int, side_by_side: bool):
+    """The figure, and what the tau slider needs: the traces to restyle, the drawn camera centres, the edges'
+    hover text around the verdict (``None`` without a scene graph)."""
     go, make_subplots = _plotly()
     panels = (["histogram"] if scene.edges else []) + (["geo"] if scene.geo else [])
     if panels:  # the 3D scene on the left, up to two 2D panels stacked on the right
@@ -186,26 +200,33 @@ def build_figure(scene: ViewerScene, max_points: int = DEFAULT_MAX_POINTS, seed:
     offsets = component_offsets(scene.components, right, side_by_side)
     clouds = _split_points(scene.components, max_points, seed)
     centres: dict[str, np.ndarray] = {}
+    traces = SliderTraces()
     for k, (comp, cloud, offset) in enumerate(zip(scene.components, clouds, offsets)):
         colour = COMPONENT_COLOURS[k % len(COMPONENT_COLOURS)]
         comp_centres = np.array([im.center for im in comp.images]).reshape(-1, 3) + offset
         centres.update({im.name: c for im, c in zip(comp.images, comp_centres)})
-        _add_component(fig, go, comp, cloud, offset, comp_centres, colour)
+        traces.cameras.append(_add_component(fig, go, comp, cloud, offset, comp_centres, colour))
     if scene.edges:
-        _add_edges(fig, go, scene, centres)
-        _add_histogram(fig, go, scene, row=1 + panels.index("histogram"))
+        _add_edges(fig, go, scene, centres, traces)
+        _add_histogram(fig, go, scene, row=1 + panels.index("histogram"), traces=traces)
     if scene.geo:
         _add_geo(fig, go, scene, centres, row=1 + panels.index("geo"))
     _layout(fig, scene, side_by_side, legend_below=len(panels) == 1, up=up, back=back)
-    return fig
+    slider = None
+    if scene.record is not None:
+        hover = [_edge_hover_parts(e) for e in scene.edges]
+        slider = slider_data(scene.record, centres, traces, hover, COMPONENT_COLOURS)
+    return fig, slider
 
 
 _PANEL_TITLES = {"histogram": "doppelganger scores of evaluated pairs", "geo": "geotags (ENU, top view)"}
 
 
 def _add_component(fig, go, comp: ViewerComponent, cloud: PointCloud, offset: np.ndarray, centres: np.ndarray,
-                   colour: str) -> None:
-    """Points (one trace per colour bin), camera pyramids and centres; one legend entry toggles them all."""
+                   colour: str) -> dict:
+    """Points (one trace per colour bin), camera pyramids and centres; one legend entry toggles them all.
+
+    Returns the camera traces for the tau slider (:attr:`SliderTraces.cameras`)."""
     name = f"{comp.label}: {len(comp.images)} images, {len(cloud):,} points shown"
     xyz = (cloud.xyz + offset.astype(np.float32)).astype(np.float32)
     for index, hex_colour in colour_bins(cloud.rgb):
@@ -226,48 +247,58 @@ def _add_component(fig, go, comp: ViewerComponent, cloud: PointCloud, offset: np
         x=centres[:, 0], y=centres[:, 1], z=centres[:, 2], mode="markers", name=name,
         text=[im.name for im in comp.images], marker=dict(size=3, color=colour),
         hovertemplate=f"%{{text}}<extra>{comp.label}</extra>", legendgroup=comp.label), row=1, col=1)
+    n = len(fig.data)
+    return {"frusta": n - 2, "centres": n - 1, "names": [im.name for im in comp.images], "labels": labels}
 
 
-def _add_edges(fig, go, scene: ViewerScene, centres: dict[str, np.ndarray]) -> None:
-    """Kept (solid) and dropped (dashed) edges, coloured by score, with hover markers at their midpoints."""
+def _add_edges(fig, go, scene: ViewerScene, centres: dict[str, np.ndarray], traces: SliderTraces) -> None:
+    """Kept (solid) and dropped (dashed) edges, coloured by score, with hover markers at their midpoints.
+
+    Both traces exist even when empty, for the tau slider to fill."""
     drawn = [e for e in scene.edges if e.image_i in centres and e.image_j in centres]
     colourscale = _score_colourscale(scene.tau)
     tick = {} if scene.tau is None else dict(tickvals=[0, scene.tau, 1], ticktext=["0", f"tau = {scene.tau:.2f}", "1"])
     colourbar = dict(title=dict(text="pair score"), x=0.76, xanchor="left", y=0.02, yanchor="bottom", len=0.4,
                      thickness=14, **tick)
-    first = True
     for kept, dash, name in ((True, "solid", "kept edges"), (False, "dash", "dropped edges")):
         edges = [e for e in drawn if e.kept == kept]
-        if not edges:
-            continue
         scores = np.nan_to_num(np.array([e.score for e in edges], float), nan=1.0)
         lines = _segments([(centres[e.image_i], centres[e.image_j]) for e in edges])
         fig.add_trace(go.Scatter3d(
             x=lines[:, 0], y=lines[:, 1], z=lines[:, 2], mode="lines", name=f"{name} ({len(edges)})",
             line=dict(color=np.repeat(scores, 3), colorscale=colourscale, cmin=0, cmax=1, width=6, dash=dash),
             hoverinfo="skip", legendgroup=name), row=1, col=1)
-        mid = np.array([(centres[e.image_i] + centres[e.image_j]) / 2 for e in edges])
+        mid = np.array([(centres[e.image_i] + centres[e.image_j]) / 2 for e in edges]).reshape(-1, 3)
         fig.add_trace(go.Scatter3d(
             x=mid[:, 0], y=mid[:, 1], z=mid[:, 2], mode="markers", text=[_edge_hover(e, scene.tau) for e in edges],
-            marker=dict(size=4, color=scores, colorscale=colourscale, cmin=0, cmax=1, showscale=first,
+            marker=dict(size=4, color=scores, colorscale=colourscale, cmin=0, cmax=1, showscale=kept,
                         colorbar=colourbar),
             hovertemplate="%{text}<extra></extra>", legendgroup=name, showlegend=False), row=1, col=1)
-        first = False
+        lines_index, marks_index = len(fig.data) - 2, len(fig.data) - 1
+        if kept:
+            traces.kept_lines, traces.kept_marks = lines_index, marks_index
+        else:
+            traces.dropped_lines, traces.dropped_marks = lines_index, marks_index
 
 
-def _add_histogram(fig, go, scene: ViewerScene, row: int) -> None:
+def _add_histogram(fig, go, scene: ViewerScene, row: int, traces: SliderTraces) -> None:
     bins = dict(start=0.0, end=1.0, size=0.05)
     for kept, colour, name in ((True, KEPT_COLOUR, "kept"), (False, DROPPED_COLOUR, "dropped")):
         scores = np.array([e.score for e in scene.edges if e.kept == kept], float)
         fig.add_trace(go.Histogram(x=scores[np.isfinite(scores)], xbins=bins, marker_color=colour,
                                    name=f"{name} pairs", legendgroup="histogram", showlegend=False,
                                    hovertemplate=f"{name}: %{{y}} pairs in %{{x}}<extra></extra>"), row=row, col=2)
+        if kept:
+            traces.histogram_kept = len(fig.data) - 1
+        else:
+            traces.histogram_dropped = len(fig.data) - 1
     fig.update_layout(barmode="stack")
     fig.update_xaxes(title_text="score", range=[0, 1], row=row, col=2)
     fig.update_yaxes(title_text="pairs", row=row, col=2)
     if scene.tau is not None:
         fig.add_vline(x=scene.tau, line_dash="dash", line_color="black", row=row, col=2,
                       annotation_text=f"tau = {scene.tau:.2f}", annotation_position="top left")
+        traces.tau_shape, traces.tau_annotation = len(fig.layout.shapes) - 1, len(fig.layout.annotations) - 1
 
 
 def _add_geo(fig, go, scene: ViewerScene, centres: dict[str, np.ndarray], row: int) -> None:
@@ -332,18 +363,22 @@ def _layout(fig, scene: ViewerScene, side_by_side: bool, legend_below: bool, up:
 
 # ---------------------------------------------------------------------------------------------- HTML
 READY_FLAG = "viewerReady"
-"""``window.viewerReady`` holds ``performance.now()`` (ms) once the plot has been drawn."""
+"""``window.viewerReady`` holds ``performance.now()`` (ms) once the plot has been drawn (and the tau slider wired)."""
 
 
 def viewer_html(scene: ViewerScene, max_points: int = DEFAULT_MAX_POINTS, seed: int = 0,
                 side_by_side: bool = True) -> str:
     """One self-contained HTML page (plotly.js inline) of ``scene``."""
-    fig = build_figure(scene, max_points, seed, side_by_side)
+    fig, slider = _build(scene, max_points, seed, side_by_side)
     html = fig.to_html(include_plotlyjs=True, full_html=True, include_mathjax=False, div_id="viewer",
                        config={"displaylogo": False, "responsive": True, "scrollZoom": True},
-                       post_script=f"window.{READY_FLAG} = performance.now();")
+                       post_script=f"window.{TAU_INIT} && window.{TAU_INIT}(); window.{READY_FLAG} = performance.now();")
     title = f"<title>{escape(scene.title)} - mast3r_sfm_dpp viewer</title>"
-    return html.replace("<head>", f"<head>{title}", 1)
+    html = html.replace("<head>", f"<head>{title}", 1)
+    if slider is not None:  # the tau slider above the plot; its data and code before the plot's script
+        controls, script = page_parts(slider)
+        html = html.replace("<body>", f"<body>{controls}{script}", 1)
+    return html
 
 
 def write_viewer(source: Path, html_path: Path | None = None, max_points: int = DEFAULT_MAX_POINTS,

@@ -21,7 +21,7 @@ from mast3r_sfm_dpp.integrations.viewer.demo import write_demo
 from mast3r_sfm_dpp.sfm.export.ply import read_ply  # noqa: E402
 from mast3r_sfm_dpp.sfm.export.viewer import build_figure, write_viewer
 from mast3r_sfm_dpp.sfm.export.viewer_scene import load_scene
-from mast3r_sfm_dpp.sfm.filter import SceneGraphRecord  # noqa: E402
+from mast3r_sfm_dpp.sfm.filter import Edge, SceneGraphRecord, filter_graph  # noqa: E402
 from mast3r_sfm_dpp.sfm.layout import OutputLayout  # noqa: E402
 from mast3r_sfm_dpp.synthetic import SyntheticConfig  # noqa: E402
 
@@ -192,3 +192,75 @@ def test_renders_in_headless_chromium_without_errors_or_requests(demo, tmp_path)
     canvas = image[int(box["y"]):int(box["y"] + box["height"]), int(box["x"]):int(box["x"] + box["width"])]
     assert canvas.size and canvas.std() > 10  # not a blank canvas
     assert len(np.unique(canvas.reshape(-1, 3) // 32, axis=0)) > 10  # image colours, not a flat fill
+
+
+def _varied_scores(out, tmp_path):
+    """A copy of the demo output whose edges have spread-out scores (two decimals, one NaN, one edge with too
+    few matches), so that moving tau splits and merges components; returns the folder and its record."""
+    folder = tmp_path / "varied"
+    shutil.copytree(out.root, folder)
+    layout = OutputLayout(folder)
+    record = SceneGraphRecord.read_json(layout.scene_graph_json)
+    rng = np.random.default_rng(5)
+    for e in record.edges:
+        e.score = float(np.round(rng.uniform(0.05, 0.99), 2))
+    record.edges[0].score = float("nan")
+    record.edges[1].num_matches = record.min_matches - 1
+    graph = filter_graph([_edge(e) for e in record.edges], record.tau, record.min_matches, images=_names(record))
+    graph.record.write_json(layout.scene_graph_json)
+    write_viewer(folder, max_points=2000)
+    return folder, graph.record
+
+
+def _edge(e):
+    return Edge(e.image_i, e.image_j, e.score, e.num_matches, tuple(e.probs), e.branch)
+
+
+def _names(record):
+    return [*(n for c in record.components for n in c), *record.isolated]
+
+
+def test_tau_slider_recounts_kept_edges_and_components_like_filter_graph(demo, tmp_path):
+    pytest.importorskip("playwright", reason="browser test needs playwright (pip install playwright)")
+    if find_browser() is None:
+        pytest.skip("browser test needs Chromium (apt-get install chromium)")
+    from mast3r_sfm_dpp.integrations.viewer.browser import slider_states
+    from mast3r_sfm_dpp.sfm.export.viewer import COMPONENT_COLOURS
+    from mast3r_sfm_dpp.sfm.export.viewer_tau import ALONE_COLOUR
+
+    out, _ = demo
+    folder, record = _varied_scores(out, tmp_path)
+    scores = sorted({e.score for e in record.edges if np.isfinite(e.score)})
+    taus = [0.0, scores[len(scores) // 3], 0.5, scores[2 * len(scores) // 3], 0.9, 1.0, record.tau]
+    result, states = slider_states(OutputLayout(folder).viewer, taus, timeout_s=60)
+    assert result.errors == [] and result.requests == [] and len(states) == len(taus) + 1
+    shown = load_scene(folder)
+    drawn_names = {im.name for c in shown.components for im in c.images}
+    counts = set()
+    for tau, state in zip([record.tau, *taus], states):
+        assert state["tau"] == pytest.approx(tau) and state["rendered"] is True
+        truth = filter_graph([_edge(e) for e in record.edges], state["tau"], record.min_matches, images=_names(record))
+        assert state["keptEdges"] == sum(truth.kept)
+        assert state["droppedEdges"] == len(record.edges) - sum(truth.kept)
+        assert state["components"] == len(truth.components)
+        assert state["componentImages"] == truth.components  # same groups, same ranking
+        counts.add((state["keptEdges"], state["components"]))
+        # the figure follows: kept/dropped edge traces, hover verdicts, camera colours per component
+        traces = {t["name"].split(" (")[0]: t for t in state["traces"] if t["name"]}
+        drawn = [e for e, keep in zip(truth.edges, truth.kept)
+                 if keep and e.image_i in drawn_names and e.image_j in drawn_names]
+        assert traces["kept edges"]["name"] == f"kept edges ({len(drawn)})" and traces["kept edges"]["n"] == 3 * len(drawn)
+        marks = [t for t in state["traces"] if t["text"] and any(": kept (tau" in x for x in t["text"])]
+        assert all(f"(tau {state['tau']:.2f})" in x for t in marks for x in t["text"])
+        colour_of = {}
+        for t in state["traces"]:
+            if t["name"].startswith("component ") and t["marker_color"]:
+                comp = next(c for c in shown.components if t["name"].startswith(c.label))
+                colour_of.update({im.name: col for im, col in zip(comp.images, t["marker_color"])})
+        if state is not states[0]:  # the page as opened keeps the run's colours, a move recolours
+            for k, group in enumerate(truth.components):
+                assert {colour_of[n] for n in group if n in colour_of} == {COMPONENT_COLOURS[k % len(COMPONENT_COLOURS)]}
+            alone = drawn_names - {n for g in truth.components for n in g}
+            assert {colour_of[n] for n in alone} <= {ALONE_COLOUR}
+    assert len(counts) >= 4  # the sweep really changed the graph
+    assert states[-1]["keptEdges"] == states[0]["keptEdges"] == sum(e.kept for e in record.edges)
