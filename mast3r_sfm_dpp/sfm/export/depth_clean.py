@@ -40,15 +40,15 @@ _PROBE_STRIDE = 8
 """Pixel step of the coarse overlap check between two views."""
 
 
-def _view_of(image: RegisteredImage) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
-    """Valid depth (+inf elsewhere), confidence (+inf when unknown) and world points of ``image``."""
+def _view_of(image: RegisteredImage) -> tuple[np.ndarray, np.ndarray] | None:
+    """Valid depth (+inf elsewhere) and confidence (+inf when unknown) of ``image``, float32."""
     if image.depth is None:
         return None
-    depth = np.asarray(image.depth, np.float64)
+    depth = np.asarray(image.depth, np.float32)
     valid = np.isfinite(depth) & (depth > 0)
-    conf = (np.full(depth.shape, np.inf) if image.depth_conf is None
-            else np.asarray(image.depth_conf, np.float64))
-    return np.where(valid, depth, np.inf), conf, lift(image)
+    conf = (np.full(depth.shape, np.inf, np.float32) if image.depth_conf is None
+            else np.asarray(image.depth_conf, np.float32))
+    return np.where(valid, depth, np.float32(np.inf)), conf
 
 
 def _in_front(z: np.ndarray, u: np.ndarray, v: np.ndarray, depth_j: np.ndarray, tolerance: float
@@ -95,7 +95,8 @@ def inconsistent_masks(images: list[RegisteredImage], tolerance: float = DEFAULT
     for i, (image_i, view_i) in enumerate(zip(images, views)):
         if view_i is None:
             continue
-        depth_i, conf_i, points_i = view_i
+        depth_i, conf_i = view_i
+        points_i = lift(image_i)  # only image i's points are needed: memory O(H W), not O(n H W)
         valid = np.isfinite(depth_i) & np.isfinite(points_i).all(-1)
         flat = np.flatnonzero(valid)
         if not len(flat):
@@ -106,7 +107,7 @@ def inconsistent_masks(images: list[RegisteredImage], tolerance: float = DEFAULT
         for j, (image_j, view_j) in enumerate(zip(images, views)):
             if j == i or view_j is None:
                 continue
-            depth_j, conf_j, _ = view_j
+            depth_j, conf_j = view_j
             if not _sees_any(image_j, probe, depth_j.shape):
                 continue  # the views do not overlap: nothing of i can be judged by j
             index, vr, ur = _in_front(*project(image_j, world), depth_j, tolerance)

@@ -35,7 +35,8 @@ TRUNCATION_VOXELS = 4.0
 """Truncation distance, in voxels."""
 
 MAX_BAND_VOXELS = 30_000_000
-"""Band size above which the voxel is doubled (with a warning) until the band fits (about 0.5 GB)."""
+"""Band size above which the voxel is doubled (with a warning) until the band fits (keys and field: 12 bytes
+a voxel, about 0.4 GB)."""
 
 _CHUNK = 2_000_000
 """Voxels projected at a time."""
@@ -99,42 +100,74 @@ def _unlinear(keys: np.ndarray, dims: np.ndarray) -> np.ndarray:
     return np.stack([x, y, keys // (dims[0] * dims[1])], -1)
 
 
-def _integrate(images: list[RegisteredImage], kept: list[np.ndarray | None], centres: np.ndarray,
-               truncation: float) -> tuple[np.ndarray, np.ndarray]:
-    """Weighted mean truncated SDF (NaN where unobserved) and weight at the (M, 3) voxel centres."""
-    total = np.zeros(len(centres))
-    weight = np.zeros(len(centres))
-    for image, mask in zip(images, kept):
-        if mask is None:
-            continue
-        H, W = mask.shape
-        depth = np.asarray(image.depth, np.float64)
-        for start in range(0, len(centres), _CHUNK):
-            sl = slice(start, start + _CHUNK)
-            z, u, v = project(image, centres[sl])
+def _integrate(images: list[RegisteredImage], kept: list[np.ndarray | None], keys: np.ndarray, dims: np.ndarray,
+               origin: np.ndarray, voxel: float, truncation: float) -> np.ndarray:
+    """Weighted mean truncated SDF at the centres of voxels ``keys`` (float32, NaN where no image saw it)."""
+    tsdf = np.full(len(keys), np.nan, np.float32)
+    depths = [None if m is None else np.asarray(im.depth, np.float64) for im, m in zip(images, kept)]
+    for start in range(0, len(keys), _CHUNK):
+        centres = origin + _unlinear(keys[start:start + _CHUNK], dims) * voxel
+        total = np.zeros(len(centres))
+        weight = np.zeros(len(centres))
+        for image, mask, depth in zip(images, kept, depths):
+            if mask is None:
+                continue
+            H, W = mask.shape
+            z, u, v = project(image, centres)
             u, v = np.rint(u), np.rint(v)
-            seen = (z > 0) & (u >= 0) & (u < W) & (v >= 0) & (v < H)
-            index = np.flatnonzero(seen)
+            index = np.flatnonzero((z > 0) & (u >= 0) & (u < W) & (v >= 0) & (v < H))
             ui, vi = u[index].astype(np.int64), v[index].astype(np.int64)
             ok = mask[vi, ui]
             index, ui, vi = index[ok], ui[ok], vi[ok]
             sdf = depth[vi, ui] - z[index]
             near = sdf >= -truncation
             index, sdf = index[near], sdf[near]
-            total[start + index] += np.minimum(1.0, sdf / truncation)
-            weight[start + index] += 1.0
-    with np.errstate(invalid="ignore", divide="ignore"):
-        return np.where(weight > 0, total / weight, np.nan), weight
+            total[index] += np.minimum(1.0, sdf / truncation)
+            weight[index] += 1.0
+        with np.errstate(invalid="ignore", divide="ignore"):
+            tsdf[start:start + _CHUNK] = np.where(weight > 0, total / weight, np.nan)
+    return tsdf
+
+
+def _surface_cells(keys: np.ndarray, tsdf: np.ndarray, dims: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Grid origins (C, 3) and corner values (C, 8) of the band cells whose corners are all observed and
+    straddle zero (the only ones that hold surface)."""
+    offsets = _linear(CORNER_OFFSETS, dims)
+    origins, values = [], []
+    for start in range(0, len(keys), _CHUNK // 8):
+        corner_keys = keys[start:start + _CHUNK // 8, None] + offsets[None]
+        pos = np.minimum(np.searchsorted(keys, corner_keys), len(keys) - 1)
+        vals = np.where(keys[pos] == corner_keys, tsdf[pos], np.nan)
+        with np.errstate(invalid="ignore"):
+            cells = np.isfinite(vals).all(1) & (vals.min(1) < 0) & (vals.max(1) >= 0)
+        origins.append(_unlinear(corner_keys[cells, 0], dims))
+        values.append(vals[cells])
+    return np.concatenate(origins), np.concatenate(values)
+
+
+def _sample_points(images: list[RegisteredImage], kept: list[np.ndarray | None], total: int
+                   ) -> tuple[np.ndarray, np.ndarray | None]:
+    """About ``total`` kept dense points drawn evenly from the images, with their colours (``None`` if any
+    image has none)."""
+    used = [(im, m) for im, m in zip(images, kept) if m is not None and m.any()]
+    rng = np.random.default_rng(0)
+    xyz, rgb = [], []
+    for image, mask in used:
+        index = np.flatnonzero(mask)
+        if len(index) > total // len(used):
+            index = np.sort(rng.choice(index, total // len(used), replace=False))
+        xyz.append(lift(image).reshape(-1, 3)[index])
+        rgb.append(None if image.colors is None else np.asarray(image.colors, np.uint8).reshape(-1, 3)[index])
+    if not xyz:
+        return np.zeros((0, 3)), None
+    return np.concatenate(xyz), None if any(c is None for c in rgb) else np.concatenate(rgb)
 
 
 def _bounds(images: list[RegisteredImage], kept: list[np.ndarray | None]) -> tuple[np.ndarray, np.ndarray] | None:
-    """Robust box (0.1 and 99.9 percentiles) of the kept dense points."""
-    points = [lift(im)[m] for im, m in zip(images, kept) if m is not None and m.any()]
-    if not points:
+    """Robust box (0.1 and 99.9 percentiles) of the kept dense points (a sample of a million)."""
+    points, _ = _sample_points(images, kept, 1_000_000)
+    if not len(points):
         return None
-    points = np.concatenate(points).astype(np.float64)
-    if len(points) > 1_000_000:
-        points = points[np.random.default_rng(0).choice(len(points), 1_000_000, replace=False)]
     lo, hi = np.percentile(points, [0.1, 99.9], axis=0)
     return lo, hi
 
@@ -165,12 +198,8 @@ def fuse_tsdf(images: list[RegisteredImage], voxel: float, conf_threshold: float
     if voxel != requested:
         log.warning("TSDF voxel %g is too fine for this component (band over %d voxels): using %g",
                     requested, max_band_voxels, voxel)
-    grid = _unlinear(keys, dims)
-    tsdf, _ = _integrate(images, kept, origin + grid * voxel, trunc)
-    corner_keys = keys[:, None] + _linear(CORNER_OFFSETS, dims)[None]
-    pos = np.minimum(np.searchsorted(keys, corner_keys), len(keys) - 1)
-    values = np.where(keys[pos] == corner_keys, tsdf[pos], np.nan)
-    vertices, faces = marching_tetrahedra(grid, values)
+    tsdf = _integrate(images, kept, keys, dims, origin, voxel, trunc)
+    vertices, faces = marching_tetrahedra(*_surface_cells(keys, tsdf, dims))
     vertices = (origin + vertices * voxel).astype(np.float32)
     mesh = Mesh(vertices, faces, _vertex_colours(images, kept, vertices), voxel=voxel)
     log.info("TSDF: voxel %g, %d band voxels, mesh of %d vertices and %d faces", voxel, len(keys),
@@ -180,21 +209,12 @@ def fuse_tsdf(images: list[RegisteredImage], voxel: float, conf_threshold: float
 
 def _vertex_colours(images: list[RegisteredImage], kept: list[np.ndarray | None], vertices: np.ndarray
                     ) -> np.ndarray:
-    """Colour of the nearest kept dense point of each vertex (grey without colours)."""
+    """Colour of the nearest kept dense point (of a sample of two million) of each vertex; grey without colours."""
     from scipy.spatial import cKDTree
 
-    xyz, rgb = [], []
-    for image, mask in zip(images, kept):
-        if mask is None or image.colors is None or not mask.any():
-            continue
-        xyz.append(lift(image)[mask])
-        rgb.append(np.asarray(image.colors, np.uint8)[mask])
-    if not xyz or not len(vertices):
+    xyz, rgb = _sample_points(images, kept, 2_000_000)
+    if rgb is None or not len(xyz) or not len(vertices):
         return np.full((len(vertices), 3), GREY, np.uint8)
-    xyz, rgb = np.concatenate(xyz), np.concatenate(rgb)
-    if len(xyz) > 2_000_000:
-        pick = np.random.default_rng(0).choice(len(xyz), 2_000_000, replace=False)
-        xyz, rgb = xyz[pick], rgb[pick]
     _, nearest = cKDTree(xyz).query(vertices, workers=-1)
     return rgb[nearest]
 

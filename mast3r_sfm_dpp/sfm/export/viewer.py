@@ -11,6 +11,9 @@ offline mode: plotly.js is embedded inline; no external script, style or font). 
 * the scene graph: kept edges (solid) and dropped edges (dashed) between camera centres, coloured by
   score on a scale that breaks at tau (marked on the colour bar), the four probabilities on hover
   (at the edge midpoints); a histogram of all evaluated scores with tau marked;
+* a tau slider above the plot (when the scene graph is known, :mod:`~mast3r_sfm_dpp.sfm.export.viewer_tau`):
+  every edge re-decided in the page at the slider's tau, edges restyled kept/dropped, cameras re-coloured
+  by the component they would fall in, the kept-edge and component counts shown;
 * for geo-evaluated outputs (``OUT/geo/geo_eval.json``), a top view in ENU metres of the geotags and
   the Sim(3)-aligned camera centres, RANSAC inliers and outliers marked, and outlier cameras ringed
   in 3D.

@@ -8,7 +8,7 @@ and restyles the figure with ``Plotly.restyle`` / ``Plotly.relayout``: kept (sol
 edges with their hover text, the colour break of the score scale, the histogram split and its tau line,
 and the cameras coloured by the component they would belong to (grey when alone). Nothing is recomputed
 but the graph: the reconstruction shown is still the run's; rerunning ``run`` with the chosen ``--tau``
-on the same output folder aligns it (the pair artefacts are reused).
+on the same output folder aligns it (cached pairs are reused; only pairs newly kept get their point maps).
 
 ``window.viewerState`` holds what the page shows (``tau``, ``keptEdges``, ``droppedEdges``,
 ``components``, ``componentSizes``, ``rendered``: whether the restyles of that value are done);
@@ -85,9 +85,9 @@ def controls_html(tau: float, filter_enabled: bool) -> str:
         f'<input type="range" id="tau-slider" min="0" max="1" step="0.01" value="{tau:.2f}" style="width:340px">'
         f'<span id="tau-value" style="font-family:monospace">{tau:.2f}</span>'
         '<span id="tau-summary"></span>'
-        f'<button id="tau-reset" type="button">back to the run\'s tau ({tau:.2f})</button>'
-        '<span style="color:#666">keep iff score &gt;= tau; the points and cameras are the run\'s: '
-        f'rerun <code>run ... --tau T</code> on this folder to align at T{note}</span></div>')
+        f'<button id="tau-reset" type="button">run\'s tau ({tau:.2f})</button>'
+        '<span style="color:#666">keep iff score &gt;= tau; points and cameras are the run\'s: '
+        f'<code>run ... --tau T</code> on this folder aligns at T{note}</span></div>')
 
 
 INIT = "viewerTauInit"

@@ -104,6 +104,8 @@ def test_all_outputs_exist_and_parse(finished, photos):
         for cam in model.cameras.values():  # COLMAP cameras at the original resolution (1067x800)
             assert (cam.width, cam.height) == (1067, 800)
         assert len(trimesh.load(comp / "scene.glb").geometry) > 0
+        depth = sorted(p.name for p in (comp / "depth").glob("*.npz"))  # one depth map per registered image
+        assert depth == sorted(f"{c['name']}.npz" for c in cams["images"])
     assert sorted(registered + list(report["unregistered"])) == sorted(names + ["notes.txt"])
     assert report["unregistered"]["notes.txt"]
 

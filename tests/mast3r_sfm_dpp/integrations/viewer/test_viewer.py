@@ -264,3 +264,26 @@ def test_tau_slider_recounts_kept_edges_and_components_like_filter_graph(demo, t
             assert {colour_of[n] for n in alone} <= {ALONE_COLOUR}
     assert len(counts) >= 4  # the sweep really changed the graph
     assert states[-1]["keptEdges"] == states[0]["keptEdges"] == sum(e.kept for e in record.edges)
+
+
+def test_the_page_embeds_every_edge_for_the_slider(demo):
+    from mast3r_sfm_dpp.sfm.export.viewer import _build
+    from mast3r_sfm_dpp.sfm.filter import EdgeRecord
+
+    out, html = demo
+    scene = load_scene(out.root)
+    first = scene.record.edges[0]
+    scene.record.edges += [EdgeRecord(first.image_j, first.image_i, list(first.probs), 0.99, "max", 100, False,
+                                      "duplicate pair"),
+                           EdgeRecord("img_010.png", "img_000.png", [float("nan")] * 4, float("nan"), "", None, False,
+                                      "no doppelganger score (NaN)")]
+    _, data = _build(scene, 1000, 0, True)
+    assert len(data["edges"]) == len(scene.record.edges) and data["tau"] == scene.tau
+    assert data["minMatches"] == scene.record.min_matches and data["filterEnabled"] is True
+    dup, nan = data["edges"][-2:]
+    assert dup["x"] is True and not any(e["x"] for e in data["edges"][:-2])  # a repeated pair stays dropped
+    assert nan["s"] is None and nan["a"] is None  # NaN score; img_010 is not drawn (unregistered)
+    assert "img_010.png" in data["images"]
+    text = html.read_text()
+    assert 'id="tau-slider"' in text and 'id="tau-data"' in text and "Plotly.update" in text
+    assert text.index('id="tau-data"') < text.index("Plotly.newPlot")  # defined before the plot calls its init
