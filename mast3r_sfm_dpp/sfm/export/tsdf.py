@@ -58,23 +58,24 @@ class Mesh:
 
 def _band_keys(images: list[RegisteredImage], kept: list[np.ndarray | None], origin: np.ndarray,
                dims: np.ndarray, voxel: float, truncation: float, limit: int) -> np.ndarray | None:
-    """Sorted linear indices of the voxels near the dense points (``None`` if more than ``limit``)."""
+    """Sorted linear indices of the voxels near the dense points (``None`` if more than ``limit``).
+
+    Per image, the voxels of its kept points, then samples every voxel along the ray from the camera
+    through each of them over ``[-truncation, truncation]``; then each voxel's cell corners."""
     steps = np.arange(-np.ceil(truncation / voxel), np.ceil(truncation / voxel) + 1) * voxel
+    per_chunk = max(1, _CHUNK // len(steps))
     parts: list[np.ndarray] = []
     pending = 0
     for image, mask in zip(images, kept):
         if mask is None or not mask.any():
             continue
-        v, u = np.nonzero(mask)
-        pixels = np.stack([u, v, np.ones_like(u)], 1)
-        rays = transform(transform(pixels, np.linalg.inv(image.K)), image.cam2world[:3, :3])  # world step per unit z
-        depth = np.asarray(image.depth, np.float64)[v, u]
-        per_chunk = max(1, _CHUNK // len(steps))
-        for start in range(0, len(u), per_chunk):
-            sl = slice(start, start + per_chunk)
-            z = depth[sl, None] + steps[None] / np.linalg.norm(rays[sl], axis=1, keepdims=True)
-            world = image.cam2world[:3, 3] + z[..., None] * rays[sl, None, :]
-            grid = np.rint((world.reshape(-1, 3) - origin) / voxel).astype(np.int64)
+        surface = np.unique(_linear(np.rint((lift(image)[mask] - origin) / voxel).astype(np.int64), dims))
+        for start in range(0, len(surface), per_chunk):  # pixels sharing a voxel are sampled once
+            centres = origin + _unlinear(surface[start:start + per_chunk], dims) * voxel
+            rays = centres - image.cam2world[:3, 3]
+            rays /= np.linalg.norm(rays, axis=1, keepdims=True)
+            samples = centres[:, None, :] + steps[None, :, None] * rays[:, None, :]
+            grid = np.rint((samples.reshape(-1, 3) - origin) / voxel).astype(np.int64)
             inside = ((grid >= 0) & (grid < dims - 1)).all(1)
             parts.append(np.unique(_linear(grid[inside], dims)))
             pending += len(parts[-1])
@@ -209,10 +210,10 @@ def fuse_tsdf(images: list[RegisteredImage], voxel: float, conf_threshold: float
 
 def _vertex_colours(images: list[RegisteredImage], kept: list[np.ndarray | None], vertices: np.ndarray
                     ) -> np.ndarray:
-    """Colour of the nearest kept dense point (of a sample of two million) of each vertex; grey without colours."""
+    """Colour of the nearest kept dense point (of a sample of 500k) of each vertex; grey without colours."""
     from scipy.spatial import cKDTree
 
-    xyz, rgb = _sample_points(images, kept, 2_000_000)
+    xyz, rgb = _sample_points(images, kept, 500_000)
     if rgb is None or not len(xyz) or not len(vertices):
         return np.full((len(vertices), 3), GREY, np.uint8)
     _, nearest = cKDTree(xyz).query(vertices, workers=-1)
