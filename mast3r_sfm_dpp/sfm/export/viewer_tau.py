@@ -197,7 +197,7 @@ window.viewerTauInit = function () {
       if (latest !== t) return;  // a newer value is queued: draw that one only
       await render(t, d);
       if (window.viewerState.tau === t) window.viewerState.rendered = true;
-    });
+    }).catch((err) => console.error('tau slider: ' + err));
     return busy;
   }
   slider.addEventListener('input', () => setTau(parseFloat(slider.value)));
