@@ -4,9 +4,10 @@ A dense point of image i that another image j of the same component sees *throug
 depth map puts a surface behind the point, so the space where the point sits is empty as far as j can
 tell. For every ordered pair (i, j) each valid point of i is projected into j; it is marked
 inconsistent when it lands inside j (between its border pixel centres: ``0 <= u <= W - 1``,
-``0 <= v <= H - 1``), at positive depth, **clearly in front** of j's surface, i.e. ``z_j < (1 - tolerance) * D_j``, and is less confident
-than j's pixel there. Its confidence is then set to 0, so the confidence filter of ``points.ply`` drops
-it. A point *behind* j's surface (occluded in j) is no evidence of anything and is kept.
+``0 <= v <= H - 1``), at positive depth, **clearly in front** of j's surface, i.e.
+``z_j < (1 - tolerance) * D_j``, and is less confident than j's pixel there. Its confidence is then
+set to 0, so the confidence filter of ``points.ply`` drops it. A point *behind* j's surface
+(occluded in j) is no evidence of anything and is kept.
 
 Two deliberate differences from the official code, both toward keeping true surface points:
 

@@ -27,7 +27,7 @@ from mast3r_sfm_dpp.sfm.export.depth_maps import kept_mask
 from mast3r_sfm_dpp.sfm.export.glb import OPENCV_TO_GLTF
 from mast3r_sfm_dpp.sfm.export.marching import CORNER_OFFSETS, marching_tetrahedra
 from mast3r_sfm_dpp.sfm.export.ply import GREY
-from mast3r_sfm_dpp.sfm.export.projection import lift, project, transform
+from mast3r_sfm_dpp.sfm.export.projection import lift, project
 
 log = logging.getLogger(__name__)
 

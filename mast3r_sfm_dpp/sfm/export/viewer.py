@@ -375,7 +375,8 @@ def viewer_html(scene: ViewerScene, max_points: int = DEFAULT_MAX_POINTS, seed: 
     fig, slider = _build(scene, max_points, seed, side_by_side)
     html = fig.to_html(include_plotlyjs=True, full_html=True, include_mathjax=False, div_id="viewer",
                        config={"displaylogo": False, "responsive": True, "scrollZoom": True},
-                       post_script=f"window.{TAU_INIT} && window.{TAU_INIT}(); window.{READY_FLAG} = performance.now();")
+                       post_script=f"window.{TAU_INIT} && window.{TAU_INIT}(); "
+                                   f"window.{READY_FLAG} = performance.now();")
     title = f"<title>{escape(scene.title)} - mast3r_sfm_dpp viewer</title>"
     html = html.replace("<head>", f"<head>{title}", 1)
     if slider is not None:  # the tau slider above the plot; its data and code before the plot's script

@@ -109,7 +109,10 @@ window.viewerTauInit = function () {
   }
   function components(kept) {  // union-find; groups of >= 2 images, largest first, ties by first name
     const parent = new Map(D.images.map((n) => [n, n]));
-    const find = (x) => { while (parent.get(x) !== x) { parent.set(x, parent.get(parent.get(x))); x = parent.get(x); } return x; };
+    const find = (x) => {
+      while (parent.get(x) !== x) { parent.set(x, parent.get(parent.get(x))); x = parent.get(x); }
+      return x;
+    };
     for (const e of kept) { const a = find(e.i), b = find(e.j); if (a !== b) parent.set(a > b ? a : b, a > b ? b : a); }
     const groups = new Map();
     for (const n of D.images) { const r = find(n); if (!groups.has(r)) groups.set(r, []); groups.get(r).push(n); }
@@ -169,7 +172,8 @@ window.viewerTauInit = function () {
       put(T.dropped_lines, {x: ld.x, y: ld.y, z: ld.z, 'line.color': ld.c, 'line.colorscale': cs,
                             name: 'dropped edges (' + dd.length + ')'});
       put(T.kept_marks, {x: mk.x, y: mk.y, z: mk.z, text: mk.text, 'marker.color': mk.c, 'marker.colorscale': cs,
-                         'marker.colorbar.tickvals': [0, t, 1], 'marker.colorbar.ticktext': ['0', 'tau = ' + fmt(t), '1']});
+                         'marker.colorbar.tickvals': [0, t, 1],
+                         'marker.colorbar.ticktext': ['0', 'tau = ' + fmt(t), '1']});
       put(T.dropped_marks, {x: md.x, y: md.y, z: md.z, text: md.text, 'marker.color': md.c, 'marker.colorscale': cs});
     }
     if (T.histogram_kept >= 0) {

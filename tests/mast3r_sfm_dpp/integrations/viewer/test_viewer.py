@@ -249,7 +249,8 @@ def test_tau_slider_recounts_kept_edges_and_components_like_filter_graph(demo, t
         traces = {t["name"].split(" (")[0]: t for t in state["traces"] if t["name"]}
         drawn = [e for e, keep in zip(truth.edges, truth.kept)
                  if keep and e.image_i in drawn_names and e.image_j in drawn_names]
-        assert traces["kept edges"]["name"] == f"kept edges ({len(drawn)})" and traces["kept edges"]["n"] == 3 * len(drawn)
+        kept_trace = traces["kept edges"]
+        assert kept_trace["name"] == f"kept edges ({len(drawn)})" and kept_trace["n"] == 3 * len(drawn)
         marks = [t for t in state["traces"] if t["text"] and any(": kept (tau" in x for x in t["text"])]
         assert all(f"(tau {state['tau']:.2f})" in x for t in marks for x in t["text"])
         colour_of = {}
@@ -259,7 +260,8 @@ def test_tau_slider_recounts_kept_edges_and_components_like_filter_graph(demo, t
                 colour_of.update({im.name: col for im, col in zip(comp.images, t["marker_color"])})
         if state is not states[0]:  # the page as opened keeps the run's colours, a move recolours
             for k, group in enumerate(truth.components):
-                assert {colour_of[n] for n in group if n in colour_of} == {COMPONENT_COLOURS[k % len(COMPONENT_COLOURS)]}
+                colour = COMPONENT_COLOURS[k % len(COMPONENT_COLOURS)]
+                assert {colour_of[n] for n in group if n in colour_of} == {colour}
             alone = drawn_names - {n for g in truth.components for n in g}
             assert {colour_of[n] for n in alone} <= {ALONE_COLOUR}
     assert len(counts) >= 4  # the sweep really changed the graph
