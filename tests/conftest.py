@@ -6,8 +6,10 @@ with ``MAST3R_REFERENCE_DIR`` (same layout, driven by its ``manifest.json``). Ph
 """
 from __future__ import annotations
 
+import csv
 import json
 import os
+import shutil
 from pathlib import Path
 
 import pytest
@@ -22,6 +24,19 @@ def reference_dir() -> Path:
 
 def data_dir() -> Path:
     return Path(os.environ.get("MAST3R_DATA_DIR", REPO.parent / "shared" / "data"))
+
+
+FULLSIZE_ENV = "MAST3R_FULLSIZE_TESTS"
+
+
+def pytest_collection_modifyitems(config, items):
+    """Full-size (ViT-L) tests run only when ``MAST3R_FULLSIZE_TESTS=1`` (minutes and GBs on a CPU)."""
+    if os.environ.get(FULLSIZE_ENV) == "1":
+        return
+    skip = pytest.mark.skip(reason=f"full-size ViT-L test: opt in with {FULLSIZE_ENV}=1")
+    for item in items:
+        if "fullsize" in item.keywords:
+            item.add_marker(skip)
 
 
 @pytest.fixture(scope="session", autouse=True)
@@ -45,6 +60,14 @@ def manifest(reference) -> dict:
 
 
 @pytest.fixture(scope="session")
+def reference_entries(reference, manifest) -> dict[str, dict]:
+    """The tiny model's state-dict listing (key -> row), independent of our code."""
+    with open(reference / manifest["state_dict"], newline="") as f:
+        rows = csv.DictReader((line for line in f if not line.startswith("#")), delimiter="\t")
+        return {row["key"]: row for row in rows}
+
+
+@pytest.fixture(scope="session")
 def tiny_checkpoint(reference, manifest) -> Path:
     path = reference / manifest["checkpoint"]
     if not path.is_file():
@@ -58,6 +81,28 @@ def photo_sets() -> Path:
     if not root.is_dir():
         pytest.skip(f"photo sets not found at {root} (set MAST3R_DATA_DIR)")
     return root
+
+
+@pytest.fixture(scope="session")
+def photo_subset(photo_sets, tmp_path_factory):
+    """``make(name, n, size=None)``: a new folder with the first ``n`` photos of set ``name`` (in name order),
+    resized to ``size`` = (W, H) when given (EXIF kept); skips when the set is absent."""
+    def make(name: str, n: int, size: tuple[int, int] | None = None) -> Path:
+        from PIL import Image
+
+        src = photo_sets / name / "images"
+        if not src.is_dir():
+            pytest.skip(f"{src} missing")
+        folder = tmp_path_factory.mktemp(name)
+        for path in sorted(src.iterdir())[:n]:
+            if size is None:
+                shutil.copy(path, folder / path.name)
+                continue
+            with Image.open(path) as im:
+                im.resize(size, Image.LANCZOS).save(folder / path.name, quality=92, exif=im.info.get("exif", b""))
+        return folder
+
+    return make
 
 
 @pytest.fixture(scope="module")

@@ -7,8 +7,8 @@ of >= 2 images ranked largest first, ties by first image name, as :func:`~mast3r
 and restyles the figure with ``Plotly.restyle`` / ``Plotly.relayout``: kept (solid) and dropped (dashed)
 edges with their hover text, the colour break of the score scale, the histogram split and its tau line,
 and the cameras coloured by the component they would belong to (grey when alone). Nothing is recomputed
-but the graph: the reconstruction shown is still the run's; rerunning ``run`` with the chosen ``--tau``
-on the same output folder aligns it (cached pairs are reused; only pairs newly kept get their point maps).
+but the graph: the reconstruction shown is still the run's; ``align OUT --tau T`` turns the chosen value
+into one (from the pair artefacts, without the network).
 
 ``window.viewerState`` holds what the page shows (``tau``, ``keptEdges``, ``droppedEdges``,
 ``components``, ``componentSizes``, ``rendered``: whether the restyles of that value are done);
@@ -87,7 +87,7 @@ def controls_html(tau: float, filter_enabled: bool) -> str:
         '<span id="tau-summary"></span>'
         f'<button id="tau-reset" type="button">run\'s tau ({tau:.2f})</button>'
         '<span style="color:#666">keep iff score &gt;= tau; points and cameras are the run\'s: '
-        f'<code>run ... --tau T</code> on this folder aligns at T{note}</span></div>')
+        f'<code>align OUT --tau T</code> aligns at T{note}</span></div>')
 
 
 INIT = "viewerTauInit"

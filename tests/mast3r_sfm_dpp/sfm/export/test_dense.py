@@ -1,15 +1,12 @@
 """Dense outputs on a box room with exact depth maps: clean-up against injected floaters, TSDF mesh of the box,
-depth map files, and what export_reconstruction / run write and remove."""
+depth map files, and what export_reconstruction writes and removes."""
 from __future__ import annotations
-
-import argparse
 
 import numpy as np
 import pytest
 import trimesh
 from PIL import Image
 
-from mast3r_sfm_dpp.cli import run as run_cli
 from mast3r_sfm_dpp.core.types import AlignedComponent, Reconstruction, RegisteredImage, SparsePoints
 from mast3r_sfm_dpp.sfm.export.depth_clean import DEFAULT_TOLERANCE, clean_images, inconsistent_masks
 from mast3r_sfm_dpp.sfm.export.depth_maps import read_depth_map
@@ -211,13 +208,3 @@ def test_depth_maps_mesh_files_and_their_removal(room, tmp_path):
         f"{depth_map_stem(im.name)}.{ext}" for im in images[:2] for ext in ("npz", "png"))
     export_reconstruction(recon, tmp_path, None, viewer=False, sparse_only=True, tsdf_voxel=0.25)
     assert not comp.depth_dir.exists() and not comp.mesh_ply.exists() and not comp.points_ply.exists()
-
-
-def test_run_options_reach_the_config():
-    parser = argparse.ArgumentParser()
-    run_cli.add_arguments(parser)
-    args = parser.parse_args(["imgs", "--out", "o", "--tsdf", "0.02", "--no-clean", "--no-depth-maps"])
-    cfg = run_cli.config_from_args(args)
-    assert cfg.tsdf_voxel == 0.02 and cfg.clean_depth is False and cfg.depth_maps is False
-    cfg = run_cli.config_from_args(parser.parse_args(["imgs", "--out", "o"]))
-    assert cfg.tsdf_voxel is None and cfg.clean_depth is True and cfg.depth_maps is True
