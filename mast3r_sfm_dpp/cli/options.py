@@ -25,7 +25,7 @@ from mast3r_sfm_dpp.core.config import (
 T = TypeVar("T")
 
 OPTION_NAMES = {"pairs_file": "pairs", "filter_enabled": "filter", "timeout_s": "dist-timeout-s",
-                "align.device": "align-device", "align.num_threads": "align-threads"}
+                "align.device": "align-device", "align.num_threads": "align-threads", "tsdf_voxel": "tsdf"}
 """Fields whose option is not named after the field (``--pairs``, ``--filter/--no-filter``, ...)."""
 
 GIVEN = "_given_options"
