@@ -24,6 +24,16 @@ mirror is no rigid motion, no camera pose sees it). True edges get ``true_score`
 Every random draw comes from a generator seeded by ``(seed, what, i, j)``, so adding or removing a pair
 never changes the others (a scene with injected doppelgangers shares its true pairs bit for bit with the
 clean scene).
+
+Big scenes: ``trajectory='street'`` moves forward-looking cameras along a rounded square inside the
+room, ``laps`` times (each lap slightly shifted: the later laps revisit the earlier ones), as a street
+sequence with loop closures; ``graph='retrieval-Na-k'`` builds the retrieval graph of
+:func:`~mast3r_sfm_dpp.sfm.scene_graph.graphs.make_pairs` on a similarity computed from the true
+overlaps (the fraction of each image's grid seen by the other) plus Gaussian noise
+(``retrieval_noise``), so about ``k`` neighbours per image, some of them far along the sequence, and
+pairs that do not overlap are simply not produced. With small images (e.g. 96x72) a thousand cameras
+take seconds to generate; ``make_scene(cfg, store=...)`` writes each pair to an artefact store as it is
+made and returns the artefacts as a lazily loaded sequence, so memory stays bounded.
 """
 from __future__ import annotations
 
@@ -93,9 +103,24 @@ class SyntheticConfig:
     """Network height (px)."""
     span_deg: float = 120.0
     """Angular span of each arc; >= 360 gives a full ring (cameras 360/n apart)."""
+    trajectory: str = "ring"
+    """'ring': arcs / rings of radius :attr:`radius` looking at the room centre; 'street': forward-looking
+    cameras along a rounded square of half-size :attr:`street_half` (:attr:`laps` laps)."""
+    street_half: float = 3.5
+    """Half-size (m) of the street trajectory's square."""
+    laps: int = 2
+    """Laps of the street trajectory; lap ``k`` is shifted ``0.25 k`` m inwards and ``0.1 k`` m up."""
+    street_step: float | None = None
+    """Distance (m) between consecutive street cameras (the laps then follow from ``n_images``: constant
+    density, a longer sequence for more cameras); ``None``: ``n_images`` spread over :attr:`laps` laps."""
+    look_yaw_deg: float = 25.0
+    """Street cameras look this far from the direction of travel, towards the outer walls."""
+    retrieval_noise: float = 0.05
+    """Std of the noise added to the true overlaps for a 'retrieval-*' graph."""
     graph: str = "swin-2-noncyclic"
-    """Pair graph within each component, any :func:`mast3r_sfm_dpp.sfm.scene_graph.graphs.make_pairs` string without
-    retrieval (e.g. 'complete', 'swin-N' (cyclic), 'swin-N-noncyclic', 'logwin-N')."""
+    """Pair graph within each component, any :func:`mast3r_sfm_dpp.sfm.scene_graph.graphs.make_pairs` string
+    (e.g. 'complete', 'swin-N' (cyclic), 'swin-N-noncyclic', 'logwin-N', 'retrieval-Na-k' on the true
+    overlaps)."""
     preset: str | NoisePreset = "clean"
     """Noise preset name (:data:`PRESETS`) or a :class:`NoisePreset`."""
     outlier_frac: float | None = None
@@ -188,10 +213,71 @@ def _look_at(position: np.ndarray, target: np.ndarray, roll: float) -> np.ndarra
     return c2w
 
 
+def _street_point(cfg: SyntheticConfig, u: np.ndarray, inset: float) -> tuple[np.ndarray, np.ndarray]:
+    """Positions (N, 2) in the x/z plane and unit travel directions (N, 2) at fractions ``u`` of a
+    counter-clockwise rounded square (half-size ``street_half - inset``, corner radius a third of it)."""
+    h = cfg.street_half - inset
+    r = h / 3
+    straight, arc = 2 * (h - r), np.pi * r / 2
+    total = 4 * (straight + arc)
+    t = (np.asarray(u) % 1.0) * total
+    side, t = np.divmod(t, straight + arc)
+    pos, tang = np.zeros(t.shape + (2,)), np.zeros(t.shape + (2,))
+    on_arc = t > straight
+    # side 0 runs along +x at z = -h, then turns towards +z, and so on (rotated by 90 degrees per side)
+    local_pos = np.where(on_arc[..., None],
+                         np.stack([(h - r) + r * np.sin((t - straight) / r),
+                                   -(h - r) - r * np.cos((t - straight) / r)], -1),
+                         np.stack([-(h - r) + t, np.full_like(t, -h)], -1))
+    local_tan = np.where(on_arc[..., None],
+                         np.stack([np.cos((t - straight) / r), np.sin((t - straight) / r)], -1),
+                         np.stack([np.ones_like(t), np.zeros_like(t)], -1))
+    ang = side * np.pi / 2
+    c, s_ = np.cos(ang), np.sin(ang)
+    pos[..., 0] = c * local_pos[..., 0] - s_ * local_pos[..., 1]
+    pos[..., 1] = s_ * local_pos[..., 0] + c * local_pos[..., 1]
+    tang[..., 0] = c * local_tan[..., 0] - s_ * local_tan[..., 1]
+    tang[..., 1] = s_ * local_tan[..., 0] + c * local_tan[..., 1]
+    return pos, tang
+
+
+def _street_perimeter(cfg: SyntheticConfig) -> float:
+    h = cfg.street_half
+    r = h / 3
+    return 4 * (2 * (h - r) + np.pi * r / 2)
+
+
+def _street_cameras(cfg: SyntheticConfig, rng: np.random.Generator) -> list[np.ndarray]:
+    n, laps = cfg.n_images, max(cfg.laps, 1)
+    poses = []
+    yaw = np.radians(cfg.look_yaw_deg)
+    for k in range(n):
+        if cfg.street_step is not None:
+            along = k * cfg.street_step / _street_perimeter(cfg)
+        else:
+            along = k * laps / n
+        lap, u = int(along), along % 1.0
+        (x, z), (tx, tz) = _street_point(cfg, np.array(u), 0.25 * lap)
+        # turn the view from the direction of travel towards the outside (the travel is counter-clockwise)
+        fx, fz = np.cos(-yaw) * tx - np.sin(-yaw) * tz, np.sin(-yaw) * tx + np.cos(-yaw) * tz
+        y = -0.1 * lap + rng.normal(0, cfg.height_jitter)
+        pos = np.array([x, y, z])
+        target = pos + 4.0 * np.array([fx, 0.0, fz]) + np.array([0.0, rng.normal(0, cfg.target_jitter), 0.0])
+        poses.append(_look_at(pos, target, np.radians(rng.normal(0, cfg.roll_jitter_deg))))
+    return poses
+
+
 def _cameras(cfg: SyntheticConfig, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
     """(N, 4, 4) poses (unit scale) and (N,) group ids of all non-isolated cameras."""
     poses, groups = [], []
     n = cfg.n_images
+    if cfg.trajectory not in ("ring", "street"):
+        raise ValueError(f"trajectory must be 'ring' or 'street', got {cfg.trajectory!r}")
+    if cfg.trajectory == "street":
+        if cfg.components != 1:
+            raise ValueError("the street trajectory has one component")
+        poses = _street_cameras(cfg, rng)
+        return np.stack(poses), np.zeros(len(poses), np.int64)
     for g in range(cfg.components):
         centre = np.pi * g
         if cfg.span_deg >= 360:
@@ -318,6 +404,43 @@ def _pair_geometry(a: _View, b: _View, seed: int, ids: tuple[int, int], noise: N
             "match_conf": (1.0 + np.exp(rng.normal(0, 0.5, len(m)))).astype(np.float32)}
 
 
+def overlap_matrix(views: list[_View], chunk: int = 64) -> np.ndarray:
+    """(n, n) fraction of each image's stride grid that projects inside the other image (in front of it);
+    the room is convex, so nothing is occluded. Vectorised over the other cameras."""
+    n = len(views)
+    H, W = views[0].depth.shape
+    out = np.zeros((n, n))
+    w2c = np.stack([np.linalg.inv(v.c2w) for v in views])  # (n, 4, 4)
+    K = views[0].K
+    for i, v in enumerate(views):
+        pts = v.world(v.grid.reshape(-1, 2))  # (G, 3)
+        for start in range(0, n, chunk):
+            T = w2c[start:start + chunk]
+            cam = np.einsum("nij,gj->ngi", T[:, :3, :3], pts) + T[:, None, :3, 3]
+            z = cam[..., 2]
+            with np.errstate(divide="ignore", invalid="ignore"):
+                u = K[0, 0] * cam[..., 0] / z + K[0, 2]
+                vv = K[1, 1] * cam[..., 1] / z + K[1, 2]
+            inside = (z > 0) & (u >= 0) & (u <= W - 1) & (vv >= 0) & (vv <= H - 1)
+            out[i, start:start + chunk] = inside.mean(1)
+    return out
+
+
+def _graph_pairs(cfg: SyntheticConfig, views: list[_View]) -> list[tuple[int, int]]:
+    """The pairs of one component of ``n_images`` views (retrieval graphs: on noisy true overlaps)."""
+    from mast3r_sfm_dpp.sfm.scene_graph.graphs import parse_graph
+
+    n = len(views)
+    if parse_graph(cfg.graph)[0] != "retrieval":
+        return make_pairs(n, cfg.graph)
+    ov = overlap_matrix(views)
+    sim = (ov + ov.T) / 2
+    noise = np.random.default_rng([cfg.seed, 3]).normal(0, cfg.retrieval_noise, sim.shape)
+    sim = np.clip(sim + (noise + noise.T) / 2, 0.0, 1.0)
+    np.fill_diagonal(sim, 1.0)
+    return make_pairs(n, cfg.graph, sim=sim, seed=cfg.seed)
+
+
 def _doppelganger_candidates(views: list[_View], groups: np.ndarray, graph: set[tuple[int, int]],
                              min_matches: int) -> list[tuple[int, int, np.ndarray, int]]:
     """Non-graph same-group pairs with the room rotation making them overlap most: (i, j, G, overlap)."""
@@ -354,8 +477,12 @@ def _name_hash(name: str) -> str:
     return hashlib.sha256(f"synthetic|{name}".encode()).hexdigest()
 
 
-def make_scene(cfg: SyntheticConfig | None = None) -> SyntheticScene:
-    """Generate a synthetic scene (cameras, depths, images, pair artefacts) from ``cfg``."""
+def make_scene(cfg: SyntheticConfig | None = None, store: ArtefactStore | None = None) -> SyntheticScene:
+    """Generate a synthetic scene (cameras, depths, images, pair artefacts) from ``cfg``.
+
+    ``store``: save every artefact there as soon as it is made and return them as a lazily loaded
+    :class:`~mast3r_sfm_dpp.sfm.align.source.StoredArtefacts` (bounded memory for big scenes).
+    """
     cfg = cfg or SyntheticConfig()
     if cfg.room[0] != cfg.room[2]:
         raise ValueError("room x and z sizes must be equal (square footprint)")
@@ -380,28 +507,38 @@ def make_scene(cfg: SyntheticConfig | None = None) -> SyntheticScene:
         colours.append(_texture(hits / cfg.scale, half / cfg.scale))
     pairs = [(g0 + a, g0 + b) for g in range(cfg.components)
              for g0 in [int(np.flatnonzero(groups == g)[0])]
-             for a, b in make_pairs(cfg.n_images, cfg.graph)]
+             for a, b in _graph_pairs(cfg, views[g0:g0 + cfg.n_images])]
     producer = {"name": "synthetic", "config": {k: v for k, v in asdict(cfg).items() if k != "preset"},
                 "noise": asdict(noise)}
     artefacts, dg_pairs, zero_pairs = [], [], []
+    keys: list[str] = []
+
+    def emit(art: PairArtefact) -> None:
+        if store is None:
+            artefacts.append(art)
+        else:
+            keys.append(pair_key(art.hash_i, art.hash_j, "synthetic"))
+            store.save(keys[-1], art)
+
     for i, j in pairs:
         geo = _pair_geometry(views[i], views[j], cfg.seed, (i, j), noise, cfg.min_matches, cfg.dtype)
         if geo is not None:
-            artefacts.append(_artefact(names, i, j, geo, cfg.true_score, s, producer))
+            emit(_artefact(names, i, j, geo, cfg.true_score, s, producer))
     if cfg.zero_match_pair:
         i, j = 0, max(j for j in range(1, cfg.n_images) if (0, j) not in pairs)
         geo = _pair_geometry(views[i], views[j], cfg.seed, (i, j), noise, 0, cfg.dtype, zero_matches=True)
-        artefacts.append(_artefact(names, i, j, geo, cfg.true_score, s, producer))
+        emit(_artefact(names, i, j, geo, cfg.true_score, s, producer))
         zero_pairs.append((names[i], names[j]))
     used: set[int] = set()
-    for i, j, G, _ in _doppelganger_candidates(views, groups, set(pairs), cfg.min_matches):
+    candidates = _doppelganger_candidates(views, groups, set(pairs), cfg.min_matches) if cfg.doppelgangers else []
+    for i, j, G, _ in candidates:
         if len(dg_pairs) == cfg.doppelgangers:
             break
         if i in used or j in used:
             continue
         fake = _View(G @ views[j].c2w, K, views[j].depth, views[j].grid)
         geo = _pair_geometry(views[i], fake, cfg.seed, (i, j), noise, cfg.min_matches, cfg.dtype)
-        artefacts.append(_artefact(names, i, j, geo, cfg.doppelganger_score, s, producer))
+        emit(_artefact(names, i, j, geo, cfg.doppelganger_score, s, producer))
         dg_pairs.append((names[i], names[j]))
         used.update((i, j))
     k, off = cfg.orig_factor, (cfg.orig_factor - 1) / 2  # pixel centres: u1 = (u + 0.5) k - 0.5
@@ -409,6 +546,10 @@ def make_scene(cfg: SyntheticConfig | None = None) -> SyntheticScene:
     orig_size = (int(round(W * cfg.orig_factor)), int(round(H * cfg.orig_factor)))
     images = {n: ImageMeta(name=n, size=(W, H), orig_size=orig_size, to_orig=to_orig, colors=col, K=K.copy())
               for n, col in zip(names, colours)}
+    if store is not None:
+        from mast3r_sfm_dpp.sfm.align.source import StoredArtefacts
+
+        artefacts = StoredArtefacts(store, keys)
     return SyntheticScene(names=names, artefacts=artefacts, images=images, cam2world=c2w,
                           K=np.repeat(K[None], n_all, 0), depth=np.stack([v.depth for v in views]),
                           group=groups, doppelganger_pairs=dg_pairs, zero_match_pairs=zero_pairs)

@@ -17,7 +17,7 @@ from mast3r_sfm_dpp.sfm.pipeline import RunConfig, RunManifest
 
 WEIGHTS_OPTIONS = ["weights"]
 PREPROCESS_OPTIONS = ["preprocess.size", "preprocess.frontend"]
-DEVICE_OPTIONS = ["pairwise.device", "pairwise.batch_size", "pairwise.autocast"]
+DEVICE_OPTIONS = ["pairwise.device", "pairwise.batch_size", "pairwise.autocast", "pairwise.encoding_budget_mb"]
 FAST_CPU_OPTIONS = ["pairwise.fast_cpu"]
 VOTE_OPTIONS = ["pairwise.vote"]
 TAU_OPTIONS = ["tau"]
@@ -25,8 +25,8 @@ GRAPH_OPTIONS = ["graph", "pairs_file", "seed"]
 PAIRWISE_OPTIONS = [*WEIGHTS_OPTIONS, *GRAPH_OPTIONS, "on_bad_image", *PREPROCESS_OPTIONS, *VOTE_OPTIONS,
                     "pairwise.geometry", "pairwise.precision", *DEVICE_OPTIONS, *FAST_CPU_OPTIONS, "timeout_s"]
 FILTER_OPTIONS = [*TAU_OPTIONS, "filter_enabled", "min_matches"]
-ALIGN_OPTIONS = ["align.level", "align.shared_intrinsics", "align.known_intrinsics", "align.niter1", "align.niter2",
-                 "align.device", "align.num_threads"]
+ALIGN_OPTIONS = ["align.level", "align.init", "align.shared_intrinsics", "align.known_intrinsics", "align.niter1",
+                 "align.niter2", "align.device", "align.num_threads"]
 EXPORT_OPTIONS = ["conf_threshold", "sparse_only", "glb", "viewer", "clean_depth", "tsdf_voxel", "depth_maps"]
 
 

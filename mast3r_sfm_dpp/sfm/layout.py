@@ -10,6 +10,7 @@ Layout of ``OUT`` (written by ``run``; everything but ``config.json`` and ``arte
                                           score histogram, timings) and its picture (top views, histogram)
     OUT/viewer.html                       self-contained 3D viewer (needs the ``viz`` extra: plotly)
     OUT/artefacts/                        pair artefacts (resume cache)
+    OUT/align_cache/                      one file per aligned component, keyed by its inputs (resume cache)
     OUT/components/000/points.ply         dense points: coloured, confidence-filtered, binary little-endian
     OUT/components/000/sparse.ply         sparse points (one per track)
     OUT/components/000/cameras.json       per image: K (network and original resolution), cam2world, sizes
@@ -38,6 +39,7 @@ REPORT_JSON = "report.json"
 REPORT_PNG = "report.png"
 VIEWER = "viewer.html"
 ARTEFACTS = "artefacts"
+ALIGN_CACHE = "align_cache"
 COMPONENTS = "components"
 GEO_EVAL = "geo/geo_eval.json"
 
@@ -160,6 +162,11 @@ class OutputLayout:
     @property
     def artefacts(self) -> Path:
         return self.root / ARTEFACTS
+
+    @property
+    def align_cache(self) -> Path:
+        """Cached component alignments (:mod:`mast3r_sfm_dpp.sfm.align.cache`)."""
+        return self.root / ALIGN_CACHE
 
     @property
     def components_dir(self) -> Path:

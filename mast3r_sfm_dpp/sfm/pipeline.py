@@ -64,7 +64,7 @@ log = logging.getLogger(__name__)
 MANIFEST_VERSION = 1
 
 Aligner = Callable[..., Reconstruction]
-"""The back end that turns the kept pairs into cameras: called as ``aligner(artefacts, images, graph=graph,
+"""The back end that turns the kept pairs into cameras: called as ``aligner(artefacts, graph, images,
 config=align_config)`` like :func:`~mast3r_sfm_dpp.sfm.align.component.align_scene` (the default); e.g. the
 COLMAP back end of :mod:`mast3r_sfm_dpp.integrations.colmap.backend`."""
 
@@ -245,7 +245,10 @@ def reconstruct_from_artefacts(artefacts: list[PairArtefact], images: dict[str, 
     if not graph.components:
         _stop(layout, graph, _nothing_kept_message(graph, cfg))
     t0 = time.perf_counter()
-    recon = (aligner or align_scene)(artefacts, images, graph=graph, config=cfg.align)
+    if aligner is None:
+        recon = align_scene(artefacts, graph, images, config=cfg.align, cache=layout.align_cache)
+    else:
+        recon = aligner(artefacts, graph, images, config=cfg.align)
     timings["align"] = time.perf_counter() - t0
     if not recon.components:
         reasons = sorted(set(recon.unregistered.values()))

@@ -99,7 +99,7 @@ class ColmapAligner:
         self.mapping = self.config.mapping()
         check_mapper(self.mapping)  # before any work
 
-    def __call__(self, artefacts: list[PairArtefact], images: dict[str, ImageMeta] | None, graph: FilteredGraph,
+    def __call__(self, artefacts: list[PairArtefact], graph: FilteredGraph, images: dict[str, ImageMeta] | None,
                  config: AlignConfig | None = None) -> Reconstruction:
         metas = metas_for(artefacts, images)
         kept = [a for a, k in zip(artefacts, graph.kept) if k]

@@ -105,7 +105,7 @@ def write_demo(out: Path, config: SyntheticConfig | None = None, align: bool = F
     if align:
         from mast3r_sfm_dpp.sfm.align.component import align_scene
 
-        recon = align_scene(scene.artefacts, scene.images, graph=graph)
+        recon = align_scene(scene.artefacts, graph, scene.images)
     else:
         recon = truth_reconstruction(scene, graph)
     _hide_ceiling(recon, scene, ceiling_y=-0.499 * config.room[1] * config.scale)

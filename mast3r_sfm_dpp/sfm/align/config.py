@@ -21,6 +21,10 @@ reprojection error discounts the epipolar component that depth errors produce, d
 degraded translations, focals and depths there)."""
 
 
+Init = Literal["global", "tree"]
+INITS: tuple[str, ...] = get_args(Init)
+
+
 @dataclass
 class AlignConfig:
     """How to align one component. Defaults are the ones validated on the §8.2 synthetic scenes."""
@@ -38,6 +42,11 @@ class AlignConfig:
     errors; 0 gives the isotropic official distances. Measured on the §8.2 'mild' scenes this divides
     the coarse pose errors by about 5, and without it a reprojection error with frozen depths pulls the
     poses towards the depth noise (worse rotations and depths than the coarse stage)."""
+    init: Init = "global"
+    """First poses: 'global' (default) averages the pairwise Procrustes similarities of *all* kept edges
+    (rotations, then scales, then centres; :mod:`mast3r_sfm_dpp.sfm.align.averaging`), so that loops
+    close and long chains do not pile up drift; 'tree' composes them along the maximum spanning tree
+    (the earlier behaviour)."""
     lr1: float = 0.02
     """Coarse learning rate. Lower than the official 0.07 because every camera starts from the
     Procrustes initialisation (not from identity) in normalised units, where 0.07 is a 7 % jump."""
@@ -54,7 +63,19 @@ class AlignConfig:
     ``coarse_scale`` over the first half of the coarse stage (graduated non-convexity), so that a
     loop-closure error of the initial chain is not mistaken for outliers."""
     lr2: float = 0.01
-    """Fine learning rate (official: 0.01)."""
+    """Fine learning rate (official: 0.01) when :attr:`fine_step_px` is ``None``."""
+    fine_step_px: float | None = None
+    """Initial Adam step of the fine stage in pixels instead of :attr:`lr2`: each parameter group gets the
+    learning rate that moves the image by about this much (rotations and translations ``step / focal``,
+    log focal ``step / (W/2)``, principal point ``step / W``). With one learning rate (the official 0.01)
+    the first steps move a 512-pixel image by 4-5 pixels, far more than a fine stage starting from a
+    converged coarse one has to correct: its objective first rises (x2.5 on the §8.2 'mild' arc) and the
+    stage spends its iterations coming back -- on an exact scene it does not get back below the start,
+    the reason it used to be rejected there. Default ``None`` (keep :attr:`lr2`) all the same: with
+    1-pixel steps the 'mild' arc ends at the same objective but at a 4x larger ATE, because that
+    objective is nearly flat along the directions that move the cameras (depth scale against forward
+    translation), which the large steps traverse and small ones do not in 150 iterations; the fine stage
+    keeps its best iterate instead (never worse than its start)."""
     niter2: int = 150
     """Fine iterations; 0 skips the fine stage. Official: 300; it starts from a converged coarse stage
     here (not from a poor one), and 150 reach the accuracy of 300 on the §8.2 scenes at half the cost."""
@@ -63,6 +84,14 @@ class AlignConfig:
     measured on the §8.2 scenes, a Cauchy kernel (quadratic for inliers) gives better poses."""
     fine_scale: float = 3.0
     """Scale (px) of the fine kernel when it is 'cauchy' or 'geman-mcclure'."""
+    fine_depth_weight: float = 0.0
+    """Weight of the depth-consistency term in the fine objective
+    (:func:`~mast3r_sfm_dpp.sfm.align.losses.depth_residuals`: the disagreement of a match's two lifts
+    along the viewing ray, which reprojection errors cannot see; 1 = the Mahalanobis weight of
+    ``depth_sigma`` against ``pixel_sigma``). Default 0: measured on the §8.2 'mild' arc at 512x384 it
+    costs accuracy (fine ATE_rel 0.003 -> 0.012) by pulling the poses towards the depth noise; on
+    small-image rings (96x72, f ~ 83 px), where a pixel is a large angle, it helps (128-camera ring
+    refine ATE_rel 0.032 -> 0.027)."""
     fine_outlier_factor: float = 3.0
     """Matches whose coarse residual exceeds this many ``coarse_scale`` are left out of the fine stage."""
     opt_pp: bool = True
@@ -99,4 +128,6 @@ class AlignConfig:
             check_int("num_threads", "CPU threads of the alignment", self.num_threads, 1, 10_000)
         for name in ("lr1", "lr2", "pixel_sigma", "depth_sigma"):
             check_finite(name, "a positive alignment parameter", getattr(self, name), 1e-12, 1e6)
+        if self.init not in INITS:
+            raise ValueError(f"init must be one of {INITS}, got {self.init!r}")
         resolve_device(self.device)

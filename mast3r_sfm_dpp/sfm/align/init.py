@@ -117,11 +117,13 @@ def relative_pose(art: PairArtefact, child_view: CanonicalView, parent_view: Can
     """
     g, stride = art.geometry, art.partner_stride
     grid = pixel_grid(*child_view.conf.shape, stride)
-    src = child_view.points[grid[..., 1], grid[..., 0]].reshape(-1, 3)
+    src = child_view.points_at(stride).reshape(-1, 3)
     dst = g["pts_ji"].reshape(-1, 3).astype(np.float64)
-    child_conf = child_view.conf[grid[..., 1], grid[..., 0]].ravel()
+    child_conf = child_view.conf[grid[..., 1], grid[..., 0]].ravel().astype(np.float64)
     w = (g["conf_ji"].reshape(-1).astype(np.float64) - CONF_OFFSET) * child_conf
     ok = np.isfinite(src).all(1) & np.isfinite(dst).all(1) & (w > 0)
+    if ok.sum() < 3:
+        raise ValueError(f"pair {art.image_i} / {art.image_j}: too few valid partner points for a pose")
     s, R, t = umeyama(src[ok], dst[ok], w[ok])
     self_z = g["pts_ii"][..., 2].astype(np.float64)
     ratio = parent_view.depth / self_z
@@ -135,11 +137,17 @@ def initial_poses(n: int, tree: list[tuple[int, int]], oriented: dict[tuple[int,
 
     ``oriented[(p, c)]`` is the pair artefact of each tree edge seen as (p, c).
     """
+    return compose_tree(n, tree, {(p, c): relative_pose(oriented[(p, c)], views[c], views[p]) for p, c in tree})
+
+
+def compose_tree(n: int, tree: list[tuple[int, int]],
+                 relative: dict[tuple[int, int], tuple[float, np.ndarray, np.ndarray]]) -> PoseInit:
+    """Compose the similarities ``relative[(p, c)]`` (``X_p ~= s R X_c + t``) along ``tree`` from its root."""
     rot = np.repeat(np.eye(3)[None], n, 0)
     center = np.zeros((n, 3))
     scale = np.ones(n)
     for p, c in tree:
-        s, R, t = relative_pose(oriented[(p, c)], views[c], views[p])
+        s, R, t = relative[(p, c)]
         rot[c] = rot[p] @ R
         center[c] = center[p] + scale[p] * rot[p] @ t
         scale[c] = scale[p] * s

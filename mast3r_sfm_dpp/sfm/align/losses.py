@@ -122,11 +122,32 @@ def reprojection_residuals(cams: Cameras, m: MatchSet, pixel_sigma: float, depth
     return out[0], out[1]
 
 
+def depth_residuals(cams: Cameras, m: MatchSet, pixel_sigma: float, depth_sigma: float) -> torch.Tensor:
+    """(M,) disagreement of the two lifts of every match along their mean viewing ray, relative to their
+    mean depth, in pixel-equivalent units: ``(delta / depth) / depth_sigma * pixel_sigma``.
+
+    This is the component of :func:`coarse_residuals` that a reprojection error cannot see (a depth
+    error moves a point along its own ray): the information on each camera's depth scale and on the
+    translation along the viewing direction that the point maps carry. Scaled this way, a depth
+    discrepancy of ``depth_sigma`` weighs like a reprojection error of ``pixel_sigma``.
+    """
+    f = _frames(cams, m, both=False)
+    ray = torch.nn.functional.normalize(
+        torch.nn.functional.normalize(f.a_in_a, dim=-1) + torch.nn.functional.normalize(f.ray_b_in_a, dim=-1), dim=-1)
+    along = ((f.a_in_a - f.b_in_a) * ray).sum(-1).abs()
+    return 2.0 * along / (f.depth_a + f.depth_b).clamp_min(MIN_DEPTH) * (pixel_sigma / max(depth_sigma, 1e-12))
+
+
 def fine_loss(cams: Cameras, m: MatchSet, kind: str, scale: float, pixel_sigma: float,
-              depth_sigma: float) -> torch.Tensor:
-    """Confidence-weighted mean of the robust kernel of both reprojection errors of every match (px)."""
+              depth_sigma: float, depth_weight: float = 0.0) -> torch.Tensor:
+    """Confidence-weighted mean of the robust kernel of both reprojection errors of every match (px),
+    plus ``depth_weight`` times that of the :func:`depth_residuals` (same kernel, same units)."""
     ea, eb = reprojection_residuals(cams, m, pixel_sigma, depth_sigma)
-    return (m.conf * (robust(ea, kind, scale) + robust(eb, kind, scale))).sum() / (2 * m.conf.sum())
+    loss = (m.conf * (robust(ea, kind, scale) + robust(eb, kind, scale))).sum() / (2 * m.conf.sum())
+    if depth_weight > 0 and depth_sigma > 0:
+        ed = depth_residuals(cams, m, pixel_sigma, depth_sigma)
+        loss = loss + depth_weight * (m.conf * robust(ed, kind, scale)).sum() / m.conf.sum()
+    return loss
 
 
 def prior_loss(model: SceneModel, focal_sigma: float, pp_sigma: float, depth_sigma: float | None) -> torch.Tensor:

@@ -55,33 +55,52 @@ def anchor_starts(sizes: list[tuple[int, int]], subsample: int) -> np.ndarray:
     return np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
 
 
+COLUMNS = ("img_a", "img_b", "uv_a", "uv_b", "anchor_a", "anchor_b", "offset_a", "offset_b", "conf", "pair")
+"""The per-match columns of a :class:`MatchSet`."""
+_COMPACT = {"img_a": np.int32, "img_b": np.int32, "uv_a": np.int32, "uv_b": np.int32, "anchor_a": np.int64,
+            "anchor_b": np.int64, "offset_a": np.float32, "offset_b": np.float32, "conf": np.float32,
+            "pair": np.int32}
+"""Storage dtypes of the columns while pairs are collected (22 + 16 bytes per match)."""
+
+
+def pair_columns(k: int, i: int, j: int, art: PairArtefact, views: list[CanonicalView], starts: np.ndarray,
+                 subsample: int) -> dict[str, np.ndarray]:
+    """The match columns (compact dtypes) of pair number ``k``, the artefact seen as ``(i, j)``."""
+    g = art.geometry
+    xy_a, xy_b = g["xy_i"].astype(np.int64), g["xy_j"].astype(np.int64)
+    ok = _inside(xy_a, views[i].conf.shape) & _inside(xy_b, views[j].conf.shape)
+    if not ok.all():
+        log.warning("%s / %s: %d matches outside the images ignored", art.image_i, art.image_j, (~ok).sum())
+    m = int(ok.sum())
+    cols = {}
+    for side, img, xy in (("a", i, xy_a[ok]), ("b", j, xy_b[ok])):
+        H, W = views[img].conf.shape
+        cols[f"img_{side}"] = np.full(m, img)
+        cols[f"uv_{side}"] = xy
+        cols[f"anchor_{side}"] = starts[img] + cell_index(xy, W, H, subsample)
+        cols[f"offset_{side}"] = views[img].rel_depth[xy[:, 1], xy[:, 0]]
+    cols["conf"] = g["match_conf"][ok]
+    cols["pair"] = np.full(m, k)
+    return {key: np.asarray(v, _COMPACT[key]) for key, v in cols.items()}
+
+
+def match_set(parts: list[dict[str, np.ndarray]], pair_images: np.ndarray, dtype: torch.dtype,
+              device: str | torch.device) -> MatchSet:
+    """A :class:`MatchSet` from the columns of :func:`pair_columns` (in pair order) and the (P, 2) images."""
+    out = {"pair_images": torch.as_tensor(np.asarray(pair_images, np.int64).reshape(-1, 2), device=device)}
+    for key in COLUMNS:
+        arr = np.concatenate([p[key] for p in parts]) if parts else \
+            np.zeros((0, 2) if key.startswith("uv") else (0,), _COMPACT[key])
+        integer = key.startswith(("img", "anchor", "pair"))
+        out[key] = torch.as_tensor(arr, device=device).to(torch.long if integer else dtype)
+    return MatchSet(**out)
+
+
 def condense(pairs: list[tuple[int, int, PairArtefact]], views: list[CanonicalView], starts: np.ndarray,
              subsample: int, dtype: torch.dtype, device: str) -> MatchSet:
     """Flatten the matches of ``pairs`` ``(i, j, artefact seen as (i, j))`` (a loop over pairs, setup only)."""
-    cols: dict[str, list[np.ndarray]] = {k: [] for k in ("img_a", "img_b", "uv_a", "uv_b", "anchor_a", "anchor_b",
-                                                         "offset_a", "offset_b", "conf", "pair")}
-    for k, (i, j, art) in enumerate(pairs):
-        g = art.geometry
-        xy_a, xy_b = g["xy_i"].astype(np.int64), g["xy_j"].astype(np.int64)
-        ok = _inside(xy_a, views[i].conf.shape) & _inside(xy_b, views[j].conf.shape)
-        if not ok.all():
-            log.warning("%s / %s: %d matches outside the images ignored", art.image_i, art.image_j, (~ok).sum())
-        m = int(ok.sum())
-        for side, img, xy in (("a", i, xy_a[ok]), ("b", j, xy_b[ok])):
-            H, W = views[img].conf.shape
-            cols[f"img_{side}"].append(np.full(m, img))
-            cols[f"uv_{side}"].append(xy)
-            cols[f"anchor_{side}"].append(starts[img] + cell_index(xy, W, H, subsample))
-            cols[f"offset_{side}"].append(views[img].rel_depth[xy[:, 1], xy[:, 0]])
-        cols["conf"].append(g["match_conf"][ok].astype(np.float64))
-        cols["pair"].append(np.full(m, k))
-    out = {"pair_images": torch.as_tensor(np.array([(i, j) for i, j, _ in pairs], np.int64).reshape(-1, 2),
-                                          device=device)}
-    for key, parts in cols.items():
-        arr = np.concatenate(parts) if parts else np.zeros((0, 2) if key.startswith("uv") else (0,))
-        integer = key.startswith(("img", "anchor", "pair"))
-        out[key] = torch.as_tensor(arr, dtype=torch.long if integer else dtype, device=device)
-    return MatchSet(**out)
+    parts = [pair_columns(k, i, j, art, views, starts, subsample) for k, (i, j, art) in enumerate(pairs)]
+    return match_set(parts, np.array([(i, j) for i, j, _ in pairs], np.int64), dtype, device)
 
 
 def _inside(xy: np.ndarray, shape: tuple[int, int]) -> np.ndarray:

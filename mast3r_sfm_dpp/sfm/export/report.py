@@ -6,13 +6,15 @@
      "num_images": 12, "num_registered": 11,
      "components": [{"index": 0, "folder": "components/000", "num_images": 6, "images": [...],
                      "num_sparse_points": 900, "num_dense_points": 120000 | null,
-                     "num_edges": 9, "stats": {...}}, ...],
+                     "num_edges": 9, "stage": "refine" | "coarse" | ..., "stats": {...}}, ...],
      "unregistered": {"name": "reason", ...},
      "edges": {"evaluated": 20, "kept": 15, "dropped": 5, "dropped_by_reason": {"reason": 5},
                "dropped_edges": [{"image_i", "image_j", "score", "reason"}, ...]},
      "score_histogram": {"bin_edges": [0, 0.05, ..., 1], "kept": [...], "dropped": [...]},
      "timings": {"stage": seconds, ...}}
 
+``stage``: the alignment stage whose result the component is (the fine stage's when it lowered its
+objective, else the coarse one's; ``null`` for components that were not aligned here).
 Histogram bins are ``[e_k, e_{k+1})`` with the last one closed; NaN scores are not counted.
 ``report.png``: the camera layout of each component seen from above (the x/z plane; y is the root
 camera's down axis) with centres and viewing directions, and the histogram of pair scores with tau.
@@ -79,7 +81,7 @@ def build_report(recon: Reconstruction, record: SceneGraphRecord | None,
         components.append({
             "index": k, "folder": f"{COMPONENTS}/{k:03d}", "num_images": len(comp.images), "images": comp.names,
             "num_sparse_points": int(len(comp.sparse.xyz)), "num_dense_points": dense,
-            "num_edges": len(comp.edges), "stats": _json_safe(comp.stats)})
+            "num_edges": len(comp.edges), "stage": comp.stats.get("stage"), "stats": _json_safe(comp.stats)})
     dropped = [e for e in edges if not e.kept]
     by_reason: dict[str, int] = {}
     for e in dropped:

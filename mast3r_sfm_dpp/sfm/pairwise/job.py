@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import logging
 import os
+from collections import OrderedDict
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -108,19 +109,41 @@ class PairwiseOutput:
 
 
 class PreparedImages(Sequence):
-    """The images of a job, preprocessed on first access and kept (index -> :class:`PreprocessedImage`)."""
+    """The images of a job, preprocessed on first access (index -> :class:`PreprocessedImage`).
 
-    def __init__(self, files: Sequence[ImageFile], preprocess: PreprocessConfig):
-        self._files, self._preprocess = files, preprocess
-        self._cache: dict[int, PreprocessedImage] = {}
+    The network inputs (float32 tensors, about 2.4 MB per 512x384 image) are kept for the ``keep``
+    images used last (an image is read again from disk when it is needed after that); the rest of each
+    image (network size, ``to_orig``, colours: what the later stages use) is kept for every image and
+    is what iterating gives (:meth:`light`).
+    """
+
+    def __init__(self, files: Sequence[ImageFile], preprocess: PreprocessConfig, keep: int = 64):
+        self._files, self._preprocess, self._keep = files, preprocess, keep
+        self._cache: OrderedDict[int, PreprocessedImage] = OrderedDict()
+        self._light: dict[int, PreprocessedImage] = {}
 
     def __len__(self) -> int:
         return len(self._files)
 
     def __getitem__(self, i: int) -> PreprocessedImage:
-        if i not in self._cache:
-            self._cache[i] = self._preprocess.load(self._files[i].path)
-        return self._cache[i]
+        if i in self._cache:
+            self._cache.move_to_end(i)
+            return self._cache[i]
+        image = self._preprocess.load(self._files[i].path)
+        self._light[i] = replace(image, img=image.img.new_zeros((1, 3, 0, 0)))
+        self._cache[i] = image
+        while len(self._cache) > self._keep:
+            self._cache.popitem(last=False)
+        return image
+
+    def light(self, i: int) -> PreprocessedImage:
+        """Image ``i`` without its network input (``img`` is an empty tensor); loads it if never seen."""
+        if i not in self._light:
+            self[i]
+        return self._light[i]
+
+    def __iter__(self):
+        return (self.light(i) for i in range(len(self)))
 
 
 def collect_images(folder: str | os.PathLike, on_error: str = "skip", session: Session | None = None,
@@ -215,7 +238,7 @@ def build_pairs(files: Sequence[ImageFile], job: PairwiseJob, runner: PairInfere
         if parse_graph(graph)[0] == "retrieval":
             sim = similarity_matrix(np.stack(session.map_shards(
                 contiguous_shares(range(len(files)), session.info.world_size),
-                lambda indices: _descriptors(runner, prepared, indices, progress))))
+                lambda indices: _descriptors(runner, prepared, indices, progress, job.pairwise.encoding_budget_mb))))
         pairs = make_pairs(len(files), graph, sim=sim, seed=job.seed)
     pairs = session.broadcast(pairs)  # rank 0's list, even if floating-point ties differ on another machine
     log.info("%d images, graph %s: %d pairs", len(files), graph, len(pairs))
@@ -232,15 +255,28 @@ def _load_network(weights: str, session: Session):
     return load_network(weights)
 
 
-def _descriptors(runner: PairInference, prepared: Sequence, indices: list[int],
-                 progress: bool) -> list[np.ndarray]:
-    """Retrieval descriptors of images ``indices`` (encoding them into ``runner``, kept for the pairs)."""
+def _descriptors(runner: PairInference, prepared: Sequence, indices: list[int], progress: bool,
+                 budget_mb: float | None = None) -> list[np.ndarray]:
+    """Retrieval descriptors of images ``indices``, encoding them into ``runner``; the encodings are kept
+    for the pairs while they fit in ``budget_mb`` (MiB; ``None``: all), the later ones are forgotten."""
+    out, kept = [], 0
+    budget = None if budget_mb is None else budget_mb * 2**20
     with tqdm(total=len(indices), desc="encode for retrieval", unit="img", disable=not progress) as bar:
         for start in range(0, len(indices), runner.batch_size):
             chunk = indices[start:start + runner.batch_size]
             runner.encode_images({i: prepared[i] for i in chunk})
+            drop = []
+            for i in chunk:
+                enc = runner.encodings[i]
+                out.append(global_descriptor(enc.tokens))
+                size = enc.tokens.element_size() * enc.tokens.numel()
+                if budget is not None and kept + size > budget:
+                    drop.append(i)
+                else:
+                    kept += size
+            runner.forget(drop)
             bar.update(len(chunk))
-    return [global_descriptor(runner.encodings[i].tokens) for i in indices]
+    return out
 
 
 def _my_share(pairs: list[tuple[int, int]], files: list[ImageFile], store: ArtefactStore, producer: str,
@@ -264,4 +300,5 @@ def _my_share(pairs: list[tuple[int, int]], files: list[ImageFile], store: Artef
 def _merge_stats(parts: Sequence[PairwiseStats]) -> PairwiseStats:
     """Sum of several runs' statistics."""
     return PairwiseStats(loaded=sum(s.loaded for s in parts), computed=sum(s.computed for s in parts),
-                         with_geometry=sum(s.with_geometry for s in parts))
+                         with_geometry=sum(s.with_geometry for s in parts), encoded=sum(s.encoded for s in parts),
+                         recomputed=sum(s.recomputed for s in parts))

@@ -29,15 +29,17 @@ from heads.vote import (
     keep,
     vote_probs,
 )
-from mast3r_sfm_dpp.core.checks import check_batch_size, check_tau
+from mast3r_sfm_dpp.core.checks import check_batch_size, check_finite, check_tau
 from mast3r_sfm_dpp.core.errors import UserError
 from mast3r_sfm_dpp.core.files import file_sha256
 from mast3r_sfm_dpp.distributed import resolve_device
 from mast3r_sfm_dpp.sfm.images import ImageFile
 
 from .artefact import FORMAT_VERSION, ArtefactStore, PairArtefact, pair_key
+from .encodings import DEFAULT_BUDGET_MB, EncodingCache, pair_order
 from .matching import MatchingConfig, PassDescriptors, match_pair_symmetric
 from .precision import guarded_runner, positive_probs
+from .resources import log_disk_estimate
 
 log = logging.getLogger(__name__)
 
@@ -72,6 +74,10 @@ class PairwiseConfig:
     fast_cpu: bool = False
     """Opt-in int8 fast CPU mode (encoder, decoder and classifier feed-forward linears), used only if a probe
     of the first pairs keeps every score within 0.01 of float32 and on the same side of tau; else float32."""
+    encoding_budget_mb: float | None = DEFAULT_BUDGET_MB
+    """Memory budget (MiB) of the cached encoder outputs (about 3 MiB per 512x384 image with ViT-L);
+    pairs are ordered so that each image is encoded about once, and an image is encoded again only
+    when its encoding had to be forgotten (counted in :class:`PairwiseStats`). ``None``: keep all."""
 
     def __post_init__(self) -> None:
         if self.vote not in VOTE_RULES:
@@ -82,6 +88,8 @@ class PairwiseConfig:
             raise ValueError(f"precision must be 'float16' or 'float32', got {self.precision!r}")
         check_tau(self.tau)
         check_batch_size(self.batch_size)
+        if self.encoding_budget_mb is not None:
+            check_finite("encoding_budget_mb", "a memory budget in MiB", self.encoding_budget_mb, 0.0, 1e9)
         resolve_device(self.device)
 
     def producer_id(self, weights_id: str, preprocess: PreprocessConfig) -> str:
@@ -108,6 +116,10 @@ class PairwiseStats:
     loaded: int = 0
     computed: int = 0
     with_geometry: int = 0
+    encoded: int = 0
+    """Encoder runs of this stage (images; encodings made for retrieval are not counted)."""
+    recomputed: int = 0
+    """Of :attr:`encoded`, images encoded again after their encoding was forgotten (memory budget)."""
 
 
 def run_pairwise(images: Sequence[ImageFile], pairs: Sequence[tuple[int, int]], model: MASt3R,
@@ -139,27 +151,38 @@ def run_pairwise(images: Sequence[ImageFile], pairs: Sequence[tuple[int, int]], 
     stats.loaded = len(results)
     if todo:
         log.info("pairwise: %d of %d pairs cached, computing %d", len(results), len(pairs), len(todo))
-        needed = sorted({i for k in todo for i in pairs[k]})
+        ordered = [todo[o] for o in pair_order([pairs[k] for k in todo])]
 
         def load(i: int) -> PreprocessedImage:
             return prepared[i] if prepared is not None else preprocess.load(images[i].path)
 
-        runner = inference or stage_runner(model, config, load, [pairs[k] for k in todo])
-        missing = [i for i in needed if i not in runner.encodings]
-        runner.encode_images({i: load(i) for i in tqdm(missing, desc="load images", unit="img", disable=not progress,
-                                                       leave=False)})
+        runner = inference or stage_runner(model, config, load, [pairs[k] for k in ordered])
+        chunk = 4 * config.batch_size  # pairs per batch of the cache (the decoder batches within it)
+        batches = [[pairs[k] for k in ordered[start:start + chunk]] for start in range(0, len(ordered), chunk)]
+        first = pairs[ordered[0]][0]
+        shape = runner.encodings[first].shape if first in runner.encodings else load(first).shape
+        log_disk_estimate(store.root, len(todo), tuple(shape), config.partner_stride, config.precision,
+                          config.geometry)
+        cache = EncodingCache(runner, load, config.encoding_budget_mb)
+        cache.plan(batches)
+        cache.forget_unneeded()  # e.g. retrieval encodings of images whose pairs are all on disk
         index = {pairs[k]: k for k in todo}
         wants = _geometry_rule(config, model.has_dg_heads)
         with tqdm(total=len(todo), desc="pairs", unit="pair", disable=not progress) as bar:
-            for res in runner.iter_pairs([pairs[k] for k in todo], geometry=wants):
-                k = index[(res.i, res.j)]
-                shapes = runner.encodings[res.i].shape, runner.encodings[res.j].shape
-                art = _artefact(res, shapes, images, hashes, producer, weights_id, preprocess, config)
-                store.save(pair_key(hashes[res.i], hashes[res.j], producer), art)
-                results[k] = art
-                stats.computed += 1
-                stats.with_geometry += art.has_geometry
-                bar.update()
+            for batch in batches:
+                cache.ensure(batch)
+                for res in runner.iter_pairs(batch, geometry=wants):
+                    k = index[(res.i, res.j)]
+                    shapes = runner.encodings[res.i].shape, runner.encodings[res.j].shape
+                    art = _artefact(res, shapes, images, hashes, producer, weights_id, preprocess, config)
+                    store.save(pair_key(hashes[res.i], hashes[res.j], producer), art)
+                    results[k] = art
+                    stats.computed += 1
+                    stats.with_geometry += art.has_geometry
+                    bar.update()
+                cache.forget_unneeded()
+        stats.encoded, stats.recomputed = cache.encoded, cache.recomputed
+        log.info("pairwise: %s", cache.summary())
     return [results[k] for k in range(len(pairs))], stats
 
 

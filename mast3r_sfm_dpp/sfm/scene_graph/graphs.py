@@ -146,23 +146,42 @@ def retrieval_pairs(sim: np.ndarray, num_keys: int, k: int, seed: int = 0) -> se
         return set()
     dist = 1.0 - sim
     keys = [int(np.random.default_rng(seed).integers(n))]
+    is_key = np.zeros(n, bool)
+    is_key[keys[0]] = True
     min_dist = dist[keys[0]].copy()
     for _ in range(min(num_keys, n) - 1):
-        candidates = np.where(np.isin(np.arange(n), keys), -np.inf, min_dist)
-        keys.append(int(np.argmax(candidates)))
+        keys.append(int(np.argmax(np.where(is_key, -np.inf, min_dist))))
+        is_key[keys[-1]] = True
         min_dist = np.minimum(min_dist, dist[keys[-1]])
     pairs = {(min(a, b), max(a, b)) for a in keys for b in keys if a != b}
     key_arr = np.array(keys)
-    for i in set(range(n)) - set(keys):
-        nearest = int(key_arr[np.argmin(dist[i, key_arr])])
-        pairs.add((min(i, nearest), max(i, nearest)))
+    others = np.flatnonzero(~is_key)
+    nearest = key_arr[np.argmin(dist[np.ix_(others, key_arr)], axis=1)]  # first minimum: key order, as before
+    pairs.update((int(min(i, j)), int(max(i, j))) for i, j in zip(others, nearest))
     k = min(k, n - 1)
-    for i in range(n):
-        row = dist[i].copy()
-        row[i] = np.inf
-        for j in np.argsort(row, kind="stable")[:k]:
-            pairs.add((min(i, int(j)), max(i, int(j))))
+    if k > 0:
+        pairs.update(_nearest_pairs(dist, k))
     return pairs
+
+
+def _nearest_pairs(dist: np.ndarray, k: int, block: int = 1024) -> set[Pair]:
+    """Each row's ``k`` smallest off-diagonal entries as pairs, ties to the lowest index (the result of a
+    stable argsort), by partial selection: O(n^2) time in blocks of rows instead of one sort per row."""
+    n = len(dist)
+    out: set[Pair] = set()
+    for start in range(0, n, block):
+        rows = np.arange(start, min(start + block, n))
+        d = dist[rows].copy()
+        d[np.arange(len(rows)), rows] = np.inf
+        kth = np.partition(d, k - 1, axis=1)[:, k - 1:k]
+        below = d < kth
+        ties = d == kth
+        need = k - below.sum(1)  # how many of the tied values each row takes, lowest index first
+        take = below | (ties & (np.cumsum(ties, axis=1) <= need[:, None]))
+        r, c = np.nonzero(take)
+        i = rows[r]
+        out.update(zip(np.minimum(i, c).tolist(), np.maximum(i, c).tolist()))
+    return out
 
 
 # ---------------------------------------------------------------------- pairs files

@@ -7,6 +7,7 @@ import pytest
 from mast3r_sfm_dpp.sfm.align.component import align_component, align_scene
 from mast3r_sfm_dpp.sfm.align.config import AlignConfig
 from mast3r_sfm_dpp.sfm.align.geometry import transform_points
+from mast3r_sfm_dpp.sfm.align.source import StoredArtefacts
 from mast3r_sfm_dpp.sfm.filter import filter_graph
 from mast3r_sfm_dpp.sfm.pairwise.artefact import ArtefactStore
 from mast3r_sfm_dpp.synthetic import SyntheticConfig, make_scene
@@ -15,12 +16,19 @@ SMALL = dict(width=128, height=96, n_images=6)
 FAST = AlignConfig(num_threads=1, niter2=100)
 
 
+def _align(artefacts, scene, **filtering):
+    """Filter (once, here) and align: align_scene itself never filters."""
+    return align_scene(artefacts, filter_graph(artefacts, images=scene.names, **filtering), scene.images,
+                       config=FAST, progress=False)
+
+
 def test_two_components_isolated_image_and_zero_match_pair(tmp_path):
     scene = make_scene(SyntheticConfig(**SMALL, components=2, isolated_image=True, zero_match_pair=True,
                                        preset="mild"))
     store = ArtefactStore(tmp_path)
     scene.write(store)
-    recon = align_scene(store, scene.images, config=FAST)
+    graph = filter_graph(StoredArtefacts(store), images=scene.names)
+    recon = align_scene(store, graph, scene.images, config=FAST, progress=False)
     lonely = scene.names[-1]
     assert recon.unregistered == {lonely: "in no evaluated pair"}
     assert len(recon.components) == 2
@@ -40,12 +48,12 @@ def test_doppelganger_edges_are_dropped_and_do_damage_when_kept():
     clean = make_scene(SyntheticConfig(**cfg))
     fooled = make_scene(SyntheticConfig(**cfg, doppelgangers=2))
     assert len(fooled.doppelganger_pairs) == 2
-    base = align_scene(clean.artefacts, clean.images, config=FAST)
-    filtered = align_scene(fooled.artefacts, fooled.images, tau=0.8, config=FAST)
+    base = _align(clean.artefacts, clean)
+    filtered = _align(fooled.artefacts, fooled, tau=0.8)
     assert [c.names for c in filtered.components] == [c.names for c in base.components]
     for x, y in zip(filtered.components[0].images, base.components[0].images):
         assert np.array_equal(x.cam2world, y.cam2world) and np.array_equal(x.K, y.K)
-    unfiltered = align_scene(fooled.artefacts, fooled.images, filter_enabled=False, config=FAST)
+    unfiltered = _align(fooled.artefacts, fooled, filter_enabled=False)
     good, bad = clean.evaluate(base.components[0]), fooled.evaluate(unfiltered.components[0])
     print(f"\ndoppelganger damage with the filter off: ATE_rel {good['ate_rel']:.3g} -> {bad['ate_rel']:.3g}, "
           f"RRE max {good['rre_max']:.3g} -> {bad['rre_max']:.3g} deg")

@@ -237,3 +237,19 @@ def test_artefact_contents(model, images, reference_run):
     assert stats.loaded == 1 and swapped[0].image_i == images[3].name
     np.testing.assert_array_equal(swapped[0].probs, art.probs[[2, 3, 0, 1]])
     np.testing.assert_array_equal(swapped[0].geometry["xy_i"], g["xy_j"])
+
+
+def test_a_tight_encoding_budget_recomputes_encodings_not_pairs(model, images, reference_run, tmp_path, caplog):
+    _, ref = reference_run
+    caplog.set_level("INFO", logger="mast3r_sfm_dpp.sfm.pairwise")
+    one = run_pairwise(images, PAIRS, model, "tiny", ArtefactStore(tmp_path / "b"),
+                       PairwiseConfig(device="cpu", batch_size=1, geometry="all", encoding_budget_mb=1e-6), PRE,
+                       progress=False)
+    _, unbounded = run_pairwise(images, PAIRS, model, "tiny", ArtefactStore(tmp_path / "c"),
+                                config(geometry="all", encoding_budget_mb=None), PRE, progress=False)
+    arts, tight = one
+    assert unbounded.encoded == 5 and unbounded.recomputed == 0  # each image encoded once
+    assert tight.computed == len(PAIRS) and tight.encoded == 5 + tight.recomputed >= 5
+    for a, b in zip(arts, ref):
+        assert_same(a, b)
+    assert "recomputed" in caplog.text and "on disk" in caplog.text  # encodings and the disk estimate logged

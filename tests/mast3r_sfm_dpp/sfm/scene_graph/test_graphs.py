@@ -11,6 +11,7 @@ from mast3r_sfm_dpp.sfm.scene_graph.graphs import (
     default_graph,
     make_pairs,
     read_pairs_file,
+    retrieval_pairs,
     write_pairs_file,
 )
 
@@ -139,3 +140,45 @@ def test_pairs_file_errors(tmp_path):
         read_pairs_file(path, names)
     with pytest.raises(UserError, match="cannot read"):
         read_pairs_file(tmp_path / "missing.txt", names)
+
+
+def _retrieval_reference(sim: np.ndarray, num_keys: int, k: int, seed: int = 0) -> set:
+    """The retrieval graph written out plainly (one stable sort per row), to check the vectorised one."""
+    n = len(sim)
+    dist = 1.0 - sim
+    keys = [int(np.random.default_rng(seed).integers(n))]
+    min_dist = dist[keys[0]].copy()
+    for _ in range(min(num_keys, n) - 1):
+        keys.append(int(np.argmax(np.where(np.isin(np.arange(n), keys), -np.inf, min_dist))))
+        min_dist = np.minimum(min_dist, dist[keys[-1]])
+    pairs = {(min(a, b), max(a, b)) for a in keys for b in keys if a != b}
+    for i in set(range(n)) - set(keys):
+        nearest = int(np.array(keys)[np.argmin(dist[i, keys])])
+        pairs.add((min(i, nearest), max(i, nearest)))
+    for i in range(n):
+        row = dist[i].copy()
+        row[i] = np.inf
+        for j in np.argsort(row, kind="stable")[:min(k, n - 1)]:
+            pairs.add((min(i, int(j)), max(i, int(j))))
+    return pairs
+
+
+@pytest.mark.parametrize("n, quantise", [(7, None), (50, None), (50, 4), (300, 10)])
+def test_retrieval_graph_equals_the_plain_definition_with_ties(n, quantise):
+    x = np.random.default_rng(n).standard_normal((n, 6))
+    sim = x @ x.T / 6
+    if quantise:  # many exact ties: the lowest index wins, as with a stable sort
+        sim = np.round(sim * quantise) / quantise
+    for num_keys, k in ((20, 10), (3, 2), (1, 100)):
+        assert retrieval_pairs(sim, num_keys, k) == _retrieval_reference(sim, num_keys, k)
+
+
+def test_retrieval_graph_of_5000_images_in_seconds():
+    import time
+
+    x = np.random.default_rng(0).standard_normal((5000, 32))
+    x /= np.linalg.norm(x, axis=1, keepdims=True)
+    t0 = time.perf_counter()
+    pairs = make_pairs(5000, "retrieval-20-10", sim=x @ x.T)
+    assert time.perf_counter() - t0 < 30  # about 1.5 s on a loaded 2-core machine
+    assert 5000 * 10 / 2 <= len(pairs) <= 5000 * 10 + 190 + 5000
