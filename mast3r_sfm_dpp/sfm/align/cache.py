@@ -20,7 +20,6 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
-import math
 import os
 import zipfile
 from collections.abc import Mapping, Sequence
@@ -31,6 +30,7 @@ import numpy as np
 
 from mast3r_sfm_dpp.core import __version__
 from mast3r_sfm_dpp.core.files import atomic_write_bytes
+from mast3r_sfm_dpp.core.jsonsafe import json_safe
 from mast3r_sfm_dpp.core.types import AlignedComponent, RegisteredImage, SparsePoints
 from mast3r_sfm_dpp.sfm.align.config import AlignConfig
 from mast3r_sfm_dpp.sfm.align.inputs import ImageMeta
@@ -101,24 +101,6 @@ def component_key(artefacts: Sequence[PairArtefact], images: Mapping[str, ImageM
     return h.hexdigest()
 
 
-def _json_safe(value):
-    if isinstance(value, dict):
-        return {str(k): _json_safe(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_json_safe(v) for v in value]
-    if isinstance(value, np.ndarray):
-        return _json_safe(value.tolist())
-    if isinstance(value, (bool, np.bool_)):
-        return bool(value)
-    if isinstance(value, (int, np.integer)):
-        return int(value)
-    if isinstance(value, (float, np.floating)):
-        return float(value) if math.isfinite(value) else None
-    if value is None or isinstance(value, str):
-        return value
-    return str(value)
-
-
 class CacheError(ValueError):
     """A cache file that cannot be used."""
 
@@ -167,7 +149,7 @@ class AlignCache:
         arrays = _payload(comp)
         meta = {
             "format": FORMAT, "version": VERSION, "key": key, "digest": _digest(arrays),
-            "names": comp.names, "edges": [list(e) for e in comp.edges], "stats": _json_safe(comp.stats),
+            "names": comp.names, "edges": [list(e) for e in comp.edges], "stats": json_safe(comp.stats),
             "sizes": [list(map(int, im.size)) for im in comp.images],
             "orig_sizes": [None if im.orig_size is None else list(map(int, im.orig_size)) for im in comp.images],
             "depth_shapes": [None if im.depth is None else list(im.depth.shape) for im in comp.images],

@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from mast3r_sfm_dpp.core.files import atomic_write_bytes
+from mast3r_sfm_dpp.core.jsonsafe import json_safe
 from mast3r_sfm_dpp.core.types import Reconstruction
 from mast3r_sfm_dpp.sfm.filter import EdgeRecord, SceneGraphRecord
 from mast3r_sfm_dpp.sfm.layout import COMPONENTS, OutputLayout
@@ -50,23 +51,6 @@ def score_histogram(edges: list[EdgeRecord], bins: int = HISTOGRAM_BINS) -> dict
     return out
 
 
-def _json_safe(value):
-    """``value`` with numpy scalars/arrays turned into plain JSON types (others stringified)."""
-    if isinstance(value, dict):
-        return {str(k): _json_safe(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_json_safe(v) for v in value]
-    if isinstance(value, np.ndarray):
-        return _json_safe(value.tolist())
-    if isinstance(value, (np.floating, float)):
-        return float(value) if math.isfinite(value) else None
-    if isinstance(value, (np.integer, np.bool_)):
-        return value.item()
-    if value is None or isinstance(value, (str, int, bool)):
-        return value
-    return str(value)
-
-
 def build_report(recon: Reconstruction, record: SceneGraphRecord | None,
                  dense_counts: list[int | None] | None = None, timings: dict[str, float] | None = None) -> dict:
     """The ``report.json`` content (see the module docstring).
@@ -81,7 +65,7 @@ def build_report(recon: Reconstruction, record: SceneGraphRecord | None,
         components.append({
             "index": k, "folder": f"{COMPONENTS}/{k:03d}", "num_images": len(comp.images), "images": comp.names,
             "num_sparse_points": int(len(comp.sparse.xyz)), "num_dense_points": dense,
-            "num_edges": len(comp.edges), "stage": comp.stats.get("stage"), "stats": _json_safe(comp.stats)})
+            "num_edges": len(comp.edges), "stage": comp.stats.get("stage"), "stats": json_safe(comp.stats)})
     dropped = [e for e in edges if not e.kept]
     by_reason: dict[str, int] = {}
     for e in dropped:
@@ -94,10 +78,10 @@ def build_report(recon: Reconstruction, record: SceneGraphRecord | None,
         "components": components, "unregistered": dict(recon.unregistered),
         "edges": {"evaluated": len(edges), "kept": len(edges) - len(dropped), "dropped": len(dropped),
                   "dropped_by_reason": by_reason,
-                  "dropped_edges": [{"image_i": e.image_i, "image_j": e.image_j, "score": _json_safe(e.score),
+                  "dropped_edges": [{"image_i": e.image_i, "image_j": e.image_j, "score": json_safe(e.score),
                                      "reason": e.reason} for e in dropped]},
         "score_histogram": score_histogram(edges),
-        "timings": _json_safe(dict(timings or {})),
+        "timings": json_safe(dict(timings or {})),
     }
 
 
