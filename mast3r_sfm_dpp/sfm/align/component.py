@@ -101,7 +101,7 @@ def _fine(prob: Problem, cfg: AlignConfig, level: str, progress: bool = True) ->
     def objective() -> torch.Tensor:
         cams = model()
         return (losses.fine_loss(cams, m, cfg.fine_loss, cfg.fine_scale, cfg.pixel_sigma, cfg.depth_sigma,
-                                 cfg.fine_depth_weight)
+                                 cfg.epipolar_depth_sigma, cfg.fine_depth_weight)
                 + losses.prior_loss(model, cfg.focal_prior, cfg.pp_prior, depth_sigma))
 
     with torch.no_grad():

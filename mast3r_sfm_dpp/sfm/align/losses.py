@@ -105,19 +105,30 @@ def coarse_loss(cams: Cameras, m: MatchSet, kind: str, scale: float, pixel_sigma
     return (m.conf * robust(r, kind, scale)).sum() / m.conf.sum()
 
 
+def parallax_weight(epipolar: torch.Tensor, pixel_sigma: float, depth_sigma: float) -> torch.Tensor:
+    """(M,) weight of a reprojection error's component along the epipolar line: ``pixel_sigma /
+    sqrt(pixel_sigma^2 + (|epipolar| depth_sigma)^2)``, the Mahalanobis weight of a match error of
+    ``pixel_sigma`` plus the shift ``|epipolar| depth_sigma`` that a relative depth error of the lifted
+    point produces (``epipolar``: the image-plane derivative (M, 2) of scaling the lift's depth, i.e. the
+    pair's parallax at that point, px per unit relative depth). ``depth_sigma = 0`` gives 1 (isotropic)."""
+    shift = torch.linalg.vector_norm(epipolar.detach(), dim=-1) * depth_sigma
+    return pixel_sigma / torch.sqrt(pixel_sigma**2 + shift**2)
+
+
 def reprojection_residuals(cams: Cameras, m: MatchSet, pixel_sigma: float, depth_sigma: float
                            ) -> tuple[torch.Tensor, torch.Tensor]:
     """(M,) pixel errors: b's lift reprojected into a against ``uv_a``, and a's into b against ``uv_b``.
 
     The error component along the epipolar line -- where a depth error of the lifted point moves its
-    projection -- is multiplied by :func:`ray_weight` (the 2D counterpart of :func:`coarse_residuals`).
+    projection -- is multiplied by :func:`parallax_weight` of the match's actual parallax, with
+    ``depth_sigma`` the relative depth error assumed there (:attr:`AlignConfig.epipolar_depth_sigma`).
     """
     f = _frames(cams, m, both=True)
     out = []
     for img, uv, pts, along in ((m.img_a, m.uv_a, f.b_in_a, f.ray_b_in_a), (m.img_b, m.uv_b, f.a_in_b, f.ray_a_in_b)):
         proj, epipolar = to_pixels(cams, img, pts, along)
         err = _discount(proj - uv, torch.nn.functional.normalize(epipolar, dim=-1),
-                        ray_weight(cams.focal[img], pixel_sigma, depth_sigma))
+                        parallax_weight(epipolar, pixel_sigma, depth_sigma))
         out.append(torch.linalg.vector_norm(err, dim=-1))
     return out[0], out[1]
 
@@ -139,10 +150,11 @@ def depth_residuals(cams: Cameras, m: MatchSet, pixel_sigma: float, depth_sigma:
 
 
 def fine_loss(cams: Cameras, m: MatchSet, kind: str, scale: float, pixel_sigma: float,
-              depth_sigma: float, depth_weight: float = 0.0) -> torch.Tensor:
-    """Confidence-weighted mean of the robust kernel of both reprojection errors of every match (px),
-    plus ``depth_weight`` times that of the :func:`depth_residuals` (same kernel, same units)."""
-    ea, eb = reprojection_residuals(cams, m, pixel_sigma, depth_sigma)
+              depth_sigma: float, epipolar_sigma: float, depth_weight: float = 0.0) -> torch.Tensor:
+    """Confidence-weighted mean of the robust kernel of both reprojection errors of every match (px;
+    epipolar components weighted with ``epipolar_sigma``), plus ``depth_weight`` times that of the
+    :func:`depth_residuals` (same kernel, same units, with ``depth_sigma``)."""
+    ea, eb = reprojection_residuals(cams, m, pixel_sigma, epipolar_sigma)
     loss = (m.conf * (robust(ea, kind, scale) + robust(eb, kind, scale))).sum() / (2 * m.conf.sum())
     if depth_weight > 0 and depth_sigma > 0:
         ed = depth_residuals(cams, m, pixel_sigma, depth_sigma)
