@@ -1,5 +1,6 @@
 """Issue 15 at test size: loop closure with a global initialisation, streaming from a store, the
-alignment cache (rerun after a crash in export, invalidation, corrupt files) and the fine stage on exact data."""
+alignment cache (rerun after a crash in export, invalidation, corrupt files), the fine stage on exact data
+and on a small-baseline ring."""
 from __future__ import annotations
 
 import json
@@ -99,6 +100,21 @@ def test_fine_stage_never_worsens_its_objective_and_says_what_it_did(scene_cfg):
             assert np.array_equal(a.cam2world, b.cam2world)
     m = scene.evaluate(res["refine"])
     assert m["ate_rel"] < 5e-3 and m["rre_max"] < 0.3 and m["focal_max"] < 1e-4
+
+
+def test_small_baseline_ring_keeps_its_epipolar_information():
+    """48 cameras 7.5 degrees apart on a 360-degree ring, non-cyclic window graph (no loop edge), mild
+    noise, 96x72: a few pixels of parallax per pair, which the former one-focal epipolar discount of the
+    fine stage mostly threw away. Seed 0, default config: ATE_rel 0.0360 before, 0.0272 with the
+    parallax weight (seeds 1, 2: 0.0390 / 0.0418 before, 0.0322 / 0.0319 after). At 24-32 cameras the
+    two are within noise of each other (32: 0.033-0.037 before, 0.033-0.035 after), hence 48."""
+    scene = make_scene(SyntheticConfig(n_images=48, span_deg=360.0, graph="swin-3-noncyclic", width=96, height=72,
+                                       preset="mild", dtype="float16"))
+    comp = align_component(scene.artefacts, scene.images, AlignConfig(), progress=False)
+    m = scene.evaluate(comp)
+    print(f"\n48-camera ring, swin-3-noncyclic: ATE_rel {m['ate_rel']:.4f}, RRE med {m['rre_med']:.3f} deg")
+    assert comp.stats["stage"] == "refine"
+    assert m["ate_rel"] < 0.031
 
 
 # ---------------------------------------------------------------------------------------- cache
