@@ -48,9 +48,10 @@ class AlignConfig:
     point-map depth errors are smooth, shared by the matches of a pair, so they do not average out
     over them like match noise. Measured (seed 0, 'mild', refine): the earlier weight
     ``pixel_sigma / (focal * depth_sigma)``, i.e. a parallax of one focal, over-discounted small
-    baselines -- the 128-camera 96x72 ring with swin-3-noncyclic goes from ATE_rel 0.060 to 0.042; with
-    ``depth_sigma`` itself (0.025) the ring gets 0.037 but wide baselines under-discount (8-camera
-    512x384 arc: ATE_rel 0.0030 -> 0.0060, depths worse than the coarse stage's); 0.2 gives 0.0025."""
+    baselines -- the 128-camera 96x72 ring with swin-3-noncyclic goes from ATE_rel 0.060 to 0.042 (the
+    32-camera street: 0.027 -> 0.015); with ``depth_sigma`` itself (0.025) the ring gets 0.037 but wide
+    baselines under-discount (8-camera 512x384 arc: ATE_rel 0.0030 -> 0.0060, depths worse than the
+    coarse stage's); 0.2 gives 0.0025."""
     init: Init = "global"
     """First poses: 'global' (default) averages the pairwise Procrustes similarities of *all* kept edges
     (rotations, then scales, then centres; :mod:`mast3r_sfm_dpp.sfm.align.averaging`), so that loops
@@ -137,7 +138,8 @@ class AlignConfig:
             check_int("num_threads", "CPU threads of the alignment", self.num_threads, 1, 10_000)
         for name in ("lr1", "lr2", "pixel_sigma", "depth_sigma"):
             check_finite(name, "a positive alignment parameter", getattr(self, name), 1e-12, 1e6)
-        check_finite("epipolar_depth_sigma", "a non-negative alignment parameter", self.epipolar_depth_sigma, 0.0, 1e6)
+        check_finite("epipolar_depth_sigma", "a non-negative alignment parameter", self.epipolar_depth_sigma,
+                     0.0, 1e6)
         if self.init not in INITS:
             raise ValueError(f"init must be one of {INITS}, got {self.init!r}")
         resolve_device(self.device)
