@@ -23,8 +23,8 @@ from typing import NamedTuple, Sequence
 
 import torch
 
-_BLOCK_ELEMENTS = 1 << 21
-"""Similarity entries per matrix-multiply block (8 MiB of float32: stays in the CPU caches)."""
+_BLOCK_ELEMENTS = 1 << 20
+"""Similarity entries per matrix-multiply block (4 MiB of float32: stays in the CPU caches)."""
 _CHUNK = 64
 """Database rows summarised by one maximum in the first pass of :func:`nearest_neighbours`."""
 
@@ -109,19 +109,20 @@ def nearest_neighbours(queries: torch.Tensor, database: torch.Tensor, block_size
     padded = database if n_pad == n else torch.cat([database, database.new_zeros(n_pad - n, dim)])
     block = max(_CHUNK, (block_size // _CHUNK) * _CHUNK)
     q_block = max(1, _BLOCK_ELEMENTS // block)
-    sim_buffer = queries.new_empty(min(q_block, q_total) * min(block, n_pad))
-    chunk_max = queries.new_empty(min(q_block, q_total), n_pad // _CHUNK)
+    sim_buffer = queries.new_empty(min(block, n_pad) * min(q_block, q_total))
+    chunk_max = queries.new_empty(n_pad // _CHUNK, min(q_block, q_total))
     offsets = torch.arange(_CHUNK, device=queries.device)
     for q0 in range(0, q_total, q_block):
         q = queries[q0:q0 + q_block]
         m = q.shape[0]
+        q_t = q.T.contiguous()
         for d0 in range(0, n_pad, block):
             d1 = min(d0 + block, n_pad)
-            sim = torch.mm(q, padded[d0:d1].T, out=sim_buffer[:m * (d1 - d0)].view(m, d1 - d0))
-            chunk_max[:m, d0 // _CHUNK:d1 // _CHUNK] = sim.view(m, -1, _CHUNK).amax(dim=2)
+            sim = torch.mm(padded[d0:d1], q_t, out=sim_buffer[:(d1 - d0) * m].view(d1 - d0, m))
+            chunk_max[d0 // _CHUNK:d1 // _CHUNK, :m] = sim.view(-1, _CHUNK, m).amax(dim=1)
         if n_pad > n:  # the last chunk holds padding rows: its maximum over the real rows only
-            chunk_max[:m, -1] = (q @ database[n_pad - _CHUNK:].T).amax(dim=1)
-        best_chunk = chunk_max[:m].argmax(dim=1)
+            chunk_max[-1, :m] = (database[n_pad - _CHUNK:] @ q_t).amax(dim=0)
+        best_chunk = chunk_max[:, :m].argmax(dim=0)
         rows = best_chunk[:, None] * _CHUNK + offsets
         sim = torch.bmm(padded.view(-1, _CHUNK, dim)[best_chunk], q[:, :, None])[:, :, 0]
         out[q0:q0 + m] = rows.gather(1, sim.masked_fill(rows >= n, -math.inf).argmax(dim=1, keepdim=True))[:, 0]
