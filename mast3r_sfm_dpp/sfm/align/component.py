@@ -21,8 +21,8 @@ from typing import Iterable, Mapping
 import numpy as np
 import torch
 
-from mast3r_sfm_dpp.core.errors import UserError
 from mast3r_sfm_dpp.core.types import AlignedComponent, Reconstruction, RegisteredImage
+from mast3r_sfm_dpp.distributed import resolve_device
 from mast3r_sfm_dpp.sfm.align import losses
 from mast3r_sfm_dpp.sfm.align.cache import AlignCache, component_key
 from mast3r_sfm_dpp.sfm.align.config import LEVELS, AlignConfig
@@ -38,9 +38,6 @@ from mast3r_sfm_dpp.sfm.pairwise.artefact import ArtefactStore, PairArtefact
 
 log = logging.getLogger(__name__)
 
-_Problem = Problem  # the former private name
-
-
 def _set_trainable(model: SceneModel, params: list[torch.nn.Parameter]) -> None:
     chosen = {id(p) for p in params}
     for p in model.parameters():
@@ -48,9 +45,8 @@ def _set_trainable(model: SceneModel, params: list[torch.nn.Parameter]) -> None:
 
 
 def _check_device(cfg: AlignConfig) -> None:
-    device = torch.device(cfg.device)
-    if device.type == "cuda" and not torch.cuda.is_available():
-        raise UserError(f"alignment device {cfg.device!r} asked for, but torch sees no CUDA device")
+    """Refuse a device this machine lacks (the config may have been edited after its checks)."""
+    device = resolve_device(cfg.device)
     if device.type == "cuda":
         torch.cuda.reset_peak_memory_stats(device)
 

@@ -170,7 +170,8 @@ def prepare(artefacts: Sequence[PairArtefact], images: Mapping[str, ImageMeta] |
         del art
     t_read = time.perf_counter() - t0
 
-    med = np.array([np.median(_anchor_depths(v, s)) for v in views])
+    anchors = [_anchor_depths(v, s) for v in views]
+    med = np.array([np.median(a) for a in anchors])
     if cfg.init == "tree":
         init = compose_tree(n, tree, rel)
         init_stats = {"init": "tree"}
@@ -189,7 +190,6 @@ def prepare(artefacts: Sequence[PairArtefact], images: Mapping[str, ImageMeta] |
         init_stats = {"init": "global", "init_rotation_residual_deg_median": float(np.median(res)),
                       "init_rotation_residual_deg_max": float(res.max()),
                       "init_downweighted_edges": int((g.edge_weight < 0.5).sum())}
-    anchors = [_anchor_depths(v, s) for v in views]
     unit = float(np.median(init.scale * med))
     if not np.isfinite(unit) or unit <= 0:
         raise ValueError(f"degenerate canonical depths (median {unit})")
