@@ -9,17 +9,19 @@ first pass uses when present.
 """
 from __future__ import annotations
 
-import json
-import zipfile
 from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
+from mast3r_sfm_dpp.core.npz import NpzError, read_npz
 from mast3r_sfm_dpp.sfm.pairwise.artefact import (
+    MAX_META_BYTES,
     ArtefactError,
     ArtefactStore,
     PairArtefact,
+    member_limits,
+    read_meta,
 )
 
 
@@ -41,9 +43,13 @@ class PairHeader:
 def header_of(art: PairArtefact) -> PairHeader:
     """The :class:`PairHeader` of a loaded artefact."""
     conf = art.geometry["match_conf"] if art.has_geometry else np.zeros(0)
-    weight = float(len(conf) * conf.astype(np.float64).mean()) if len(conf) else 0.0
-    return PairHeader(art.image_i, art.image_j, tuple(art.shape_i), tuple(art.shape_j), len(conf), weight,
-                      art.has_geometry, int(art.partner_stride))
+    return PairHeader(art.image_i, art.image_j, tuple(art.shape_i), tuple(art.shape_j), len(conf),
+                      _weight(conf), art.has_geometry, int(art.partner_stride))
+
+
+def _weight(conf: np.ndarray) -> float:
+    """:attr:`PairHeader.weight` of the (M,) match confidences."""
+    return float(len(conf) * conf.astype(np.float64).mean()) if len(conf) else 0.0
 
 
 def pair_header(source: Sequence[PairArtefact], k: int) -> PairHeader:
@@ -89,14 +95,16 @@ class StoredArtefacts(Sequence):
         return self.store.load(self.keys[k])
 
     def header(self, k: int) -> PairHeader:
-        """Names, shapes and match statistics, reading only the small arrays of the file."""
+        """Names, shapes and match statistics, reading only the small arrays of the file (with the bounds
+        and checks of :meth:`ArtefactStore.load`: the full load validates the rest)."""
         path = self.store.path(self.keys[k])
         try:
-            with np.load(path, allow_pickle=False) as npz:
-                meta = json.loads(str(npz["meta"]))
-                conf = npz["match_conf"].astype(np.float64) if meta.get("has_geometry") else np.zeros(0)
-        except (OSError, ValueError, KeyError, zipfile.BadZipFile, EOFError) as exc:
+            meta = read_meta(read_npz(path, lambda name: MAX_META_BYTES, names=["meta"]).get("meta"), str(path))
+            conf = np.zeros(0)
+            if meta["has_geometry"]:
+                limit = member_limits(meta)["match_conf"]
+                conf = read_npz(path, lambda name: limit, names=["match_conf"])["match_conf"]
+        except (NpzError, KeyError) as exc:
             raise ArtefactError(f"{path}: unreadable ({type(exc).__name__}: {exc})") from None
-        weight = float(len(conf) * conf.mean()) if len(conf) else 0.0
         return PairHeader(meta["image_i"], meta["image_j"], tuple(meta["shape_i"]), tuple(meta["shape_j"]),
-                          len(conf), weight, bool(meta.get("has_geometry")), int(meta.get("partner_stride", 8)))
+                          len(conf), _weight(conf), meta["has_geometry"], meta["partner_stride"])
