@@ -99,12 +99,12 @@ class ModelConfig:
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
 
-    def with_(self, **changes: Any) -> "ModelConfig":
+    def with_(self, **changes: Any) -> ModelConfig:
         return replace(self, **changes)
 
     # ------------------------------------------------------------------ constructor strings
     @classmethod
-    def from_constructor_kwargs(cls, kwargs: dict[str, Any]) -> "ModelConfig":
+    def from_constructor_kwargs(cls, kwargs: dict[str, Any]) -> ModelConfig:
         """Map the keyword arguments of the official constructor to a config.
 
         Keywords that only matter to training or to the official landscape machinery
@@ -147,7 +147,7 @@ class ModelConfig:
         return cls(**out)
 
     @classmethod
-    def from_constructor_string(cls, text: str) -> "ModelConfig":
+    def from_constructor_string(cls, text: str) -> ModelConfig:
         """Parse an official ``AsymmetricMASt3R(...)`` string (never evaluated)."""
         name, kwargs = parse_constructor_string(text)
         if name != "AsymmetricMASt3R":
@@ -157,7 +157,7 @@ class ModelConfig:
     def to_constructor_string(self) -> str:
         """The official constructor string for this config (what checkpoints we write store)."""
         parts = [
-            "pos_embed='RoPE%s'" % _num(self.rope_base),
+            f"pos_embed='RoPE{_num(self.rope_base)}'",
             "patch_embed_cls='ManyAR_PatchEmbed'",
             f"img_size={tuple(self.img_size)!r}",
             "head_type='catmlp+dpt'",

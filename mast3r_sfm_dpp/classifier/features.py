@@ -57,7 +57,7 @@ class PairFeatures:
     """The four predictions, in the order of :class:`backbone.inference.PairResult` logits
     (pass 1->2 head3, head4, pass 2->1 head3, head4): (head, encoder tokens, decoder tokens)."""
 
-    def to(self, device: torch.device | str, dtype: torch.dtype | None = None) -> "PairFeatures":
+    def to(self, device: torch.device | str, dtype: torch.dtype | None = None) -> PairFeatures:
         return PairFeatures(**{f.name: getattr(self, f.name).to(device, dtype) for f in fields(self)})
 
     def to_dict(self) -> dict[str, torch.Tensor]:

@@ -14,7 +14,7 @@ import math
 import textwrap
 import types
 import typing
-from functools import lru_cache
+from functools import cache
 from typing import Any, Literal, TypeVar, Union, get_args, get_origin, get_type_hints
 
 from mast3r_sfm_dpp.core.errors import UserError
@@ -22,7 +22,7 @@ from mast3r_sfm_dpp.core.errors import UserError
 T = TypeVar("T")
 
 
-@lru_cache(maxsize=None)
+@cache
 def field_docs(cls: type) -> dict[str, str]:
     """Field name -> its docstring (whitespace folded), for a dataclass and its bases."""
     docs: dict[str, str] = {}
@@ -41,7 +41,7 @@ def field_docs(cls: type) -> dict[str, str]:
     return docs
 
 
-@lru_cache(maxsize=None)
+@cache
 def field_types(cls: type) -> dict[str, Any]:
     """Field name -> resolved type annotation."""
     return get_type_hints(cls)

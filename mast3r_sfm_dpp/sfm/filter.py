@@ -13,9 +13,10 @@ import io
 import json
 import math
 import os
+from collections.abc import Iterable, Sequence
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-from typing import Iterable, Sequence, Union
+from typing import Union
 
 from heads.vote import DEFAULT_TAU, keep
 from mast3r_sfm_dpp.core.files import atomic_write_bytes
@@ -43,7 +44,7 @@ class Edge:
     """Vote branch that produced the score."""
 
     @classmethod
-    def of(cls, item: "EdgeLike") -> "Edge":
+    def of(cls, item: EdgeLike) -> Edge:
         """An :class:`Edge` from an edge, a :class:`PairArtefact` or a tuple ``(i, j, score[, num_matches])``
         (names converted with ``str``)."""
         if isinstance(item, Edge):
@@ -95,7 +96,7 @@ class SceneGraphRecord:
         return d
 
     @classmethod
-    def from_dict(cls, d: dict) -> "SceneGraphRecord":
+    def from_dict(cls, d: dict) -> SceneGraphRecord:
         nan = lambda x: math.nan if x is None else float(x)  # noqa: E731
         edges = [EdgeRecord(**{**e, "score": nan(e["score"]), "probs": [nan(p) for p in e["probs"]]})
                  for e in d["edges"]]
@@ -107,7 +108,7 @@ class SceneGraphRecord:
         atomic_write_bytes(Path(path), lambda f: f.write(data))
 
     @classmethod
-    def read_json(cls, path: str | Path) -> "SceneGraphRecord":
+    def read_json(cls, path: str | Path) -> SceneGraphRecord:
         return cls.from_dict(json.loads(Path(path).read_text()))
 
     def write_csv(self, path: str | Path) -> None:

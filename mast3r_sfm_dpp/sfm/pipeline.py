@@ -374,7 +374,7 @@ def _nothing_kept_message(graph: FilteredGraph, cfg: RunConfig) -> str:
     lines = [f"no connected pair left after filtering ({len(edges)} pair(s) evaluated, tau={cfg.tau:g})."]
     if len(scores):
         q = np.quantile(scores, [0, 0.25, 0.5, 0.75, 1])
-        lines.append("pair scores: min %.3f, 25%% %.3f, median %.3f, 75%% %.3f, max %.3f" % tuple(q))
+        lines.append("pair scores: min {:.3f}, 25% {:.3f}, median {:.3f}, 75% {:.3f}, max {:.3f}".format(*tuple(q)))
         passing = int(keep(scores, cfg.tau).sum())
         lines.append((f"{passing} pair(s) reach tau but have fewer than {cfg.min_matches} matches. " if passing
                       else "no pair reaches tau. ") + "Lower --tau (higher = stricter) or check the images; the "

@@ -15,8 +15,7 @@ import copy
 import logging
 import os
 import time
-from collections.abc import Sequence
-from typing import Iterable, Mapping
+from collections.abc import Iterable, Mapping, Sequence
 
 import numpy as np
 import torch

@@ -1,8 +1,8 @@
 """What the alignment reads besides the pair artefacts: optional per-image metadata."""
 from __future__ import annotations
 
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
-from typing import Iterable, Mapping
 
 import numpy as np
 

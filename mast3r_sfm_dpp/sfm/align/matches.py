@@ -43,7 +43,7 @@ class MatchSet:
     def __len__(self) -> int:
         return len(self.conf)
 
-    def select(self, mask: torch.Tensor) -> "MatchSet":
+    def select(self, mask: torch.Tensor) -> MatchSet:
         """The matches where ``mask`` (M,) is true."""
         return MatchSet(**{f.name: getattr(self, f.name) if f.name == "pair_images" else getattr(self, f.name)[mask]
                            for f in fields(self)})

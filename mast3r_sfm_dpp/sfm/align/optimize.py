@@ -7,8 +7,8 @@ import logging
 import math
 import resource
 import sys
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
-from typing import Callable, Iterator
 
 import torch
 from tqdm.auto import tqdm

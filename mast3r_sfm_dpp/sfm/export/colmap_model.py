@@ -24,9 +24,9 @@ from __future__ import annotations
 import io
 import logging
 import struct
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterable
 
 import numpy as np
 from scipy.spatial.transform import Rotation

@@ -60,12 +60,12 @@ class PointCloud:
     def __len__(self) -> int:
         return len(self.xyz)
 
-    def subset(self, index: np.ndarray) -> "PointCloud":
+    def subset(self, index: np.ndarray) -> PointCloud:
         """The points selected by ``index`` (indices or boolean mask)."""
         pick = (lambda a: None if a is None else a[index])
         return PointCloud(self.xyz[index], self.rgb[index], pick(self.confidence), pick(self.image_id))
 
-    def random_subset(self, max_points: int, seed: int = 0) -> "PointCloud":
+    def random_subset(self, max_points: int, seed: int = 0) -> PointCloud:
         """At most ``max_points`` points drawn uniformly without replacement (order kept)."""
         if len(self) <= max_points:
             return self
@@ -73,7 +73,7 @@ class PointCloud:
         return self.subset(index)
 
     @staticmethod
-    def concatenate(clouds: list["PointCloud"]) -> "PointCloud":
+    def concatenate(clouds: list[PointCloud]) -> PointCloud:
         """One cloud from several; optional fields are kept only if every cloud has them."""
         if not clouds:
             return PointCloud(np.zeros((0, 3)), np.zeros((0, 3)))

@@ -108,7 +108,7 @@ class PairArtefact:
     def num_matches(self) -> int:
         return 0 if self.geometry is None else int(len(self.geometry["xy_i"]))
 
-    def swapped(self) -> "PairArtefact":
+    def swapped(self) -> PairArtefact:
         """The same pair seen as (j, i)."""
         g = self.geometry
         if g is not None:
@@ -139,7 +139,7 @@ class PairArtefact:
         return arrays
 
     @classmethod
-    def from_arrays(cls, arrays: dict[str, np.ndarray], source: str = "<memory>") -> "PairArtefact":
+    def from_arrays(cls, arrays: dict[str, np.ndarray], source: str = "<memory>") -> PairArtefact:
         """The artefact of :meth:`to_arrays` output, every field checked (:class:`ArtefactError` if not)."""
         meta = read_meta(arrays.get("meta"), source)
         shape_i, shape_j, stride = tuple(meta["shape_i"]), tuple(meta["shape_j"]), meta["partner_stride"]

@@ -213,7 +213,7 @@ class AsmkRetriever:
 
     @classmethod
     def from_checkpoint(cls, checkpoint: str | os.PathLike, codebook: str | os.PathLike | None = None,
-                        params: AsmkParams = AsmkParams()) -> "AsmkRetriever":
+                        params: AsmkParams = AsmkParams()) -> AsmkRetriever:
         """Build from a ``*_retrieval_trainingfree.pth`` and its codebook (default: next to it)."""
         _require_asmk()
         pre, post, args = load_whitenings(checkpoint)

@@ -10,11 +10,11 @@ import json
 
 import numpy as np
 import pytest
-from mast3r_sfm_dpp.cli import main
 
 from backbone.inference import PairInference
 from backbone.preprocess import PreprocessConfig
 from mast3r_sfm_dpp.classifier.score_cache import ScoreCache
+from mast3r_sfm_dpp.cli import main
 
 N_IMAGES = 4
 N_PAIRS = N_IMAGES * (N_IMAGES - 1) // 2
