@@ -31,6 +31,7 @@ from mast3r_sfm_dpp.sfm.align.inputs import ImageMeta
 from mast3r_sfm_dpp.sfm.align.model import SceneModel
 from mast3r_sfm_dpp.sfm.align.optimize import minimize, peak_memory, torch_threads
 from mast3r_sfm_dpp.sfm.align.problem import Problem, prepare
+from mast3r_sfm_dpp.sfm.align.refine import Refined, refine, sparse_from_tracks
 from mast3r_sfm_dpp.sfm.align.source import StoredArtefacts, Subset
 from mast3r_sfm_dpp.sfm.filter import FilteredGraph
 from mast3r_sfm_dpp.sfm.pairwise.artefact import ArtefactStore, PairArtefact
@@ -119,14 +120,22 @@ def _fine(prob: Problem, cfg: AlignConfig, level: str, progress: bool = True) ->
             "fine_best_iter": res.best_iter, "fine_inliers": int(inliers.sum()), "fine_matches": len(inliers)}
 
 
-def _outputs(prob: Problem, stats: dict) -> AlignedComponent:
+def _outputs(prob: Problem, stats: dict, refined: Refined | None = None) -> AlignedComponent:
+    """The component in the input's units: the model's cameras (coarse stage), or ``refined``'s (fine stage)."""
     model = prob.model
     with torch.no_grad():
         cams = model()
-    rot = cams.rotation.double().cpu().numpy()
-    center = cams.center.double().cpu().numpy() * prob.unit
-    focal, pp = cams.focal.double().cpu().numpy(), cams.pp.double().cpu().numpy()
     depths = dense_depths(cams, prob.views, prob.starts, prob.subsample)
+    if refined is None:
+        rot, center = cams.rotation.double().cpu().numpy(), cams.center.double().cpu().numpy()
+        focal, pp = cams.focal.double().cpu().numpy(), cams.pp.double().cpu().numpy()
+        sparse = sparse_points(cams, prob.matches, prob.sizes.astype(np.int64), [m.colors for m in prob.metas],
+                               prob.unit)
+    else:
+        rot, center, focal, pp = refined.rotation, refined.center, refined.focal, refined.pp
+        depths = [d * s for d, s in zip(depths, refined.depth_scale)]
+        sparse = sparse_from_tracks(refined, [m.colors for m in prob.metas], prob.unit)
+    center = center * prob.unit
     images = []
     for i, meta in enumerate(prob.metas):
         c2w = np.eye(4)
@@ -137,8 +146,20 @@ def _outputs(prob: Problem, stats: dict) -> AlignedComponent:
             K_orig=None if meta.to_orig is None else meta.to_orig @ K, orig_size=meta.orig_size,
             depth=(depths[i] * prob.unit).astype(np.float32), depth_conf=prob.views[i].conf.astype(np.float32),
             colors=meta.colors))
-    sparse = sparse_points(cams, prob.matches, prob.sizes.astype(np.int64), [m.colors for m in prob.metas], prob.unit)
     return AlignedComponent(images=images, sparse=sparse, edges=prob.edges, stats=stats)
+
+
+def _bundle(prob: Problem, cfg: AlignConfig) -> tuple[Refined | None, dict]:
+    """The bundle-adjustment fine stage; ``None`` (coarse result kept) if it produced no finite cameras."""
+    refined, stats = refine(prob, cfg)
+    ok = all(np.isfinite(a).all() for a in (refined.rotation, refined.center, refined.focal, refined.depth_scale))
+    if not ok:
+        log.warning("bundle adjustment produced non-finite cameras: keeping the coarse result")
+    log.info("bundle adjustment: %d iterations in %.1f s, %d tracks (%d observations), median reprojection error "
+             "%.3g px; %s", stats["fine_iters"], stats["fine_seconds"], stats["tracks_final"],
+             stats["observations_final"], stats["reprojection_error_px_median"] or float("nan"),
+             peak_memory(cfg.device))
+    return (refined if ok else None), dict(stats, fine_kept=ok)
 
 
 def align_component_levels(artefacts: Sequence[PairArtefact], images: Mapping[str, ImageMeta] | None = None,
@@ -170,11 +191,16 @@ def align_component_levels(artefacts: Sequence[PairArtefact], images: Mapping[st
         for level in levels:
             prob.model.load_state_dict(coarse_state)
             stats = dict(base, level=level, stage="coarse")
+            refined = None
             if level != "coarse" and cfg.niter2 > 0:
-                stats.update(_fine(prob, cfg, level, progress))
+                if cfg.fine_solver == "ba":
+                    refined, fine_stats = _bundle(prob, cfg)
+                    stats.update(fine_stats)
+                else:
+                    stats.update(_fine(prob, cfg, level, progress))
                 if stats["fine_kept"]:
                     stats["stage"] = level
-            out[level] = _outputs(prob, stats)
+            out[level] = _outputs(prob, stats, refined)
     return out
 
 

@@ -87,8 +87,31 @@ class AlignConfig:
     translation), which the large steps traverse and small ones do not in 150 iterations; the fine stage
     keeps its best iterate instead (never worse than its start)."""
     niter2: int = 150
-    """Fine iterations; 0 skips the fine stage. Official: 300; it starts from a converged coarse stage
-    here (not from a poor one), and 150 reach the accuracy of 300 on the §8.2 scenes at half the cost."""
+    """Fine iterations; 0 skips the fine stage. Adam (``fine_solver='adam'``): official 300; it starts from a
+    converged coarse stage here, and 150 reach the accuracy of 300 on the §8.2 scenes at half the cost. Bundle
+    adjustment: the most Levenberg-Marquardt iterations per round (it usually stops earlier, on a relative
+    cost decrease below 1e-7)."""
+    fine_solver: Literal["ba", "adam"] = "ba"
+    """'ba' (default): bundle adjustment over multi-view tracks with free 3D points, second order
+    (:mod:`mast3r_sfm_dpp.sfm.align.refine`); 'adam': the first-order reprojection stage on frozen canonical
+    depths (the earlier fine stage)."""
+    ba_rounds: int = 3
+    """Bundle-adjustment rounds; between rounds the observations with a reprojection error above
+    :attr:`ba_max_error_px` are dropped (the tracks re-filtered, as COLMAP's mapper does)."""
+    ba_max_error_px: float = 4.0
+    """Observations whose reprojection error exceeds this (px) after a round are dropped (COLMAP: 4 px)."""
+    ba_min_angle_deg: float = 1.5
+    """Without a depth prior, tracks triangulated under this angle (degrees) are dropped after a round
+    (COLMAP's mapper: 1.5); with one, the prior holds them."""
+    ba_focal_prior: float = 0.001
+    """Std of the Gaussian prior on log focal around the point maps' estimate in the bundle adjustment.
+    Measured on the synthetic 'mild' rings at 256x192: 0.01 lets the focal drift by 0.6 % and ATE_rel triple
+    (the point-map focal is far better than what the reprojections of a narrow ring constrain)."""
+    ba_pp_prior: float = 0.001
+    """Std of the prior on the principal point (fraction of the image size) in the bundle adjustment."""
+    ba_depth_sigma: float = 0.05
+    """Relative depth error assumed for the point maps' depth prior in the bundle adjustment (one free scale
+    per image); 0 disables it (plain bundle adjustment, as COLMAP)."""
     fine_loss: str = "cauchy"
     """Robust kernel of the reprojection errors (px). The official rho_0.5 ('gamma-0.5') is available;
     measured on the §8.2 scenes, a Cauchy kernel (quadratic for inliers) gives better poses."""
@@ -131,6 +154,14 @@ class AlignConfig:
     def __post_init__(self) -> None:
         if self.level not in LEVELS:
             raise ValueError(f"level must be one of {LEVELS}, got {self.level!r}")
+        if self.fine_solver not in ("ba", "adam"):
+            raise ValueError(f"fine_solver must be 'ba' or 'adam', got {self.fine_solver!r}")
+        check_int("ba_rounds", "bundle-adjustment rounds", self.ba_rounds, 1, 100)
+        check_finite("ba_max_error_px", "a positive reprojection error bound", self.ba_max_error_px, 1e-6, 1e6)
+        check_finite("ba_min_angle_deg", "a triangulation angle", self.ba_min_angle_deg, 0.0, 90.0)
+        for name in ("ba_focal_prior", "ba_pp_prior"):
+            check_finite(name, "a positive prior std", getattr(self, name), 1e-9, 10.0)
+        check_finite("ba_depth_sigma", "a non-negative relative depth error", self.ba_depth_sigma, 0.0, 10.0)
         for name in ("niter1", "niter2"):
             check_int(name, "optimisation iterations", getattr(self, name), 0, 10**7)
         check_int("subsample", "point-map sampling stride", self.subsample, 1, 1024)

@@ -1,0 +1,130 @@
+"""Cameras side by side: our alignment (default: global init, coarse 3D stage, bundle adjustment) against
+COLMAP's incremental and global mappers on the same synthetic pair artefacts (the same filter, kept pairs
+and matches), all against the scene's ground truth.
+
+Each (scene, method) runs in a fresh subprocess, so that its peak RSS is its own; every method gets one
+CPU thread. Printed per row: ATE_rel (camera centres after a Sim(3) fit, relative to the scene's extent),
+median / max relative rotation error, median focal error, registered images, wall and CPU seconds, peak RSS.
+
+    PYTHONPATH=. python examples/benchmarks/cameras.py                      # the default scenes
+    PYTHONPATH=. python examples/benchmarks/cameras.py --scenes ring48-open-mild street1000-mild
+    PYTHONPATH=. python examples/benchmarks/cameras.py --list
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+SCENES: dict[str, dict] = {
+    "ring16-closed-clean": dict(n_images=16, span_deg=360.0, graph="swin-3", preset="clean"),
+    "ring16-open-mild": dict(n_images=16, span_deg=337.5, graph="swin-3-noncyclic", preset="mild"),
+    "ring48-open-mild": dict(n_images=48, span_deg=352.5, graph="swin-3-noncyclic", preset="mild"),
+    "ring48-open-hard": dict(n_images=48, span_deg=352.5, graph="swin-3-noncyclic", preset="hard"),
+    "ring48-open-outliers25": dict(n_images=48, span_deg=352.5, graph="swin-3-noncyclic", preset="mild",
+                                   outlier_frac=0.25),
+    "ring48-doppelgangers": dict(n_images=48, span_deg=352.5, graph="swin-3-noncyclic", preset="mild",
+                                 doppelgangers=8),
+    "ring128-open-mild": dict(n_images=128, span_deg=357.2, graph="swin-3-noncyclic", preset="mild"),
+    "street128-mild": dict(n_images=128, trajectory="street", graph="retrieval-20-10", preset="mild"),
+    "ring1000-open-mild": dict(n_images=1000, span_deg=359.6, graph="swin-3-noncyclic", preset="mild"),
+    "street1000-mild": dict(n_images=1000, trajectory="street", graph="retrieval-20-10", preset="mild"),
+}
+DEFAULT = ["ring16-closed-clean", "ring16-open-mild", "ring48-open-mild"]
+METHODS = ("ours", "ours-coarse", "colmap-incremental", "colmap-global")
+
+
+def _scene(name: str, width: int):
+    from mast3r_sfm_dpp.synthetic import SyntheticConfig, make_scene
+    return make_scene(SyntheticConfig(width=width, height=width * 3 // 4, **SCENES[name]))
+
+
+def one(name: str, method: str, width: int) -> dict:
+    """Run ``method`` on scene ``name`` in this process; the row as a dict."""
+    import torch
+
+    from mast3r_sfm_dpp.sfm.align.component import align_scene
+    from mast3r_sfm_dpp.sfm.align.config import AlignConfig
+    from mast3r_sfm_dpp.sfm.filter import filter_graph
+
+    torch.set_num_threads(1)
+    scene = _scene(name, width)
+    graph = filter_graph(scene.artefacts, images=scene.names)
+    wall, cpu = time.perf_counter(), time.process_time()
+    if method.startswith("colmap"):
+        from mast3r_sfm_dpp.integrations.colmap.backend import ColmapAligner, ColmapBackendConfig
+        with tempfile.TemporaryDirectory() as out:
+            aligner = ColmapAligner(out, ColmapBackendConfig(mapper=method.split("-")[1], num_threads=1))
+            recon = aligner(scene.artefacts, graph, scene.images, AlignConfig())
+    else:
+        cfg = AlignConfig(level="coarse" if method == "ours-coarse" else "refine")
+        recon = align_scene(scene.artefacts, graph, scene.images, cfg, progress=False)
+    wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
+    comps = sorted(recon.components, key=lambda c: -len(c.images))
+    row = {"scene": name, "method": method, "images": len(scene.names), "components": len(comps),
+           "registered": sum(len(c.images) for c in comps), "wall_s": wall, "cpu_s": cpu,
+           "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
+    if comps:
+        m = scene.evaluate(comps[0])
+        row.update(ate_rel=m["ate_rel"], rre_med=m["rre_med"], rre_max=m["rre_max"],
+                   focal_med=m.get("focal_med", float("nan")), largest=len(comps[0].images))
+    return row
+
+
+def _print(rows: list[dict]) -> None:
+    head = (f"{'scene':24} {'method':19} {'ATE_rel':>8} {'RRE med/max deg':>16} {'focal':>8} {'reg':>9} "
+            f"{'wall s':>7} {'cpu s':>7} {'RSS MB':>7}")
+    print(head)
+    for r in rows:
+        if "error" in r:
+            print(f"{r['scene']:24} {r['method']:19} failed: {r['error']}")
+            continue
+        ate = f"{100 * r['ate_rel']:.3f}%" if "ate_rel" in r else "-"
+        rre = f"{r.get('rre_med', np.nan):.3f}/{r.get('rre_max', np.nan):.3f}"
+        reg = f"{r.get('largest', 0)}/{r['images']}"
+        print(f"{r['scene']:24} {r['method']:19} {ate:>8} {rre:>16} {r.get('focal_med', np.nan):8.1e} {reg:>9} "
+              f"{r['wall_s']:7.1f} {r['cpu_s']:7.1f} {r['peak_rss_mb']:7.0f}", flush=True)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--scenes", nargs="+", default=DEFAULT, choices=sorted(SCENES))
+    parser.add_argument("--methods", nargs="+", default=list(METHODS), choices=METHODS)
+    parser.add_argument("--width", type=int, default=256, help="image width (px; height 3/4 of it)")
+    parser.add_argument("--timeout", type=float, default=3600.0, help="seconds per run before it is abandoned")
+    parser.add_argument("--list", action="store_true", help="list the scenes and exit")
+    parser.add_argument("--one", nargs=2, metavar=("SCENE", "METHOD"), help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.list:
+        for k, v in SCENES.items():
+            print(k, v)
+        return
+    if args.one:
+        print(json.dumps(one(*args.one, args.width)))
+        return
+    rows = []
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    for name in args.scenes:
+        for method in args.methods:
+            cmd = [sys.executable, __file__, "--one", name, method, "--width", str(args.width)]
+            try:
+                done = subprocess.run(cmd, capture_output=True, text=True, timeout=args.timeout, env=env)
+                last = done.stdout.strip().splitlines()[-1] if done.stdout.strip() else ""
+                rows.append(json.loads(last) if done.returncode == 0 else
+                            {"scene": name, "method": method, "error": done.stderr.strip().splitlines()[-1:]})
+            except subprocess.TimeoutExpired:
+                rows.append({"scene": name, "method": method, "error": f"timeout after {args.timeout:.0f} s"})
+            _print(rows[-1:] if len(rows) > 1 else rows)
+    print()
+    _print(rows)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,363 @@
+"""Bundle adjustment over tracks: Levenberg-Marquardt with a Schur complement on the cameras.
+
+Unknowns (float64, normalised units): per image a world-to-camera pose ``X_cam = R X + t`` (updated as
+``R <- exp([d]x) R``, ``t <- t + dt``), a log depth scale ``lam`` (the point map's scale in this image),
+log focal and principal point; per track a free 3D point ``X``. Residuals per observation:
+
+* reprojection ``(f x/z + cx - u, f y/z + cy - v) / pixel_sigma`` under a Cauchy kernel of scale
+  ``loss_scale`` px (COLMAP's mapper uses a Cauchy / soft-L1 kernel too);
+* optionally the point map's depth as a weak prior, ``(log z - lam - log d) / depth_sigma`` under a Cauchy
+  kernel of 3 sigmas, ``d`` the (coarse-stage) depth of that pixel. Reprojection errors cannot see a depth
+  error along a small-baseline chain, which is where long open sequences drift in scale and bend; the point
+  maps see it, up to one scale per image (``lam``);
+* Gaussian priors on log focal and principal point around their starting values.
+
+The normal equations are reduced to the camera unknowns by the Schur complement (points are 3x3 blocks) and
+solved by a sparse Cholesky-like factorisation (SuperLU) of the reduced system. Why written here and not
+with Ceres: pycolmap 4.2's bundle adjuster only offers reprojection costs on a ``pycolmap.Reconstruction``,
+and pyceres can add the depth prior only as a Python callback per residual; see the README (alignment) for
+the measured comparison with COLMAP on the same tracks.
+"""
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+from mast3r_sfm_dpp.sfm.align.tracks import Tracks
+
+log = logging.getLogger(__name__)
+
+BLOCK = 10
+"""Unknowns per image in the full parametrisation: rotation (3), translation (3), log depth scale, log focal,
+principal point (2)."""
+ENTRIES_PER_CHUNK = 4_000_000
+"""Bound on the 10x10 Schur products held at once (memory: 8 bytes each, plus indices)."""
+
+
+@dataclass
+class BundleOptions:
+    """What the adjustment optimises and how (built from :class:`~mast3r_sfm_dpp.sfm.align.config.AlignConfig`)."""
+
+    pixel_sigma: float = 1.0
+    loss_scale: float = 2.0
+    depth_sigma: float = 0.0
+    """0 disables the depth prior (and the per-image depth scales)."""
+    focal_sigma: float = 0.01
+    pp_sigma: float = 0.005
+    intrinsics: str = "per_image"
+    """'per_image', 'shared' (one focal and principal point) or 'fixed'."""
+    optimize_pp: bool = True
+    max_iterations: int = 30
+    function_tolerance: float = 1e-7
+    root: int = 0
+    """Image whose pose is held fixed (the gauge)."""
+
+
+@dataclass
+class BundleState:
+    """Cameras and points being adjusted."""
+
+    rotation: np.ndarray
+    """(n, 3, 3) world-to-camera rotations."""
+    translation: np.ndarray
+    """(n, 3)."""
+    log_scale: np.ndarray
+    """(n,) log depth scale of each image's point map."""
+    log_focal: np.ndarray
+    """(n,)."""
+    pp: np.ndarray
+    """(n, 2) principal points (px)."""
+    points: np.ndarray
+    """(T, 3) world points."""
+
+    def copy(self) -> BundleState:
+        return BundleState(*(np.array(getattr(self, k)) for k in self.__dataclass_fields__))
+
+    @property
+    def centers(self) -> np.ndarray:
+        """(n, 3) camera centres."""
+        return -np.einsum("nji,nj->ni", self.rotation, self.translation)
+
+    def camera_points(self, tracks: Tracks) -> np.ndarray:
+        """(O, 3) every observation's point in its camera frame."""
+        i = tracks.image
+        return np.einsum("oij,oj->oi", self.rotation[i], self.points[tracks.track]) + self.translation[i]
+
+    def reprojection_errors(self, tracks: Tracks) -> tuple[np.ndarray, np.ndarray]:
+        """(O,) pixel errors and (O,) depths of every observation."""
+        xc = self.camera_points(tracks)
+        z = xc[:, 2]
+        f = np.exp(self.log_focal)[tracks.image]
+        uv = f[:, None] * xc[:, :2] / np.where(np.abs(z) > 1e-9, z, 1e-9)[:, None] + self.pp[tracks.image]
+        return np.linalg.norm(uv - tracks.uv, axis=1), z
+
+
+@dataclass
+class BundleReport:
+    iterations: int = 0
+    cost_start: float = float("nan")
+    cost_end: float = float("nan")
+    seconds: float = 0.0
+    history: list[float] = field(default_factory=list)
+
+
+def _skew(v: np.ndarray) -> np.ndarray:
+    out = np.zeros(v.shape[:-1] + (3, 3))
+    out[..., 0, 1], out[..., 0, 2], out[..., 1, 2] = -v[..., 2], v[..., 1], -v[..., 0]
+    out[..., 1, 0], out[..., 2, 0], out[..., 2, 1] = v[..., 2], -v[..., 1], v[..., 0]
+    return out
+
+
+def _exp_so3(w: np.ndarray) -> np.ndarray:
+    """(n, 3, 3) rotation matrices of rotation vectors ``w`` (n, 3) (Rodrigues)."""
+    theta = np.linalg.norm(w, axis=-1)[:, None, None]
+    k = _skew(w)
+    small = theta < 1e-12
+    a = np.where(small, 1.0, np.sin(theta) / np.where(small, 1.0, theta))
+    b = np.where(small, 0.5, (1 - np.cos(theta)) / np.where(small, 1.0, theta**2))
+    return np.eye(3) + a * k + b * k @ k
+
+
+class _Linearisation:
+    """Residuals, IRLS-weighted Jacobians and their normal-equation blocks at one state."""
+
+    def __init__(self, state: BundleState, tracks: Tracks, log_depth: np.ndarray | None, opt: BundleOptions):
+        i, t = tracks.image, tracks.track
+        R = state.rotation[i]
+        rx = np.einsum("oij,oj->oi", R, state.points[t])
+        xc = rx + state.translation[i]
+        z = np.where(np.abs(xc[:, 2]) > 1e-9, xc[:, 2], 1e-9)
+        f = np.exp(state.log_focal)[i]
+        proj = xc[:, :2] / z[:, None]
+        sig = opt.pixel_sigma
+        e = (f[:, None] * proj + state.pp[i] - tracks.uv) / sig  # (O, 2)
+        c2 = (opt.loss_scale / sig) ** 2
+        s = (e**2).sum(1)
+        w = 1.0 / (1.0 + s / c2)
+        self.cost = float((c2 * np.log1p(s / c2)).sum()) / 2
+        rows = 3 if log_depth is not None else 2
+        O = len(i)
+        dxc = np.zeros((O, rows, 3))  # d residual / d camera point
+        dxc[:, 0, 0] = dxc[:, 1, 1] = f / z / sig
+        dxc[:, 0, 2] = -f * xc[:, 0] / z**2 / sig
+        dxc[:, 1, 2] = -f * xc[:, 1] / z**2 / sig
+        r = np.zeros((O, rows))
+        r[:, :2] = e
+        Jc = np.zeros((O, rows, BLOCK))
+        Jc[:, :2, 7] = f[:, None] * proj / sig
+        Jc[:, 0, 8] = Jc[:, 1, 9] = 1.0 / sig
+        sw = np.sqrt(w)[:, None]
+        if log_depth is not None:
+            ed = (np.log(np.abs(z)) - state.log_scale[i] - log_depth) / opt.depth_sigma
+            cd2 = 9.0
+            self.cost += float((cd2 * np.log1p(ed**2 / cd2)).sum()) / 2
+            r[:, 2] = ed
+            dxc[:, 2, 2] = 1.0 / z / opt.depth_sigma
+            Jc[:, 2, 6] = -1.0 / opt.depth_sigma
+            sw = np.concatenate([np.repeat(sw, 2, 1), np.sqrt(1.0 / (1.0 + ed**2 / cd2))[:, None]], 1)
+        else:
+            sw = np.repeat(sw, 2, 1)
+        Jc[:, :, 0:3] = -dxc @ _skew(rx)
+        Jc[:, :, 3:6] = dxc
+        Jp = dxc @ R
+        Jc *= sw[:, :, None]
+        Jp *= sw[:, :, None]
+        r *= sw
+        self.residual, self.Jc, self.Jp = r, Jc, Jp
+        # per-track point blocks, per-image diagonal blocks, gradients
+        self.V = _sum_by(t, np.einsum("oki,okj->oij", Jp, Jp), tracks.num_tracks)
+        self.gp = _sum_by(t, np.einsum("oki,ok->oi", Jp, r), tracks.num_tracks)
+        n = len(state.rotation)
+        self.U = _sum_by(i, np.einsum("oki,okj->oij", Jc, Jc), n)
+        self.gc = _sum_by(i, np.einsum("oki,ok->oi", Jc, r), n)
+        self.W = np.einsum("oki,okj->oij", Jc, Jp)  # (O, 10, 3)
+
+
+def _sum_by(index: np.ndarray, values: np.ndarray, size: int) -> np.ndarray:
+    """Sum of ``values`` (O, ...) grouped by ``index`` (O,) into (size, ...)."""
+    flat = values.reshape(len(values), -1)
+    out = np.stack([np.bincount(index, weights=flat[:, k], minlength=size) for k in range(flat.shape[1])], 1)
+    return out.reshape((size,) + values.shape[1:])
+
+
+class _SchurPattern:
+    """The camera-block pairs of the reduced system (fixed while the tracks are): for each group of tracks
+    of one length, the compact id of every (camera a, camera b) block its observation pairs touch."""
+
+    def __init__(self, tracks: Tracks, n: int):
+        starts, lengths = tracks.starts, tracks.lengths
+        self.groups = []  # (obs index (T_k, k), block id (T_k, k, k))
+        keys = []
+        for k in np.unique(lengths):
+            first = starts[:-1][lengths == k]
+            obs = first[:, None] + np.arange(k)
+            cams = tracks.image[obs]
+            keys.append((cams[:, :, None] * n + cams[:, None, :]).ravel())
+            self.groups.append(obs)
+        keys = np.concatenate(keys + [np.arange(n) * (n + 1)])  # diagonal blocks always present
+        self.blocks, inverse = np.unique(keys, return_inverse=True)
+        self.block_ids, pos = [], 0
+        for obs in self.groups:
+            size = obs.shape[0] * obs.shape[1] ** 2
+            self.block_ids.append(inverse[pos:pos + size].reshape(obs.shape[0], obs.shape[1], obs.shape[1]))
+            pos += size
+        self.diagonal = inverse[pos:]
+        self.n = n
+
+    def matrix(self, data: np.ndarray) -> sp.bsr_matrix:
+        """(10n, 10n) block-sparse matrix of the block values ``data`` (B, 10, 10)."""
+        rows, cols = self.blocks // self.n, self.blocks % self.n
+        return sp.bsr_matrix((data, cols, np.searchsorted(rows, np.arange(self.n + 1))),
+                             shape=(BLOCK * self.n, BLOCK * self.n))
+
+
+def _scale_anchor(state: BundleState, root: int) -> tuple[int, int]:
+    """(image, translation axis) to hold when nothing else fixes the scale: the camera farthest from the root,
+    along the axis of its own frame in which a scaling about the root moves it most (COLMAP holds one
+    coordinate of a second camera likewise)."""
+    c = state.centers
+    far = int(np.argmax(np.linalg.norm(c - c[root], axis=1)))
+    return far, int(np.argmax(np.abs(state.rotation[far] @ (c[far] - c[root]))))
+
+
+def _reduced_map(n: int, opt: BundleOptions, depth_prior: bool, anchor: tuple[int, int] | None) -> sp.csr_matrix:
+    """(10n, P) map from the free (reduced) unknowns to the full per-image ones."""
+    rows, cols, p = [], [], 0
+    for img in range(n):
+        for k in range(6):
+            if img != opt.root and (img, k - 3) != anchor:
+                rows.append(img * BLOCK + k)
+                cols.append(p)
+                p += 1
+        if depth_prior and img != opt.root:
+            rows.append(img * BLOCK + 6)
+            cols.append(p)
+            p += 1
+    intrinsic = [7] + ([8, 9] if opt.optimize_pp else [])
+    if opt.intrinsics == "per_image":
+        for img in range(n):
+            for k in intrinsic:
+                rows.append(img * BLOCK + k)
+                cols.append(p)
+                p += 1
+    elif opt.intrinsics == "shared":
+        for k in intrinsic:
+            rows += [img * BLOCK + k for img in range(n)]
+            cols += [p] * n
+            p += 1
+    return sp.csr_matrix((np.ones(len(rows)), (rows, cols)), shape=(BLOCK * n, p))
+
+
+def _prior(state: BundleState, init: BundleState, A: sp.csr_matrix, opt: BundleOptions, sizes: np.ndarray
+           ) -> tuple[np.ndarray, np.ndarray, float]:
+    """Diagonal Hessian, gradient (in reduced unknowns) and cost of the intrinsics priors."""
+    n = len(state.rotation)
+    h, g = np.zeros(BLOCK * n), np.zeros(BLOCK * n)
+    df = state.log_focal - init.log_focal
+    h[7::BLOCK] = 1.0 / opt.focal_sigma**2
+    g[7::BLOCK] = df / opt.focal_sigma**2
+    cost = float((df**2).sum()) / opt.focal_sigma**2
+    for k in range(2):
+        sigma = opt.pp_sigma * sizes[:, k]
+        d = state.pp[:, k] - init.pp[:, k]
+        h[8 + k::BLOCK], g[8 + k::BLOCK] = 1.0 / sigma**2, d / sigma**2
+        cost += float((d**2 / sigma**2).sum())
+    if opt.intrinsics == "shared":  # one prior, not n
+        h, g, cost = h / n, g / n, cost / n
+    return A.T @ h, A.T @ g, cost / 2
+
+
+def _solve(lin: _Linearisation, pattern: _SchurPattern, tracks: Tracks, A: sp.csr_matrix, prior_h: np.ndarray,
+           prior_g: np.ndarray, mu: float) -> tuple[np.ndarray, np.ndarray] | None:
+    """LM step (camera step in full unknowns (n, 10), point step (T, 3)) for damping ``mu``; ``None`` if singular."""
+    V = lin.V + mu * np.einsum("tii->ti", lin.V)[:, :, None] * np.eye(3) + 1e-12 * np.eye(3)
+    try:
+        Vinv = np.linalg.inv(V)
+    except np.linalg.LinAlgError:
+        return None
+    Y = np.einsum("oij,ojk->oik", lin.W, Vinv[tracks.track])  # (O, 10, 3)
+    data = np.zeros((len(pattern.blocks), BLOCK * BLOCK))
+    for obs, ids in zip(pattern.groups, pattern.block_ids):
+        k = obs.shape[1]
+        step = max(1, ENTRIES_PER_CHUNK // (k * k * BLOCK * BLOCK))
+        for s in range(0, len(obs), step):
+            o = obs[s:s + step]
+            prod = np.einsum("taic,tbjc->tabij", Y[o], lin.W[o]).reshape(-1, BLOCK * BLOCK)
+            flat = ids[s:s + step].ravel()
+            for e in range(BLOCK * BLOCK):
+                data[:, e] -= np.bincount(flat, weights=prod[:, e], minlength=len(data))
+    U = lin.U + mu * np.einsum("nii->ni", lin.U)[:, :, None] * np.eye(BLOCK)
+    np.add.at(data, pattern.diagonal, U.reshape(len(U), -1))
+    S = A.T @ pattern.matrix(data.reshape(-1, BLOCK, BLOCK)).tocsr() @ A
+    S = S + sp.diags(prior_h * (1 + mu) + 1e-9)
+    rhs_full = -lin.gc + _sum_by(tracks.image, np.einsum("oij,oj->oi", Y, lin.gp[tracks.track]), len(U))
+    rhs = A.T @ rhs_full.ravel() - prior_g
+    try:
+        dc = spla.splu(S.tocsc()).solve(rhs)
+    except RuntimeError:
+        return None
+    dfull = (A @ dc).reshape(-1, BLOCK)
+    wdc = np.einsum("oij,oi->oj", lin.W, dfull[tracks.image])
+    dp = np.einsum("tij,tj->ti", Vinv, -lin.gp - _sum_by(tracks.track, wdc, tracks.num_tracks))
+    return dfull, dp
+
+
+def _apply(state: BundleState, dc: np.ndarray, dp: np.ndarray) -> BundleState:
+    new = state.copy()
+    new.rotation = _exp_so3(dc[:, 0:3]) @ state.rotation
+    new.translation = state.translation + dc[:, 3:6]
+    new.log_scale = state.log_scale + dc[:, 6]
+    new.log_focal = state.log_focal + dc[:, 7]
+    new.pp = state.pp + dc[:, 8:10]
+    new.points = state.points + dp
+    return new
+
+
+def adjust(state: BundleState, tracks: Tracks, log_depth: np.ndarray | None, sizes: np.ndarray,
+           opt: BundleOptions) -> tuple[BundleState, BundleReport]:
+    """Minimise the robust cost (module docstring) from ``state``; returns the best state and a report.
+
+    ``log_depth`` (O,): the log point-map depth of every observation (``None``, or ``opt.depth_sigma == 0``:
+    no depth prior); ``sizes`` (n, 2): image (W, H).
+    """
+    t0 = time.perf_counter()
+    depth = log_depth if opt.depth_sigma > 0 else None
+    n = len(state.rotation)
+    A = _reduced_map(n, opt, depth is not None, None if depth is not None or n < 2 else _scale_anchor(state, opt.root))
+    pattern = _SchurPattern(tracks, n)
+    init = state.copy()
+
+    def total(s: BundleState) -> tuple[_Linearisation, float, np.ndarray, np.ndarray]:
+        lin = _Linearisation(s, tracks, depth, opt)
+        h, g, c = _prior(s, init, A, opt, sizes)
+        return lin, lin.cost + c, h, g
+
+    lin, cost, ph, pg = total(state)
+    report = BundleReport(cost_start=cost, history=[cost])
+    mu = 1e-4
+    for it in range(opt.max_iterations):
+        step = _solve(lin, pattern, tracks, A, ph, pg, mu)
+        if step is None:
+            mu *= 10
+            continue
+        cand = _apply(state, *step)
+        c_lin, c_cost, c_ph, c_pg = total(cand)
+        if c_cost < cost:
+            decrease = (cost - c_cost) / max(cost, 1e-300)
+            state, lin, cost, ph, pg = cand, c_lin, c_cost, c_ph, c_pg
+            mu = max(mu / 3, 1e-9)
+            report.history.append(cost)
+            report.iterations = it + 1
+            if decrease < opt.function_tolerance:
+                break
+        else:
+            mu *= 4
+            if mu > 1e8:
+                break
+    report.cost_end, report.seconds = cost, time.perf_counter() - t0
+    return state, report

@@ -1,0 +1,144 @@
+"""The fine stage: tracks from the kept matches, then rounds of bundle adjustment from the coarse stage's cameras.
+
+1. Matches whose coarse 3D residual is an outlier are left out (:attr:`AlignConfig.fine_outlier_factor`).
+2. Multi-view tracks (:func:`~mast3r_sfm_dpp.sfm.align.tracks.build_tracks`); each point starts at the mean of
+   its observations' lifts through the coarse cameras and depths (so low-parallax tracks start where the point
+   maps put them, not at an ill-conditioned triangulation).
+3. :attr:`AlignConfig.ba_rounds` rounds of :func:`~mast3r_sfm_dpp.sfm.align.bundle.adjust`; between rounds the
+   observations with a reprojection error above :attr:`AlignConfig.ba_max_error_px` or behind their camera are
+   dropped, and without a depth prior also the tracks triangulated under :attr:`AlignConfig.ba_min_angle_deg`
+   (COLMAP's mapper filters likewise between its bundle adjustments).
+"""
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from mast3r_sfm_dpp.core.types import SparsePoints
+from mast3r_sfm_dpp.sfm.align import losses
+from mast3r_sfm_dpp.sfm.align.bundle import BundleOptions, BundleState, adjust
+from mast3r_sfm_dpp.sfm.align.config import AlignConfig
+from mast3r_sfm_dpp.sfm.align.dense import GREY
+from mast3r_sfm_dpp.sfm.align.model import Cameras, lift, pixel_depth
+from mast3r_sfm_dpp.sfm.align.problem import Problem
+from mast3r_sfm_dpp.sfm.align.tracks import Tracks, build_tracks, triangulation_angle
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class Refined:
+    """Cameras (normalised units) and points of the fine stage."""
+
+    rotation: np.ndarray
+    """(n, 3, 3) camera-to-world."""
+    center: np.ndarray
+    """(n, 3)."""
+    focal: np.ndarray
+    """(n,)."""
+    pp: np.ndarray
+    """(n, 2)."""
+    depth_scale: np.ndarray
+    """(n,) factor from the coarse stage's depths to the refined scene's, per image."""
+    tracks: Tracks
+    points: np.ndarray
+    """(T, 3) world points of the tracks."""
+
+
+def _options(cfg: AlignConfig, root: int) -> BundleOptions:
+    intrinsics = "fixed" if cfg.known_intrinsics else "shared" if cfg.shared_intrinsics else "per_image"
+    return BundleOptions(pixel_sigma=cfg.pixel_sigma, loss_scale=cfg.fine_scale, depth_sigma=cfg.ba_depth_sigma,
+                         focal_sigma=cfg.ba_focal_prior, pp_sigma=cfg.ba_pp_prior, intrinsics=intrinsics,
+                         optimize_pp=cfg.opt_pp, max_iterations=cfg.niter2, root=root)
+
+
+def _observation_data(cams: Cameras, prob: Problem, inliers: torch.Tensor) -> tuple[Tracks, np.ndarray, np.ndarray]:
+    """Tracks of the inlier matches, with the coarse log depth (2M,) and lift (2M, 3) of every match side
+    (indexed by :attr:`Tracks.source`)."""
+    m = prob.matches.select(inliers)
+    img = torch.cat([m.img_a, m.img_b])
+    anchor, offset, uv = torch.cat([m.anchor_a, m.anchor_b]), torch.cat([m.offset_a, m.offset_b]), \
+        torch.cat([m.uv_a, m.uv_b])
+    depth = pixel_depth(cams, img, anchor, offset).double().cpu().numpy()
+    world = lift(cams, img, anchor, offset, uv).double().cpu().numpy()
+    tracks = build_tracks(m.img_a.cpu().numpy(), m.uv_a.cpu().numpy(), m.img_b.cpu().numpy(), m.uv_b.cpu().numpy(),
+                          m.conf.double().cpu().numpy(), prob.sizes)
+    return tracks, np.log(np.clip(depth, 1e-9, None)), world
+
+
+def _mean_by_track(tracks: Tracks, values: np.ndarray) -> np.ndarray:
+    sums = np.stack([np.bincount(tracks.track, weights=values[:, k], minlength=tracks.num_tracks)
+                     for k in range(values.shape[1])], 1)
+    return sums / tracks.lengths[:, None]
+
+
+def refine(prob: Problem, cfg: AlignConfig) -> tuple[Refined, dict]:
+    """Run the fine stage on ``prob``'s model (at its coarse optimum); returns the result and its statistics."""
+    t0 = time.perf_counter()
+    with torch.no_grad():
+        cams = prob.model()
+        r = losses.coarse_residuals(cams, prob.matches, cfg.pixel_sigma, cfg.depth_sigma)
+    inliers = r <= cfg.fine_outlier_factor * cfg.coarse_scale
+    tracks, log_depth_sides, world = _observation_data(cams, prob, inliers)
+    stats = {"fine_inliers": int(inliers.sum()), "fine_matches": len(inliers), "tracks": tracks.num_tracks,
+             "observations": len(tracks)}
+    c2w = cams.rotation.double().cpu().numpy()
+    centers = cams.center.double().cpu().numpy()
+    rot = c2w.transpose(0, 2, 1)
+    state = BundleState(rotation=rot, translation=-np.einsum("nij,nj->ni", rot, centers),
+                        log_scale=np.zeros(len(rot)), log_focal=np.log(cams.focal.double().cpu().numpy()),
+                        pp=cams.pp.double().cpu().numpy(), points=_mean_by_track(tracks, world[tracks.source]))
+    opt = _options(cfg, prob.model.root)
+    iterations, history = 0, []
+    for rnd in range(cfg.ba_rounds):
+        state, report = adjust(state, tracks, log_depth_sides[tracks.source], prob.sizes, opt)
+        iterations += report.iterations
+        history += report.history
+        err, z = state.reprojection_errors(tracks)
+        keep = (err <= cfg.ba_max_error_px) & (z > 0)
+        if cfg.ba_depth_sigma <= 0:
+            angle = triangulation_angle(tracks, state.points, state.centers)
+            keep &= angle[tracks.track] >= cfg.ba_min_angle_deg
+        log.info("bundle adjustment round %d: %d iterations in %.1f s, cost %.6g -> %.6g, %d tracks, %d "
+                 "observations, median error %.3g px, %d observations dropped", rnd + 1, report.iterations,
+                 report.seconds, report.cost_start, report.cost_end, tracks.num_tracks, len(tracks),
+                 float(np.median(err)), int((~keep).sum()))
+        if keep.all() and rnd > 0:
+            break
+        tracks, survivors = tracks.select(keep)
+        state.points = state.points[survivors]
+    err, z = state.reprojection_errors(tracks)
+    if cfg.ba_depth_sigma > 0:
+        depth_scale = np.exp(state.log_scale)
+    else:
+        ratio = np.log(np.clip(z, 1e-9, None)) - log_depth_sides[tracks.source]
+        depth_scale = np.exp(np.array([np.median(ratio[tracks.image == i]) if np.any(tracks.image == i) else 0.0
+                                       for i in range(len(rot))]))
+    stats.update(fine_iters=iterations, fine_seconds=time.perf_counter() - t0, fine_cost_history=history,
+                 tracks_final=tracks.num_tracks, observations_final=len(tracks),
+                 mean_track_length=float(len(tracks) / max(tracks.num_tracks, 1)),
+                 reprojection_error_px_median=float(np.median(err)) if len(err) else None,
+                 reprojection_error_px_mean=float(np.mean(err)) if len(err) else None)
+    c2w = state.rotation.transpose(0, 2, 1)
+    return Refined(rotation=c2w, center=state.centers, focal=np.exp(state.log_focal), pp=state.pp,
+                   depth_scale=depth_scale, tracks=tracks, points=state.points), stats
+
+
+def sparse_from_tracks(refined: Refined, colors: list[np.ndarray | None], unit: float) -> SparsePoints:
+    """The refined tracks as sparse points (in the input's units) with their observations."""
+    t = refined.tracks
+    rgb = np.full((t.num_tracks, 3), GREY, np.uint8)
+    first = t.starts[:-1]
+    for i, col in enumerate(colors):
+        sel = first[t.image[first] == i]
+        if col is not None and len(sel):
+            px = np.rint(t.uv[sel]).astype(np.int64)
+            rgb[t.track[sel]] = col[px[:, 1], px[:, 0]]
+    obs = [(int(i), float(x), float(y)) for i, (x, y) in zip(t.image, t.uv)]
+    bounds = t.starts
+    observations = [obs[bounds[k]:bounds[k + 1]] for k in range(t.num_tracks)]
+    return SparsePoints(xyz=(refined.points * unit).astype(np.float32), rgb=rgb, observations=observations)

@@ -1,0 +1,119 @@
+"""Multi-view tracks from the pairwise matches of a component, and their triangulation.
+
+A *keypoint* is an (image, pixel) node: matches are integer pixels at network resolution, so a pixel matched
+in several pairs is one node, and the connected components of the match graph over the nodes are the tracks
+(union-find, as COLMAP's correspondence graph). A track that holds two different pixels of one image is
+inconsistent (a wrong match, or two surfaces that project close together): those observations are dropped,
+and a track left with fewer than two images is dropped (COLMAP's mapper also keeps one observation per image).
+
+Memory is linear in the matches: the nodes, one int64 key and a few columns per observation.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+
+import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+
+
+@dataclass
+class Tracks:
+    """``O`` observations of ``T`` tracks, sorted by track."""
+
+    track: np.ndarray
+    """(O,) int64 track index in ``[0, T)``, non-decreasing."""
+    image: np.ndarray
+    """(O,) int64 image index."""
+    uv: np.ndarray
+    """(O, 2) float64 pixel (x, y), pixel-centre convention."""
+    weight: np.ndarray
+    """(O,) float64 observation weight (the mean confidence of the matches through this node)."""
+    source: np.ndarray
+    """(O,) int64 one match side of this node: ``k < M`` the side a of match ``k``, else side b of ``k - M``
+    (to look up per-pixel data that the matches carry)."""
+    num_tracks: int
+
+    def __len__(self) -> int:
+        return len(self.track)
+
+    def select(self, keep: np.ndarray) -> tuple[Tracks, np.ndarray]:
+        """The observations where ``keep`` (O,) holds, with the tracks left with fewer than two renumbered away;
+        and the (T',) former indices of the surviving tracks."""
+        cols = {f.name: getattr(self, f.name)[keep] for f in fields(self) if f.name != "num_tracks"}
+        counts = np.bincount(cols["track"], minlength=self.num_tracks)
+        alive = counts[cols["track"]] >= 2
+        cols = {k: v[alive] for k, v in cols.items()}
+        survivors, cols["track"] = np.unique(cols["track"], return_inverse=True)
+        return Tracks(**cols, num_tracks=len(survivors)), survivors
+
+    @property
+    def lengths(self) -> np.ndarray:
+        """(T,) observations per track."""
+        return np.bincount(self.track, minlength=self.num_tracks)
+
+    @property
+    def starts(self) -> np.ndarray:
+        """(T + 1,) first observation of each track, and ``O``."""
+        return np.concatenate([[0], np.cumsum(self.lengths)])
+
+
+def build_tracks(img_a: np.ndarray, uv_a: np.ndarray, img_b: np.ndarray, uv_b: np.ndarray, conf: np.ndarray,
+                 sizes: np.ndarray) -> Tracks:
+    """Tracks of ``M`` matches ``(img_a, uv_a) <-> (img_b, uv_b)`` (integer pixels, (M,) and (M, 2)) with
+    confidences ``conf`` (M,), for images of ``sizes`` (n, 2) as (W, H)."""
+    img = np.concatenate([img_a, img_b]).astype(np.int64)
+    uv = np.concatenate([uv_a, uv_b]).astype(np.int64)
+    widths = sizes[:, 0].astype(np.int64)
+    per_image = int((sizes[:, 0] * sizes[:, 1]).max())
+    key = img * per_image + uv[:, 1] * widths[img] + uv[:, 0]
+    nodes, first, node_of = np.unique(key, return_index=True, return_inverse=True)
+    m = len(img_a)
+    graph = coo_matrix((np.ones(m), (node_of[:m], node_of[m:])), shape=(len(nodes), len(nodes)))
+    _, label = connected_components(graph, directed=False)
+    node_conf = np.bincount(node_of, weights=np.concatenate([conf, conf]), minlength=len(nodes))
+    node_conf /= np.bincount(node_of, minlength=len(nodes))
+    node_img = img[first]
+    # one observation per (track, image): drop every node of an image that a track holds twice
+    per_track_image = label * len(sizes) + node_img
+    _, inverse, counts = np.unique(per_track_image, return_inverse=True, return_counts=True)
+    consistent = counts[inverse] == 1
+    order = np.argsort(label, kind="stable")
+    tracks = Tracks(track=label[order], image=node_img[order], uv=uv[first][order].astype(np.float64),
+                    weight=node_conf[order], source=first[order], num_tracks=int(label.max()) + 1 if len(label) else 0)
+    return tracks.select(consistent[order])[0]
+
+
+def triangulate(tracks: Tracks, rotation: np.ndarray, translation: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """(T, 3) world points of every track by linear least squares (DLT normal equations on the
+    observations' normalised rays, each row scaled to unit norm).
+
+    ``rotation`` (n, 3, 3) and ``translation`` (n, 3): world-to-camera poses, ``X_cam = R X + t``;
+    ``K`` (n, 3, 3) pinhole intrinsics.
+    """
+    i = tracks.image
+    Kinv = np.linalg.inv(K)[i]
+    ray = np.einsum("oij,oj->oi", Kinv, np.c_[tracks.uv, np.ones(len(i))])
+    P = np.concatenate([rotation[i], translation[i][:, :, None]], 2)  # (O, 3, 4)
+    rows = np.stack([ray[:, 0:1] * P[:, 2] - P[:, 0], ray[:, 1:2] * P[:, 2] - P[:, 1]], 1)  # (O, 2, 4)
+    rows /= np.linalg.norm(rows, axis=-1, keepdims=True)
+    A = np.einsum("oki,okj->oij", rows, rows).reshape(len(i), 16)
+    AtA = np.stack([np.bincount(tracks.track, weights=A[:, k], minlength=tracks.num_tracks) for k in range(16)],
+                   1).reshape(-1, 4, 4)
+    _, vec = np.linalg.eigh(AtA)
+    h = vec[:, :, 0]
+    w = np.where(np.abs(h[:, 3]) > 1e-12, h[:, 3], 1e-12)
+    return h[:, :3] / w[:, None]
+
+
+def triangulation_angle(tracks: Tracks, points: np.ndarray, centers: np.ndarray) -> np.ndarray:
+    """(T,) largest angle (degrees) between the rays from a track's cameras (``centers`` (n, 3)) to its point."""
+    ray = points[tracks.track] - centers[tracks.image]
+    ray /= np.linalg.norm(ray, axis=1, keepdims=True).clip(1e-12)
+    # the angle to the track's mean ray bounds the largest pairwise angle within a factor of 2
+    mean = np.stack([np.bincount(tracks.track, weights=ray[:, k], minlength=tracks.num_tracks) for k in range(3)], 1)
+    mean /= np.linalg.norm(mean, axis=1, keepdims=True).clip(1e-12)
+    cos = np.clip((ray * mean[tracks.track]).sum(1), -1.0, 1.0)
+    largest = np.zeros(tracks.num_tracks)
+    np.maximum.at(largest, tracks.track, np.degrees(np.arccos(cos)))
+    return 2.0 * largest

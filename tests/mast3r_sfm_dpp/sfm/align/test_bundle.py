@@ -1,0 +1,118 @@
+"""Tracks, triangulation and the bundle adjuster against exact synthetic geometry (no network, no files)."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from mast3r_sfm_dpp.sfm.align import bundle
+from mast3r_sfm_dpp.sfm.align.bundle import BundleOptions, BundleState, adjust
+from mast3r_sfm_dpp.sfm.align.geometry import rotation_about_axis
+from mast3r_sfm_dpp.sfm.align.tracks import Tracks, build_tracks, triangulate, triangulation_angle
+
+
+def _cameras(n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """World-to-camera poses on an arc of radius 4 looking at the origin."""
+    R, t = [], []
+    for k in range(n):
+        a = np.radians(-40 + 80 * k / max(n - 1, 1))
+        c = np.array([4 * np.sin(a), rng.normal(0, 0.1), -4 * np.cos(a)])
+        z = -c / np.linalg.norm(c)
+        x = np.cross([0, 1, 0], z)
+        x /= np.linalg.norm(x)
+        rot = np.stack([x, np.cross(z, x), z])  # rows: camera axes in the world
+        R.append(rot)
+        t.append(-rot @ c)
+    return np.array(R), np.array(t)
+
+
+def _scene(n=5, points=300, seed=0, noise=0.0):
+    rng = np.random.default_rng(seed)
+    R, t = _cameras(n, rng)
+    X = rng.uniform(-1.5, 1.5, (points, 3))
+    K = np.array([[300.0, 0, 160], [0, 300.0, 120], [0, 0, 1]])
+    xc = np.einsum("nij,pj->npi", R, X) + t[:, None]
+    uv = xc[..., :2] / xc[..., 2:] * 300.0 + [160, 120] + rng.normal(0, noise, xc[..., :2].shape)
+    track = np.repeat(np.arange(points), n)
+    image = np.tile(np.arange(n), points)
+    obs = uv.transpose(1, 0, 2).reshape(-1, 2)
+    tracks = Tracks(track=track, image=image, uv=obs, weight=np.ones(len(track)), source=np.arange(len(track)),
+                    num_tracks=points)
+    depth = xc[..., 2].T.ravel()
+    return R, t, X, np.repeat(K[None], n, 0), tracks, depth
+
+
+def test_tracks_join_pixels_across_pairs_and_drop_inconsistent_ones():
+    sizes = np.array([[10, 10]] * 3)
+    # pixel (1,1) of image 0 matched to image 1 and image 2: one 3-view track
+    # pixel (5,5) of image 0 matched to (2,2) and (3,3) of image 1: inconsistent in image 1
+    img_a = np.array([0, 0, 0, 0])
+    uv_a = np.array([[1, 1], [1, 1], [5, 5], [5, 5]])
+    img_b = np.array([1, 2, 1, 1])
+    uv_b = np.array([[4, 4], [7, 7], [2, 2], [3, 3]])
+    t = build_tracks(img_a, uv_a, img_b, uv_b, np.ones(4), sizes)
+    assert t.num_tracks == 1  # the second lost both pixels of image 1, leaving one observation
+    assert sorted(t.image.tolist()) == [0, 1, 2]
+    got = {int(i): tuple(p) for i, p in zip(t.image, t.uv)}
+    assert got == {0: (1.0, 1.0), 1: (4.0, 4.0), 2: (7.0, 7.0)}
+
+
+def test_triangulation_is_exact_on_exact_projections():
+    R, t, X, K, tracks, _ = _scene()
+    np.testing.assert_allclose(triangulate(tracks, R, t, K), X, atol=1e-8)
+    centers = -np.einsum("nji,nj->ni", R, t)
+    angle = triangulation_angle(tracks, X, centers)
+    assert np.all(angle > 20) and np.all(angle < 180)
+
+
+def test_jacobians_match_finite_differences():
+    R, t, X, K, tracks, depth = _scene(n=3, points=6, noise=2.0)
+    st = BundleState(R, t, np.full(3, 0.1), np.log(K[:, 0, 0]), K[:, :2, 2].copy(), X + 0.01)
+    opt = BundleOptions(depth_sigma=0.05, loss_scale=1e9)
+    lin = bundle._Linearisation(st, tracks, np.log(depth) + 0.02, opt)
+    eps = 1e-7
+    for k in range(bundle.BLOCK):
+        for cam in range(3):
+            d = np.zeros((3, bundle.BLOCK))
+            d[cam, k] = eps
+            moved = bundle._Linearisation(bundle._apply(st, d, np.zeros_like(X)), tracks, np.log(depth) + 0.02, opt)
+            num = (moved.residual - lin.residual) / eps
+            ana = np.where((tracks.image == cam)[:, None], lin.Jc[:, :, k], 0.0)
+            np.testing.assert_allclose(num[:, :2], ana[:, :2], atol=1e-4 * max(1.0, np.abs(ana).max()))
+
+
+@pytest.mark.parametrize("intrinsics", ["fixed", "shared", "per_image"])
+def test_adjustment_recovers_the_truth_from_perturbed_cameras_and_points(intrinsics):
+    R, t, X, K, tracks, depth = _scene(seed=1)
+    rng = np.random.default_rng(2)
+    R0 = np.array([rotation_about_axis(rng.normal(size=3), np.radians(1.0)) @ r for r in R])
+    R0[0] = R[0]
+    t0 = t + np.r_[[0, 0, 0], rng.normal(0, 0.05, (len(t) - 1) * 3)].reshape(-1, 3)
+    focal0 = np.log(K[:, 0, 0] * (1.02 if intrinsics != "fixed" else 1.0))
+    st = BundleState(R0, t0, np.zeros(len(R)), focal0, K[:, :2, 2].copy(), X + rng.normal(0, 0.05, X.shape))
+    # per-image principal points would trade against the rotations (a near-ambiguity of a narrow arc): held
+    opt = BundleOptions(intrinsics=intrinsics, focal_sigma=1e4, pp_sigma=1e4, max_iterations=50,
+                        function_tolerance=1e-12, optimize_pp=intrinsics != "per_image")
+    out, report = adjust(st, tracks, None, np.array([[320, 240]] * len(R), float), opt)
+    assert report.cost_end < 1e-8 * report.cost_start
+    err, _ = out.reprojection_errors(tracks)
+    assert err.max() < 1e-4
+    # the root is held, so with exact data everything returns to the truth up to the scale gauge
+    scale = np.linalg.norm(out.centers[1] - out.centers[0]) / np.linalg.norm(
+        (-np.einsum("nji,nj->ni", R, t))[1] - (-np.einsum("nji,nj->ni", R, t))[0])
+    np.testing.assert_allclose(out.rotation, R, atol=1e-6)
+    np.testing.assert_allclose(out.points, X * scale + (1 - scale) * (-R[0].T @ t[0]), atol=1e-5)
+    np.testing.assert_allclose(np.exp(out.log_focal), K[:, 0, 0], rtol=1e-6)
+
+
+def test_depth_prior_fixes_the_scale_and_pulls_towards_the_point_maps():
+    R, t, X, K, tracks, depth = _scene(seed=3, noise=0.3)
+    rng = np.random.default_rng(4)
+    st = BundleState(R.copy(), t * 1.1, np.zeros(len(R)), np.log(K[:, 0, 0]), K[:, :2, 2].copy(), X * 1.1)
+    st.translation[0] = t[0]
+    opt = BundleOptions(intrinsics="fixed", depth_sigma=0.01, max_iterations=50)
+    log_depth = np.log(depth) + rng.normal(0, 0.002, len(depth))
+    out, _ = adjust(st, tracks, log_depth, np.array([[320, 240]] * len(R), float), opt)
+    # the root's depth scale is held at 0, so the scene returns to the point maps' scale
+    centers = -np.einsum("nji,nj->ni", R, t)
+    np.testing.assert_allclose(out.centers, centers, atol=0.01 * np.ptp(centers, 0).max())
+    assert np.abs(out.log_scale).max() < 0.01
