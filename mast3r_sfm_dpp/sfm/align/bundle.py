@@ -141,14 +141,14 @@ class _Linearisation:
         w = 1.0 / (1.0 + s / c2)
         self.cost = float((c2 * np.log1p(s / c2)).sum()) / 2
         rows = 3 if log_depth is not None else 2
-        O = len(i)
-        dxc = np.zeros((O, rows, 3))  # d residual / d camera point
+        num_obs = len(i)
+        dxc = np.zeros((num_obs, rows, 3))  # d residual / d camera point
         dxc[:, 0, 0] = dxc[:, 1, 1] = f / z / sig
         dxc[:, 0, 2] = -f * xc[:, 0] / z**2 / sig
         dxc[:, 1, 2] = -f * xc[:, 1] / z**2 / sig
-        r = np.zeros((O, rows))
+        r = np.zeros((num_obs, rows))
         r[:, :2] = e
-        Jc = np.zeros((O, rows, BLOCK))
+        Jc = np.zeros((num_obs, rows, BLOCK))
         Jc[:, :2, 7] = f[:, None] * proj / sig
         Jc[:, 0, 8] = Jc[:, 1, 9] = 1.0 / sig
         sw = np.sqrt(w)[:, None]
