@@ -9,10 +9,11 @@ from __future__ import annotations
 
 import argparse
 from collections.abc import Sequence
+from dataclasses import replace
 from pathlib import Path
 
 from backbone.preprocess import PreprocessConfig
-from mast3r_sfm_dpp.cli.options import add_config_options, apply_options
+from mast3r_sfm_dpp.cli.options import add_config_options, apply_options, given
 from mast3r_sfm_dpp.sfm.pipeline import RunConfig, RunManifest
 
 WEIGHTS_OPTIONS = ["weights"]
@@ -47,7 +48,10 @@ def run_config(args: argparse.Namespace, paths: Sequence[str], base: RunConfig |
     if base is None:
         config_file = getattr(args, "config", None)
         base = RunManifest.read(config_file).config if config_file is not None else RunConfig()
-    return apply_options(base, args, paths)
+    config = apply_options(base, args, paths)
+    if "weights" in paths and given(args, "weights"):  # other weights asked for: the recorded id no longer applies
+        config = replace(config, weights_id=None)
+    return config
 
 
 # ---------------------------------------------------------------------- single groups, for the other commands

@@ -27,7 +27,6 @@ scale: they are not placed relative to each other.
 from __future__ import annotations
 
 import re
-import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -42,6 +41,25 @@ ARTEFACTS = "artefacts"
 ALIGN_CACHE = "align_cache"
 COMPONENTS = "components"
 GEO_EVAL = "geo/geo_eval.json"
+
+# files of the COLMAP commands (``colmap``, ``run --backend colmap|both``) in the same folder
+DATABASE = "database.db"
+DATABASE_RECORD = "database.json"
+FILTERED_DATABASE = "database_filtered.db"
+SCORES = "scores.csv"
+MATCH_PAIRS = "match_pairs.txt"
+SPARSE = "sparse"
+SUMMARY = "summary.json"
+UNFILTERED = "unfiltered"
+COLMAP_SUBFOLDER = "colmap"
+
+RESULTS = (CONFIG, SCENE_GRAPH_JSON, SCENE_GRAPH_CSV, PAIRS, REPORT_JSON, REPORT_PNG, VIEWER, COMPONENTS,
+           GEO_EVAL.split("/")[0], DATABASE, *(DATABASE + s for s in ("-wal", "-shm", "-journal")), DATABASE_RECORD,
+           FILTERED_DATABASE, SCORES, MATCH_PAIRS, SPARSE, SUMMARY, UNFILTERED, COLMAP_SUBFOLDER)
+"""Every top-level name that a command (``run``, ``pairwise``, ``align``, ``colmap``, ``geo-eval``) writes into an
+output folder as a result: a new command's results replace all of them (a name it does not write goes), so
+that a folder holds one command's result (:mod:`mast3r_sfm_dpp.core.staging`). Not results, and kept: the
+content-keyed caches ``artefacts/``, ``align_cache/``, ``scores.csv.cache/`` and any file of the user's."""
 
 POINTS_PLY = "points.ply"
 SPARSE_PLY = "sparse.ply"
@@ -192,20 +210,5 @@ class OutputLayout:
         return self.components_dir.is_dir() or self.report_json.is_file()
 
     def results(self) -> list[Path]:
-        """The files and folders a run derives from the artefacts (everything but config and artefacts)."""
-        return [self.scene_graph_json, self.scene_graph_csv, self.pairs, self.report_json, self.report_png,
-                self.viewer, self.components_dir, self.geo_eval.parent]
-
-    def remove_results(self, keep: tuple[Path, ...] = ()) -> list[Path]:
-        """Delete :meth:`results` of an earlier run (but ``keep``), so that a new run that fails cannot leave
-        them looking like its own; returns what was removed (the artefacts, the resume cache, are kept)."""
-        removed = []
-        for path in (p for p in self.results() if p not in keep):
-            if path.is_dir() and not path.is_symlink():
-                shutil.rmtree(path)
-            elif path.exists() or path.is_symlink():
-                path.unlink()
-            else:
-                continue
-            removed.append(path)
-        return removed
+        """The result files and folders of any command (:data:`RESULTS`; not the caches)."""
+        return [self.root / name for name in RESULTS]

@@ -9,6 +9,12 @@ folder, every input image's content hash, the pairs and the producer id of their
 :func:`align_output` reads to re-filter, re-align and re-export a folder without the network, and what
 ``run --config`` reads to reproduce a run. Rerunning with the same output folder resumes from the pair
 artefacts already written.
+
+Every entry point (:func:`reconstruct`, :func:`run_pairwise`, :func:`reconstruct_from_artefacts`,
+:func:`align_output`) holds the output folder's lock and builds its results in a staging folder that replaces
+the previous results only when it succeeds (:mod:`mast3r_sfm_dpp.core.staging`): a failed call leaves the
+folder as it was, a concurrent one stops at once naming the holder. The manifest records the weights by
+content (``weights_id``, SHA-256, with the absolute path), so that a replay refuses another file.
 """
 from __future__ import annotations
 
@@ -34,8 +40,9 @@ from mast3r_sfm_dpp.core.checks import (
 from mast3r_sfm_dpp.core.config import config_from_dict, config_to_dict
 from mast3r_sfm_dpp.core.errors import NothingToDo, UserError
 from mast3r_sfm_dpp.core.files import atomic_write_bytes
+from mast3r_sfm_dpp.core.staging import StagedOutput, staged_output
 from mast3r_sfm_dpp.core.types import Reconstruction
-from mast3r_sfm_dpp.distributed import DEFAULT_TIMEOUT_S
+from mast3r_sfm_dpp.distributed import DEFAULT_TIMEOUT_S, rank_info
 from mast3r_sfm_dpp.sfm.align.component import align_scene
 from mast3r_sfm_dpp.sfm.align.config import AlignConfig
 from mast3r_sfm_dpp.sfm.align.inputs import ImageMeta
@@ -50,7 +57,7 @@ from mast3r_sfm_dpp.sfm.filter import (
     pairwise_edges,
     write_scene_graph,
 )
-from mast3r_sfm_dpp.sfm.layout import OutputLayout
+from mast3r_sfm_dpp.sfm.layout import CONFIG, RESULTS, OutputLayout
 from mast3r_sfm_dpp.sfm.pairwise.artefact import ArtefactStore, PairArtefact, pair_key
 from mast3r_sfm_dpp.sfm.pairwise.job import (
     PairwiseJob,
@@ -66,7 +73,8 @@ MANIFEST_VERSION = 1
 Aligner = Callable[..., Reconstruction]
 """The back end that turns the kept pairs into cameras: called as ``aligner(artefacts, graph, images,
 config=align_config)`` like :func:`~mast3r_sfm_dpp.sfm.align.component.align_scene` (the default); e.g. the
-COLMAP back end of :mod:`mast3r_sfm_dpp.integrations.colmap.backend`."""
+COLMAP back end of :mod:`mast3r_sfm_dpp.integrations.colmap.backend`. An aligner that writes files has a
+method ``writing_into(folder)`` that returns one writing into ``folder`` (the run's staging folder)."""
 
 
 @dataclass
@@ -75,6 +83,10 @@ class RunConfig:
 
     weights: str = "dgpp"
     """Weights file or known name (dgpp, dgpp-dg, mast3r); known names are downloaded into the cache on first use."""
+    weights_id: str | None = None
+    """SHA-256 the weights file must have; every run records it (with ``weights`` as an absolute path) in the
+    manifest, so that a replay (``run --config``) refuses a different file. None: any file (``--weights``
+    given on the command line resets it)."""
     graph: str | None = None
     """Scene graph: complete, swin-N[-noncyclic], logwin-N[-noncyclic], oneref-K, retrieval-Na-k; None = complete
     up to 30 images, retrieval-20-10 beyond."""
@@ -189,39 +201,106 @@ def reconstruct(images: str | os.PathLike, out: str | os.PathLike, config: RunCo
 
     Under ``torchrun`` every rank computes its share of the pairs; rank 0 then filters, aligns and
     exports alone and returns the result, the other ranks return ``None``. ``aligner``: see :data:`Aligner`.
+    The previous results of ``out`` are replaced only when the run succeeds (module docstring).
     """
-    cfg = config or RunConfig()
-    t0 = time.perf_counter()
-    pw = run_pairwise(images, out, cfg, progress)
-    if pw is None:  # a torchrun rank other than 0: its share of the pairs is on disk, rank 0 goes on
-        return None
-    timings = {"pairwise": time.perf_counter() - t0}
-    return reconstruct_from_artefacts(pw.artefacts, image_metas(pw), out, cfg, names=[f.name for f in pw.images],
-                                      skipped=pw.skipped, timings=timings, aligner=aligner)
+    cfg = _check_config(config or RunConfig())
+    layout = OutputLayout(Path(out))
+    if not _is_main_rank():
+        return run_pairwise(images, out, cfg, progress)
+    with _staged(layout, "run"):
+        t0 = time.perf_counter()
+        pw = run_pairwise(images, out, cfg, progress)
+        timings = {"pairwise": time.perf_counter() - t0}
+        return reconstruct_from_artefacts(pw.artefacts, image_metas(pw), out, cfg,
+                                          names=[f.name for f in pw.images], skipped=pw.skipped, timings=timings,
+                                          aligner=aligner)
 
 
 def run_pairwise(images: str | os.PathLike, out: str | os.PathLike, config: RunConfig,
                  progress: bool = True) -> PairwiseOutput | None:
     """The pairwise stage of a run into ``out/artefacts``, its scene-graph record and the run manifest.
 
-    Returns ``None`` on torchrun ranks other than 0.
+    The inputs, the pairs file and the weights (against ``config.weights_id``) are checked before anything
+    is written. Returns ``None`` on torchrun ranks other than 0.
     """
+    config = _check_config(config)
     layout = OutputLayout(Path(out))
-    prepare_output(layout)
-    remove_stale_results(layout)
-    RunManifest(config, images=str(Path(images).resolve())).write(layout.config)
-    job = PairwiseJob(images=images, out=layout.root, weights=config.weights, graph=config.graph,
+    images_root = _check_images_folder(images)
+    weights_path, wid = check_weights(config)
+    job = PairwiseJob(images=images, out=layout.root, weights=str(weights_path), graph=config.graph,
                       pairs_file=config.pairs_file, preprocess=config.preprocess, pairwise=config.pairwise,
                       on_bad_image=config.on_bad_image, seed=config.seed, progress=progress,
                       timeout_s=config.timeout_s)
-    pw = run_pairwise_job(job)
-    if pw is None:
-        return None
-    RunManifest(config, images=str(Path(images).resolve()), inputs=[(f.name, f.sha256) for f in pw.images],
-                pairs=[tuple(p) for p in pw.pairs], producer_id=config.pairwise.producer_id(pw.weights_id, config.preprocess),
-                skipped=dict(pw.skipped)).write(layout.config)
-    record_scene_graph(pw.artefacts, [f.name for f in pw.images], layout, config)
+    if not _is_main_rank():  # rank 0 holds the folder and writes its results
+        return run_pairwise_job(job)
+    prepare_output(layout)
+    with _staged(layout, "pairwise") as stage:
+        pw = run_pairwise_job(job)
+        saved = replace(config, weights=_weights_record(config.weights, weights_path), weights_id=pw.weights_id)
+        RunManifest(saved, images=str(images_root), inputs=[(f.name, f.sha256) for f in pw.images],
+                    pairs=[tuple(p) for p in pw.pairs],
+                    producer_id=config.pairwise.producer_id(pw.weights_id, config.preprocess),
+                    skipped=dict(pw.skipped)).write(stage.path(CONFIG))
+        record_scene_graph(pw.artefacts, [f.name for f in pw.images], stage.root, saved)
     return pw
+
+
+def check_weights(config: RunConfig) -> tuple[Path, str | None]:
+    """The weights file of ``config`` and its SHA-256 when ``config.weights_id`` asks for one (else None).
+
+    Raises:
+        UserError: the file is missing, or its content is not the one ``config.weights_id`` records.
+    """
+    from backbone.weights import resolve_weights
+    from mast3r_sfm_dpp.network import weights_id
+
+    try:
+        path = resolve_weights(config.weights)
+    except UserError as exc:
+        if config.weights_id:
+            raise UserError(f"{exc}; the configuration records weights of SHA-256 {config.weights_id}: pass "
+                            "--weights with that file") from None
+        raise
+    if not config.weights_id:
+        return path, None
+    found = weights_id(path)
+    if found != config.weights_id:
+        raise UserError(f"{path}: these weights (SHA-256 {found}) are not the ones the configuration records "
+                        f"(SHA-256 {config.weights_id}); pass --weights to use them anyway (a new run)")
+    return path, found
+
+
+def _weights_record(weights: str, path: Path) -> str:
+    """``weights`` as the manifest records it: a known name as it is, a file as its absolute path."""
+    from backbone.weights import KNOWN_WEIGHTS
+
+    return weights if weights in KNOWN_WEIGHTS else str(Path(path).resolve())
+
+
+def _check_config(config: RunConfig) -> RunConfig:
+    if not isinstance(config, RunConfig):
+        raise TypeError(f"config must be a RunConfig, got {type(config).__name__}")
+    return config
+
+
+def _check_images_folder(images: str | os.PathLike) -> Path:
+    """The input folder as an absolute path; :class:`UserError` unless it is a folder."""
+    try:
+        root = Path(images)
+    except TypeError:
+        raise TypeError(f"images must be a folder path, got {type(images).__name__}") from None
+    if not root.is_dir():
+        raise UserError(f"{root}: not a folder" if root.exists() else f"{root}: image folder does not exist")
+    return root.resolve()
+
+
+def _is_main_rank() -> bool:
+    return rank_info().rank == 0
+
+
+def _staged(layout: OutputLayout, command: str):
+    """Lock and staging of an output folder of the pipeline (:func:`~mast3r_sfm_dpp.core.staging.staged_output`)."""
+    return staged_output(layout.root, command, RESULTS, manifest=CONFIG)
 
 
 def reconstruct_from_artefacts(artefacts: list[PairArtefact], images: dict[str, ImageMeta] | None,
@@ -234,34 +313,44 @@ def reconstruct_from_artefacts(artefacts: list[PairArtefact], images: dict[str, 
     artefacts); ``names``: every input image, so that images in no pair are reported; ``aligner``: the back end
     (:data:`Aligner`, default the MASt3R-SfM alignment).
     """
-    cfg = config or RunConfig()
+    cfg = _check_config(config or RunConfig())
     layout = OutputLayout(Path(out))
     prepare_output(layout)
-    # an earlier alignment's outputs go now; the scene-graph record is rewritten on every way out
-    remove_stale_results(layout, keep=(layout.scene_graph_json, layout.scene_graph_csv, layout.pairs))
+    with _staged(layout, "align") as stage:
+        report, recon, graph = _align_and_export(artefacts, images, layout, stage, cfg, names, skipped, timings,
+                                                 aligner)
+    log.info("done: %d component(s), %d unregistered image(s); outputs in %s", len(recon.components),
+             len(recon.unregistered), layout.root)
+    return RunResult(recon, graph, list(artefacts), layout, report, dict(skipped or {}), images)
+
+
+def _align_and_export(artefacts: list[PairArtefact], images: dict[str, ImageMeta] | None, layout: OutputLayout,
+                      stage: StagedOutput, cfg: RunConfig, names: list[str] | None, skipped: dict[str, str] | None,
+                      timings: dict[str, float] | None, aligner: Aligner | None
+                      ) -> tuple[dict, Reconstruction, FilteredGraph]:
     timings = dict(timings or {})
     skipped = dict(skipped or {})
     graph = filter_graph(artefacts, cfg.tau, cfg.min_matches, cfg.filter_enabled, images=names)
     if not graph.components:
-        _stop(layout, graph, _nothing_kept_message(graph, cfg))
+        _stop(stage.root, graph, _nothing_kept_message(graph, cfg))
     t0 = time.perf_counter()
     if aligner is None:
         recon = align_scene(artefacts, graph, images, config=cfg.align, cache=layout.align_cache)
     else:
+        if hasattr(aligner, "writing_into"):
+            aligner = aligner.writing_into(stage.root)
         recon = aligner(artefacts, graph, images, config=cfg.align)
     timings["align"] = time.perf_counter() - t0
     if not recon.components:
         reasons = sorted(set(recon.unregistered.values()))
-        _stop(layout, graph, "no component could be aligned: " + "; ".join(reasons[:3]))
+        _stop(stage.root, graph, "no component could be aligned: " + "; ".join(reasons[:3]))
     for name, why in skipped.items():
         recon.unregistered.setdefault(name, why)
 
-    report = export_reconstruction(recon, layout.root, graph.record, conf_threshold=cfg.conf_threshold,
+    report = export_reconstruction(recon, stage.root, graph.record, conf_threshold=cfg.conf_threshold,
                                    sparse_only=cfg.sparse_only, glb=cfg.glb, viewer=cfg.viewer, timings=timings,
                                    clean_depth=cfg.clean_depth, tsdf_voxel=cfg.tsdf_voxel, depth_maps=cfg.depth_maps)
-    log.info("done: %d component(s), %d unregistered image(s); outputs in %s", len(recon.components),
-             len(recon.unregistered), layout.root)
-    return RunResult(recon, graph, list(artefacts), layout, report, skipped, images)
+    return report, recon, graph
 
 
 def align_output(out: str | os.PathLike, config: RunConfig | None = None) -> RunResult:
@@ -269,19 +358,26 @@ def align_output(out: str | os.PathLike, config: RunConfig | None = None) -> Run
 
     ``config`` replaces the saved one (its filter, alignment and export fields are used; the pairwise
     fields must describe the saved artefacts). Image colours and original sizes are read from the input
-    folder when it is still there, else derived from the artefacts.
+    folder when it is still there, else derived from the artefacts. The folder's previous results are
+    replaced only when this succeeds.
     """
+    if config is not None:
+        _check_config(config)
     layout = OutputLayout(Path(out))
-    manifest = RunManifest.read(layout.config)
-    if not manifest.producer_id:
-        raise UserError(f"{layout.config}: the pairwise stage of this folder did not finish; rerun it first")
-    cfg = config or manifest.config
-    artefacts = load_run_artefacts(manifest, ArtefactStore(layout.artefacts))
-    RunManifest(cfg, manifest.images, manifest.inputs, manifest.pairs, manifest.producer_id,
-                manifest.skipped).write(layout.config)
-    record_scene_graph(artefacts, [name for name, _ in manifest.inputs], layout, cfg)
-    return reconstruct_from_artefacts(artefacts, _metas_from_folder(manifest, cfg.preprocess), layout.root, cfg,
-                                      names=[name for name, _ in manifest.inputs], skipped=manifest.skipped)
+    if not layout.config.is_file():
+        RunManifest.read(layout.config)  # the clear error, before the folder is locked (or created)
+    with _staged(layout, "align") as stage:
+        manifest = RunManifest.read(layout.config)
+        if not manifest.producer_id:
+            raise UserError(f"{layout.config}: the pairwise stage of this folder did not finish; rerun it first")
+        cfg = config or manifest.config
+        artefacts = load_run_artefacts(manifest, ArtefactStore(layout.artefacts))
+        metas = _metas_from_folder(manifest, cfg.preprocess)
+        RunManifest(cfg, manifest.images, manifest.inputs, manifest.pairs, manifest.producer_id,
+                    manifest.skipped).write(stage.path(CONFIG))
+        record_scene_graph(artefacts, [name for name, _ in manifest.inputs], stage.root, cfg)
+        return reconstruct_from_artefacts(artefacts, metas, layout.root, cfg,
+                                          names=[name for name, _ in manifest.inputs], skipped=manifest.skipped)
 
 
 def load_run_artefacts(manifest: RunManifest, store: ArtefactStore) -> list[PairArtefact]:
@@ -301,11 +397,11 @@ def load_run_artefacts(manifest: RunManifest, store: ArtefactStore) -> list[Pair
     return out
 
 
-def record_scene_graph(artefacts: list[PairArtefact], names: list[str], layout: OutputLayout,
+def record_scene_graph(artefacts: list[PairArtefact], names: list[str], folder: Path,
                        config: RunConfig) -> FilteredGraph:
-    """Filter the pairwise stage's edges at ``config``'s settings and write the scene-graph record."""
+    """Filter the pairwise stage's edges at ``config``'s settings and write the scene-graph record into ``folder``."""
     graph = filter_graph(pairwise_edges(artefacts), config.tau, config.min_matches, config.filter_enabled, images=names)
-    write_scene_graph(graph.record, layout.root)
+    write_scene_graph(graph.record, folder)
     return graph
 
 
@@ -338,9 +434,9 @@ def _metas_from_folder(manifest: RunManifest, preprocess: PreprocessConfig) -> d
     return metas
 
 
-def _stop(layout: OutputLayout, graph: FilteredGraph, message: str) -> None:
-    """Keep the scene-graph record for inspection, then stop with :class:`NothingToDo`."""
-    write_scene_graph(graph.record, layout.root)
+def _stop(folder: Path, graph: FilteredGraph, message: str) -> None:
+    """Keep the scene-graph record (in ``folder``) for inspection, then stop with :class:`NothingToDo`."""
+    write_scene_graph(graph.record, folder)
     raise NothingToDo(message)
 
 
@@ -353,15 +449,6 @@ def prepare_output(layout: OutputLayout) -> None:
         probe.unlink()
     except OSError as exc:
         raise UserError(f"{layout.root}: output folder is not writable ({exc.strerror or exc})") from None
-
-
-def remove_stale_results(layout: OutputLayout, keep: tuple[Path, ...] = ()) -> None:
-    """Remove an earlier run's results from ``layout`` (but ``keep``), so that a failing run leaves no
-    result that looks like its own (see :meth:`~mast3r_sfm_dpp.sfm.layout.OutputLayout.remove_results`)."""
-    removed = layout.remove_results(keep)
-    if removed:
-        log.info("removed the previous results in %s (%s); artefacts are kept", layout.root,
-                 ", ".join(p.name for p in removed))
 
 
 def _nothing_kept_message(graph: FilteredGraph, cfg: RunConfig) -> str:

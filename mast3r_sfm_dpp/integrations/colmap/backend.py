@@ -8,7 +8,8 @@ through GLOMAP, with the doppelganger filter in front of it.
 
 Extra files of ``OUT`` (beside the ``run`` layout)::
 
-    OUT/database.db        our keypoints, matches and two-view geometries (rebuilt by every run)
+    OUT/database.db        our keypoints, matches and two-view geometries (rebuilt by every run; a run of
+                           another back end removes it, and sparse/, like every other result it does not write)
     OUT/sparse/0, 1, ...   the COLMAP models as mapped (exact COLMAP cameras, with distortion), largest first
 
 In the component folders cameras are PINHOLE (COLMAP's distortion is dropped, as for ``colmap``); depth
@@ -23,6 +24,7 @@ import json
 import logging
 import os
 import tempfile
+from contextlib import nullcontext
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Literal
@@ -31,7 +33,9 @@ import numpy as np
 
 from mast3r_sfm_dpp.core.errors import NothingToDo
 from mast3r_sfm_dpp.core.files import atomic_write_bytes
+from mast3r_sfm_dpp.core.lock import folder_lock
 from mast3r_sfm_dpp.core.types import AlignedComponent, Reconstruction, RegisteredImage
+from mast3r_sfm_dpp.distributed import rank_info
 from mast3r_sfm_dpp.integrations.colmap.compare import compare_backends, summary
 from mast3r_sfm_dpp.integrations.colmap.convert import models_to_reconstruction
 from mast3r_sfm_dpp.integrations.colmap.match_database import (
@@ -47,7 +51,7 @@ from mast3r_sfm_dpp.integrations.colmap.stages import (
 from mast3r_sfm_dpp.sfm.align.config import AlignConfig
 from mast3r_sfm_dpp.sfm.align.inputs import ImageMeta, metas_for
 from mast3r_sfm_dpp.sfm.filter import FilteredGraph
-from mast3r_sfm_dpp.sfm.layout import OutputLayout
+from mast3r_sfm_dpp.sfm.layout import COLMAP_SUBFOLDER, DATABASE, SPARSE, OutputLayout
 from mast3r_sfm_dpp.sfm.pairwise.artefact import PairArtefact
 from mast3r_sfm_dpp.sfm.pipeline import (
     RunConfig,
@@ -60,9 +64,7 @@ log = logging.getLogger(__name__)
 
 BACKENDS = ("mast3r", "colmap", "both")
 """``run --backend``: the MASt3R-SfM alignment (default), COLMAP on our matches, or both."""
-DATABASE = "database.db"
-SPARSE = "sparse"
-BOTH_SUBFOLDER = "colmap"
+BOTH_SUBFOLDER = COLMAP_SUBFOLDER
 """With ``--backend both``, the COLMAP back end's outputs go to ``OUT/colmap``."""
 MIN_DEPTH_SAMPLES = 5
 """Fewest triangulated keypoints an image needs for its scaled depth map."""
@@ -98,6 +100,10 @@ class ColmapAligner:
         self.config = config or ColmapBackendConfig()
         self.mapping = self.config.mapping()
         check_mapper(self.mapping)  # before any work
+
+    def writing_into(self, folder: str | os.PathLike) -> ColmapAligner:
+        """The same aligner writing its database and models into ``folder`` (a run's staging folder)."""
+        return ColmapAligner(folder, self.config)
 
     def __call__(self, artefacts: list[PairArtefact], graph: FilteredGraph, images: dict[str, ImageMeta] | None,
                  config: AlignConfig | None = None) -> Reconstruction:
@@ -188,16 +194,23 @@ def run_with_backend(images: str | os.PathLike, out: str | os.PathLike, config: 
     if backend == "mast3r":
         return reconstruct(images, out, config, progress)
     if backend == "colmap":
-        result = reconstruct(images, out, config, progress, aligner=ColmapAligner(out, colmap))
-        if result is not None:
-            _add_to_report(result, {"backend": _backend_record(colmap)})
+        aligner = ColmapAligner(out, colmap)
+        with _lock_on_rank_zero(out):  # the report's addition is part of the run
+            result = reconstruct(images, out, config, progress, aligner=aligner)
+            if result is not None:
+                _add_to_report(result, {"backend": _backend_record(colmap)})
         return result
     ColmapAligner(Path(out) / BOTH_SUBFOLDER, colmap)  # pycolmap and the options checked before the network
-    first = reconstruct(images, out, config, progress)
-    if first is None:
-        return None
-    second = compare_with_colmap(first, Path(out) / BOTH_SUBFOLDER, config, colmap)
-    return second
+    with _lock_on_rank_zero(out):
+        first = reconstruct(images, out, config, progress)
+        if first is None:
+            return None
+        return compare_with_colmap(first, Path(out) / BOTH_SUBFOLDER, config, colmap)
+
+
+def _lock_on_rank_zero(out: str | os.PathLike):
+    """The output folder's lock on torchrun's rank 0 (the one that writes it), nothing on the others."""
+    return folder_lock(out, "run") if rank_info().rank == 0 else nullcontext()
 
 
 def compare_with_colmap(first: RunResult, out: str | os.PathLike, config: RunConfig,

@@ -7,6 +7,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from heads.vote import DEFAULT_TAU
+from mast3r_sfm_dpp.core.lock import folder_lock
 from mast3r_sfm_dpp.core.types import (
     AlignedComponent,
     Reconstruction,
@@ -109,5 +110,6 @@ def write_demo(out: Path, config: SyntheticConfig | None = None, align: bool = F
     else:
         recon = truth_reconstruction(scene, graph)
     _hide_ceiling(recon, scene, ceiling_y=-0.499 * config.room[1] * config.scale)
-    export_reconstruction(recon, out, graph.record, viewer=False)
-    return write_viewer(out, max_points=max_points)
+    with folder_lock(out, "view --demo"):
+        export_reconstruction(recon, out, graph.record, viewer=False)
+        return write_viewer(out, max_points=max_points)

@@ -33,6 +33,7 @@ import numpy as np
 
 from mast3r_sfm_dpp.core.errors import UserError
 from mast3r_sfm_dpp.core.files import atomic_write_bytes
+from mast3r_sfm_dpp.core.lock import folder_lock
 from mast3r_sfm_dpp.sfm.export.cameras import (
     FRUSTUM_EDGES,
     default_frustum_depth,
@@ -49,7 +50,7 @@ from mast3r_sfm_dpp.sfm.export.viewer_tau import SliderTraces, page_parts, slide
 from mast3r_sfm_dpp.sfm.filter import (
     EdgeRecord,
 )
-from mast3r_sfm_dpp.sfm.layout import OutputLayout
+from mast3r_sfm_dpp.sfm.layout import CONFIG, OutputLayout
 
 if TYPE_CHECKING:
     pass
@@ -386,15 +387,36 @@ def viewer_html(scene: ViewerScene, max_points: int = DEFAULT_MAX_POINTS, seed: 
 
 
 def write_viewer(source: Path, html_path: Path | None = None, max_points: int = DEFAULT_MAX_POINTS,
-                 seed: int = 0, side_by_side: bool = True) -> Path:
+                 seed: int = 0, side_by_side: bool = True, lock: bool = True) -> Path:
     """Write the viewer of ``source`` (run output folder or COLMAP model folder) and return its path.
 
-    ``html_path`` defaults to ``source/viewer.html``; points are subsampled with ``seed``.
+    ``html_path`` defaults to ``source/viewer.html``; points are subsampled with ``seed``. ``lock``: hold the
+    lock of the output folder that holds ``source`` (:func:`viewer_folder`) meanwhile, so that the viewer
+    never reads a folder another command is rewriting (:class:`~mast3r_sfm_dpp.core.lock.FolderBusy`
+    otherwise); off when the caller writes that folder itself.
     """
     source = Path(source)
+    if lock and source.is_dir():
+        with folder_lock(viewer_folder(source), "view"):
+            return write_viewer(source, html_path, max_points, seed, side_by_side, lock=False)
     scene = load_scene(source)
     html_path = Path(html_path) if html_path is not None else source / OutputLayout(source).viewer.name
     data = viewer_html(scene, max_points, seed, side_by_side).encode("utf-8")
     atomic_write_bytes(html_path, lambda f: f.write(data))
     log.info("viewer: %s (%.1f MB, %d component(s))", html_path, len(data) / 1e6, len(scene.components))
     return html_path
+
+
+VIEWER_FOLDER_DEPTH = 3
+"""How far up :func:`viewer_folder` looks for the output folder of a model folder (``OUT/sparse/0``,
+``OUT/components/000/sparse``)."""
+
+
+def viewer_folder(source: Path) -> Path:
+    """The output folder that holds ``source``: the nearest of it and its parents (up to
+    :data:`VIEWER_FOLDER_DEPTH` levels) with a run manifest, else ``source`` itself."""
+    source = Path(source).absolute()
+    for folder in [source, *source.parents][:VIEWER_FOLDER_DEPTH + 1]:
+        if (folder / CONFIG).is_file():
+            return folder
+    return source

@@ -134,7 +134,7 @@ def export_reconstruction(recon: Reconstruction, out: Path, scene_graph_record: 
         log.warning("viewer.html not written: plotly is missing (pip install 'mast3r_sfm_dpp[viz]')")
         viewer = False
     if viewer:
-        write_viewer(layout.root)
+        write_viewer(layout.root, lock=False)  # the caller holds the folder
     elif layout.viewer.is_file():
         layout.viewer.unlink()
         log.info("removed %s (left by an earlier export)", layout.viewer)

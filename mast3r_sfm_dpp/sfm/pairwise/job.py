@@ -191,6 +191,8 @@ def _run(job: PairwiseJob, session: Session) -> PairwiseOutput | None:
     files, skipped = collect_images(job.images, job.on_bad_image, session, job.preprocess)
     if job.pairs_file is None:
         parse_graph(job.graph or default_graph(len(files)))  # a bad string fails before the network loads
+    else:
+        read_pairs_file(job.pairs_file, [f.name for f in files])  # so does a pairs file naming an unknown image
     model, wid = _load_network(job.weights, session)
     config = replace(job.pairwise, device=str(session.device))
     progress = job.progress and session.is_main
