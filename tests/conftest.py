@@ -112,3 +112,25 @@ def one_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(before)
+
+
+def digest_tree(root: Path) -> dict[str, str]:
+    """Relative path -> SHA-256 of every file (``dir`` for folders, ``link -> target`` for links) under ``root``."""
+    import hashlib
+
+    out = {}
+    for path in sorted(Path(root).rglob("*")):
+        rel = path.relative_to(root).as_posix()
+        if path.is_symlink():
+            out[rel] = f"link -> {os.readlink(path)}"
+        elif path.is_dir():
+            out[rel] = "dir"
+        else:
+            out[rel] = hashlib.sha256(path.read_bytes()).hexdigest()
+    return out
+
+
+@pytest.fixture(scope="session")
+def tree_digest():
+    """:func:`digest_tree`: a folder's whole contents, to check that a command left it byte-identical."""
+    return digest_tree

@@ -9,7 +9,10 @@ score >= tau (:mod:`mast3r_sfm_dpp.core.types`); a dropped pair loses its ``two_
 
 Output folder of :func:`run_colmap` (the ``run`` layout of :mod:`mast3r_sfm_dpp.sfm.layout`, plus)::
 
-    OUT/database.db            SIFT features and matches (pycolmap); written once, reused by a rerun
+    OUT/database.db            SIFT features and matches (pycolmap); reused by a rerun whose extraction and
+                               matching options and images are those recorded beside it, else rebuilt
+    OUT/database.json          what database.db was built from (images with their SHA-256, matcher, pairs,
+                               SIFT options): the key of its reuse
     OUT/match_pairs.txt        the matched pairs, for --pairs / --graph matching (retrieval-Na-k: our retrieval
                                on the encoder features picks them; no O(N^2) matcher, no vocabulary tree)
     OUT/scores.csv             scores of every verified pair (columns of mast3r_sfm_dpp.classifier.scoring.CSV_COLUMNS)
@@ -23,6 +26,9 @@ Output folder of :func:`run_colmap` (the ``run`` layout of :mod:`mast3r_sfm_dpp.
     OUT/summary.json           models, images per model, pairs kept/dropped and times (filtered and, with
                                ``also_unfiltered``, unfiltered)
     OUT/unfiltered/            with ``also_unfiltered``: the original database mapped, same layout
+
+Like ``run``, a call holds the folder's lock and builds its results in a staging folder that replaces the
+previous ones (of any command) only when it succeeds (:mod:`mast3r_sfm_dpp.core.staging`).
 
 pycolmap is the optional extra ``colmap`` (``pip install '.[colmap]'``, tested with pycolmap 4.2).
 """
@@ -48,13 +54,15 @@ from mast3r_sfm_dpp.classifier.scoring import (
 )
 from mast3r_sfm_dpp.core.checks import check_batch_size, check_tau
 from mast3r_sfm_dpp.core.errors import NothingToDo, UserError
-from mast3r_sfm_dpp.core.files import atomic_write_bytes
+from mast3r_sfm_dpp.core.files import atomic_write_bytes, file_sha256
+from mast3r_sfm_dpp.core.staging import staged_output
 from mast3r_sfm_dpp.core.types import (
     Reconstruction,
 )
 from mast3r_sfm_dpp.distributed import resolve_device
 from mast3r_sfm_dpp.integrations.colmap.convert import models_to_reconstruction
 from mast3r_sfm_dpp.integrations.colmap.database import (
+    SIDECARS,
     DatabaseContents,
     FilterResult,
     VerifiedPair,
@@ -72,7 +80,19 @@ from mast3r_sfm_dpp.integrations.colmap.stages import (
 from mast3r_sfm_dpp.sfm.export.writer import export_reconstruction
 from mast3r_sfm_dpp.sfm.filter import Edge, FilteredGraph, filter_graph
 from mast3r_sfm_dpp.sfm.images import ImageFile, discover_images, validate_images
-from mast3r_sfm_dpp.sfm.layout import OutputLayout
+from mast3r_sfm_dpp.sfm.layout import (
+    CONFIG,
+    DATABASE,
+    DATABASE_RECORD,
+    FILTERED_DATABASE,
+    MATCH_PAIRS,
+    RESULTS,
+    SCORES,
+    SPARSE,
+    SUMMARY,
+    UNFILTERED,
+    OutputLayout,
+)
 from mast3r_sfm_dpp.sfm.pairwise.job import PairwiseJob, PreparedImages, build_pairs
 from mast3r_sfm_dpp.sfm.pairwise.stage import autocast_dtype
 from mast3r_sfm_dpp.sfm.scene_graph.graphs import (
@@ -83,13 +103,7 @@ from mast3r_sfm_dpp.sfm.scene_graph.graphs import (
 
 log = logging.getLogger(__name__)
 
-DATABASE = "database.db"
-FILTERED_DATABASE = "database_filtered.db"
-SCORES = "scores.csv"
-MATCH_PAIRS = "match_pairs.txt"
-SPARSE = "sparse"
-SUMMARY = "summary.json"
-UNFILTERED = "unfiltered"
+DATABASE_RECORD_VERSION = 1
 
 
 @dataclass
@@ -179,9 +193,9 @@ class ColmapRunResult:
     summary: dict
 
 
-def _matching_pairs_file(layout_root: Path, images: str | os.PathLike, files: list[ImageFile], config: ColmapConfig,
-                         model: MASt3R | None, scoring: ScoringConfig, progress: bool) -> Path | None:
-    """The pair list of the 'pairs' and 'scene-graph' matchers as ``OUT/match_pairs.txt`` (None otherwise).
+def _matching_pairs(images: str | os.PathLike, files: list[ImageFile], config: ColmapConfig,
+                    model: MASt3R | None, scoring: ScoringConfig, progress: bool, out: Path) -> list[tuple[int, int]]:
+    """The pair list of the 'pairs' and 'scene-graph' matchers (indices into ``files``; empty for the others).
 
     A ``retrieval-Na-k`` graph compares our global descriptors of the network's encoder features
     (:func:`mast3r_sfm_dpp.sfm.pairwise.job.build_pairs`), so only those pairs are matched by SIFT.
@@ -196,16 +210,52 @@ def _matching_pairs_file(layout_root: Path, images: str | os.PathLike, files: li
                 raise UserError(f"scene graph {config.scene_graph}: retrieval needs the network")
             runner = PairInference(model, device=scoring.device, batch_size=scoring.batch_size,
                                    autocast_dtype=autocast_dtype(scoring.autocast), progress=False)
-        job = PairwiseJob(images=images, out=layout_root, graph=config.scene_graph, preprocess=scoring.preprocess)
+        job = PairwiseJob(images=images, out=out, graph=config.scene_graph, preprocess=scoring.preprocess)
         pairs, _ = build_pairs(files, job, runner, PreparedImages(files, scoring.preprocess), progress=progress)
     else:
-        return None
+        return []
     if not pairs:
         raise UserError(f"{config.pairs_file or config.scene_graph}: no pair to match")
-    path = layout_root / MATCH_PAIRS
-    write_pairs_file(path, [(names[i], names[j]) for i, j in pairs])
     log.info("matching %d of the %d pairs of %d images", len(pairs), len(names) * (len(names) - 1) // 2, len(names))
-    return path
+    return pairs
+
+
+def database_record(files: list[ImageFile], config: ColmapConfig, scoring: ScoringConfig,
+                    weights_id: str) -> dict:
+    """What ``database.db`` is built from (saved as ``database.json``): reused only when this is equal.
+
+    The images (name, SHA-256), the extraction options, the matcher and what fixes its pairs (the pairs
+    file's content, the scene graph -- with the network and image size for retrieval), and the seed of
+    the geometric verification. Mapping options are not part of it (the mapper reads a copy).
+    """
+    pairs: object = None
+    if config.matcher == "pairs":
+        pairs = file_sha256(config.pairs_file)
+    elif config.matcher == "scene-graph":
+        pairs = {"graph": config.scene_graph}
+        if parse_graph(config.scene_graph)[0] == "retrieval":
+            pairs.update(weights_id=weights_id, preprocess=asdict(scoring.preprocess))
+    return {"version": DATABASE_RECORD_VERSION, "images": [[f.name, f.sha256] for f in files],
+            "matcher": config.matcher, "overlap": config.overlap if config.matcher == "sequential" else None,
+            "pairs": pairs, "max_image_size": config.max_image_size, "max_num_features": config.max_num_features,
+            "camera_mode": config.camera_mode, "seed": config.seed}
+
+
+def _reusable_database(folder: Path, record: dict) -> bool:
+    """Whether ``folder/database.db`` was built from ``record`` (its ``database.json`` says so)."""
+    database = folder / DATABASE
+    if not database.is_file():
+        return False
+    try:
+        saved = json.loads((folder / DATABASE_RECORD).read_text())
+    except (OSError, ValueError):
+        saved = None
+    if saved != json.loads(json.dumps(record, default=str)):
+        why = "records no options" if saved is None else "was built from other images or options"
+        log.info("%s %s: extracting and matching again", database, why)
+        return False
+    log.info("reusing %s (same images and extraction/matching options)", database)
+    return True
 
 
 def _model_summary(recon: Reconstruction) -> list[dict]:
@@ -217,25 +267,42 @@ def run_colmap(images: str | os.PathLike, out: str | os.PathLike, model: MASt3R,
                progress: bool = True) -> ColmapRunResult:
     """SIFT database, scores of the verified pairs, filtered copy and COLMAP mapping (module docstring).
 
-    A rerun in the same ``out`` reuses ``database.db`` (delete it to extract and match again) and, when
-    ``config.weights_id`` is set, the scores cached in ``scores.csv.cache`` (an interrupted scoring resumes);
-    to try another tau without the network, use :func:`filter_db` with ``scores.csv``.
+    A rerun in the same ``out`` reuses ``database.db`` when it was built from the same images and
+    extraction/matching options (``database.json``), and, when ``config.weights_id`` is set, the scores
+    cached in ``scores.csv.cache`` (an interrupted scoring resumes); to try another tau without the network,
+    use :func:`filter_db` with ``scores.csv``. Everything else is rebuilt, replacing the folder's previous
+    results (of any command) only when the run succeeds.
     """
     require_pycolmap()
     cfg = config
     layout = OutputLayout(Path(out))
-    layout.root.mkdir(parents=True, exist_ok=True)
+    with staged_output(layout.root, "colmap", RESULTS, manifest=CONFIG) as stage:
+        return _run_colmap(images, layout, stage, model, cfg, progress)
+
+
+def _run_colmap(images: str | os.PathLike, layout: OutputLayout, stage, model: MASt3R, cfg: ColmapRunConfig,
+                progress: bool) -> ColmapRunResult:
     timings: dict[str, float] = {}
     files, bad = validate_images(discover_images(images), on_error="skip", preprocess=cfg.scoring.preprocess)
     names = [f.name for f in files]
-    database = layout.root / DATABASE
-
-    if database.is_file():
-        log.info("reusing %s (delete it to extract and match again)", database)
+    if cfg.colmap.matcher == "pairs":
+        read_pairs_file(cfg.colmap.pairs_file, names)  # before anything else
+    record = database_record(files, cfg.colmap, cfg.scoring, cfg.weights_id)
+    if _reusable_database(layout.root, record):
+        database = layout.root / DATABASE
+        for name in (DATABASE, *(DATABASE + suffix for suffix in (*SIDECARS, "-shm")), DATABASE_RECORD, MATCH_PAIRS):
+            stage.keep(name)
     else:
+        database = stage.path(DATABASE)
         t0 = time.perf_counter()
-        pairs_file = _matching_pairs_file(layout.root, images, files, cfg.colmap, model, cfg.scoring, progress)
+        pairs = _matching_pairs(images, files, cfg.colmap, model, cfg.scoring, progress, layout.root)
+        pairs_file = None
+        if pairs:
+            pairs_file = stage.path(MATCH_PAIRS)
+            write_pairs_file(pairs_file, [(names[i], names[j]) for i, j in pairs])
         build_database(images, database, names, cfg.colmap, pairs_file)
+        text = json.dumps(record, indent=1, default=str).encode()
+        atomic_write_bytes(stage.path(DATABASE_RECORD), lambda f: f.write(text))
         timings["colmap_features_matching"] = time.perf_counter() - t0
     contents = read_database(database)
     if set(contents.names.values()) != set(names):
@@ -248,42 +315,50 @@ def run_colmap(images: str | os.PathLike, out: str | os.PathLike, model: MASt3R,
     cache = None if not cfg.weights_id else ScoreCache.beside(layout.root / SCORES, ScoreCache.producer_id(
         cfg.weights_id, cfg.scoring.preprocess, cfg.scoring.autocast))
     scores = score_verified_pairs(images, contents.pairs, model, cfg.scoring, progress, cache)
-    write_scores_csv(layout.root / SCORES, scores)
-    atomic_write_bytes(layout.config, lambda f: f.write(json.dumps(cfg.to_dict(), indent=2, default=str).encode()))
+    write_scores_csv(stage.path(SCORES), scores)
+    text = json.dumps(cfg.to_dict(), indent=2, default=str).encode()
+    atomic_write_bytes(stage.path(CONFIG), lambda f: f.write(text))
     timings["scoring"] = time.perf_counter() - t0
 
     graph = filter_graph(_edges(contents.pairs, scores), cfg.scoring.tau, min_matches=0, images=names)
     drop = {frozenset((e.image_i, e.image_j)) for e, kept in zip(graph.edges, graph.kept) if not kept}
-    filtered = filter_database(database, layout.root / FILTERED_DATABASE, drop)
+    filtered = filter_database(database, stage.path(FILTERED_DATABASE), drop)
     kept_edges = [(p.image1, p.image2) for p in filtered.kept]
 
     t0 = time.perf_counter()
-    models = map_database(layout.root / FILTERED_DATABASE, images, layout.root / SPARSE, cfg.colmap)
+    models = map_database(stage.path(FILTERED_DATABASE), images, stage.path(SPARSE), cfg.colmap)
     timings["mapping"] = time.perf_counter() - t0
     recon = models_to_reconstruction(models, names, kept_edges, graph.isolated)
     recon.unregistered.update(bad)
     summary = {"images": len(names), "verified_pairs": len(contents.pairs), "kept_pairs": len(filtered.kept),
                "dropped_pairs": len(filtered.dropped), "tau": cfg.scoring.tau,
-               "filtered": {"models": _model_summary(recon), "mapping_seconds": timings["mapping"]}}
+               "filtered": _models_record(recon, timings["mapping"])}
 
     unfiltered = None
     if cfg.also_unfiltered:
         t0 = time.perf_counter()
-        models_u = map_database(database, images, layout.root / UNFILTERED / SPARSE, cfg.colmap)
+        models_u = map_database(database, images, stage.path(UNFILTERED) / SPARSE, cfg.colmap)
         timings["mapping_unfiltered"] = time.perf_counter() - t0
         unfiltered = models_to_reconstruction(models_u, names, [(p.image1, p.image2) for p in contents.pairs],
                                               sparse_folder=SPARSE)
-        export_reconstruction(unfiltered, layout.root / UNFILTERED, None, sparse_only=True, viewer=cfg.viewer,
+        export_reconstruction(unfiltered, stage.path(UNFILTERED), None, sparse_only=True, viewer=cfg.viewer,
                               timings={"mapping": timings["mapping_unfiltered"]})
-        summary["unfiltered"] = {"models": _model_summary(unfiltered), "mapping_seconds": timings["mapping_unfiltered"]}
+        summary["unfiltered"] = _models_record(unfiltered, timings["mapping_unfiltered"])
 
-    export_reconstruction(recon, layout.root, graph.record, sparse_only=True, viewer=cfg.viewer, timings=timings)
+    export_reconstruction(recon, stage.root, graph.record, sparse_only=True, viewer=cfg.viewer, timings=timings)
     summary["timings"] = timings
     text = json.dumps(summary, indent=1).encode()
-    atomic_write_bytes(layout.root / SUMMARY, lambda f: f.write(text))
+    atomic_write_bytes(stage.path(SUMMARY), lambda f: f.write(text))
     log.info("filtered: %d model(s) %s; %d of %d verified pairs dropped at tau=%g", len(recon.components),
              [len(c.images) for c in recon.components], len(filtered.dropped), len(contents.pairs), cfg.scoring.tau)
     return ColmapRunResult(contents, scores, graph, filtered, recon, unfiltered, summary)
+
+
+def _models_record(recon: Reconstruction, seconds: float) -> dict:
+    """The models of a mapping for ``summary.json``; ``num_registered`` counts images (one image may be in
+    several overlapping models), not model memberships."""
+    registered = {n for c in recon.components for n in c.names}
+    return {"models": _model_summary(recon), "num_registered": len(registered), "mapping_seconds": seconds}
 
 
 def filter_db(database: str | os.PathLike, out: str | os.PathLike, scoring: ScoringConfig,

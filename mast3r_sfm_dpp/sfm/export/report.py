@@ -70,7 +70,7 @@ def build_report(recon: Reconstruction, record: SceneGraphRecord | None,
     by_reason: dict[str, int] = {}
     for e in dropped:
         by_reason[e.reason] = by_reason.get(e.reason, 0) + 1
-    registered = sum(len(c.images) for c in recon.components)
+    registered = len({n for c in recon.components for n in c.names})  # images, not model memberships
     return {
         "format": FORMAT, "version": VERSION, "tau": None if record is None else record.tau,
         "filter_enabled": None if record is None else record.filter_enabled,
