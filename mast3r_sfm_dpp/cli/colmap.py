@@ -11,6 +11,7 @@ from mast3r_sfm_dpp.cli.common import (
     add_vote_option,
     add_weights_option,
 )
+from mast3r_sfm_dpp.core.lock import folder_lock
 from mast3r_sfm_dpp.integrations.colmap.database import require_pycolmap
 from mast3r_sfm_dpp.integrations.colmap.run import (
     ColmapRunConfig,
@@ -90,10 +91,12 @@ def run(args: argparse.Namespace) -> int:
                           max_image_size=args.max_image_size, max_num_features=args.max_features,
                           camera_mode=args.camera_mode, mapper=args.mapper, min_model_size=args.min_model_size,
                           seed=args.seed, num_threads=args.threads)
-    model, weights_id = load_network(args.weights)
-    config = ColmapRunConfig(colmap=colmap, scoring=scoring_config(args), weights_id=weights_id,
-                             also_unfiltered=args.also_unfiltered, viewer=not args.no_viewer)
-    result = run_colmap(args.images, args.out, model, config, progress=not getattr(args, "quiet", False))
+    scoring = scoring_config(args)
+    with folder_lock(args.out, "colmap"):  # a busy folder stops before the network loads
+        model, weights_id = load_network(args.weights)
+        config = ColmapRunConfig(colmap=colmap, scoring=scoring, weights_id=weights_id,
+                                 also_unfiltered=args.also_unfiltered, viewer=not args.no_viewer)
+        result = run_colmap(args.images, args.out, model, config, progress=not getattr(args, "quiet", False))
     s = result.summary
     print(f"{s['verified_pairs']} verified pairs: {s['kept_pairs']} kept, {s['dropped_pairs']} dropped "
           f"(score < tau = {s['tau']:g})")

@@ -149,5 +149,6 @@ def test_a_forked_child_of_the_holder_is_refused(tmp_path):
 
 def test_unwritable_folder_is_a_user_error(tmp_path):
     (tmp_path / "file").write_text("x")
-    with pytest.raises(UserError, match="cannot create the output folder"), folder_lock(tmp_path / "file" / "out", "run"):
-        pass
+    with pytest.raises(UserError, match="cannot create the output folder"):
+        with folder_lock(tmp_path / "file" / "out", "run"):
+            pass
