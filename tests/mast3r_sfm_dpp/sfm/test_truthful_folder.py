@@ -1,6 +1,6 @@
-"""Failures leave a truthful folder: a new run removes the previous run's results before it starts (so a
-failed rerun cannot leave them beside its own scene graph), and OS errors during a write (disk full,
-permissions) end with one clear line and no partial file."""
+"""Failures leave a truthful folder: a new run's results replace the previous ones only when it ends (a failed
+rerun leaves them as they were, a run that keeps nothing leaves its scene-graph record and nothing of the old
+run), and OS errors during a write (disk full, permissions) end with one clear line and no partial file."""
 from __future__ import annotations
 
 import errno
@@ -35,14 +35,12 @@ def previous_run(root: Path) -> OutputLayout:
     return layout
 
 
-def test_remove_results_keeps_only_the_cache(tmp_path):
+def test_results_are_every_command_s_but_not_the_caches(tmp_path):
     layout = previous_run(tmp_path / "out")
-    (layout.root / "notes.txt").write_text("the user's own file")
-    removed = layout.remove_results()
-    assert layout.components_dir in removed and layout.report_json in removed
-    left = sorted(p.relative_to(layout.root).as_posix() for p in layout.root.rglob("*"))
-    assert left == ["artefacts", "artefacts/ab", "artefacts/ab/ab00.npz", "notes.txt"]
-    assert layout.remove_results() == []  # nothing left to remove
+    names = {p.name for p in layout.results()}
+    assert {"config.json", "components", "report.json", "viewer.html", "geo", "sparse", "database.db",
+            "unfiltered", "summary.json", "colmap"} <= names
+    assert not names & {"artefacts", "align_cache", "scores.csv.cache"}
 
 
 def scored_only(name_i: str, name_j: str, p: float) -> PairArtefact:
@@ -104,8 +102,8 @@ def test_cli_reports_os_errors_in_one_line(code, tmp_path, monkeypatch, capsys):
     assert not out.parent.exists() or not any(p.suffix == ".tmp" for p in out.parent.iterdir())
 
 
-def test_failed_pairwise_rerun_removes_everything_but_the_cache(tmp_path):
-    """A new run that fails early (here: its weights are missing) leaves no earlier result at all."""
+def test_failed_pairwise_rerun_leaves_the_previous_results(tmp_path, tree_digest):
+    """A new run that fails early (here: its weights are missing) leaves the earlier result as it was."""
     from PIL import Image
 
     from mast3r_sfm_dpp.core.errors import UserError
@@ -116,7 +114,7 @@ def test_failed_pairwise_rerun_removes_everything_but_the_cache(tmp_path):
     images.mkdir()
     for k in range(2):
         Image.new("RGB", (64, 48), (40 * k, 90, 120)).save(images / f"im{k}.png")
+    before = tree_digest(layout.root)
     with pytest.raises(UserError, match="missing.pth"):
         run_pairwise(images, layout.root, RunConfig(weights=str(tmp_path / "missing.pth")), progress=False)
-    left = sorted(p.relative_to(layout.root).as_posix() for p in layout.root.rglob("*"))
-    assert left == ["artefacts", "artefacts/ab", "artefacts/ab/ab00.npz", "config.json"]
+    assert tree_digest(layout.root) == before

@@ -8,6 +8,7 @@ from __future__ import annotations
 import csv
 import hashlib
 import json
+import shutil
 import sqlite3
 import sys
 from contextlib import closing
@@ -23,7 +24,7 @@ from mast3r_sfm_dpp.sfm.export.ply import read_ply
 
 pycolmap = pytest.importorskip("pycolmap")
 from mast3r_sfm_dpp.integrations.colmap.database import require_pycolmap  # noqa: E402
-from mast3r_sfm_dpp.integrations.colmap.run import ColmapRunConfig, run_colmap  # noqa: E402
+from mast3r_sfm_dpp.integrations.colmap.run import ScoringConfig, _reusable_database, database_record  # noqa: E402
 from mast3r_sfm_dpp.integrations.colmap.stages import (  # noqa: E402
     MAPPERS,
     ColmapConfig,
@@ -161,9 +162,52 @@ def test_bad_configs_are_user_errors():
         ColmapConfig(matcher="pairs")
 
 
-def test_rerun_with_other_images_refuses_the_old_database(cup_run, tmp_path):
+@pytest.mark.slow
+def test_rerun_reuses_the_database_only_for_its_recorded_options(cup_run, tiny_checkpoint, tmp_path, monkeypatch):
+    """Same images and options: database.db reused as it is; another image set: rebuilt; and the rerun's
+    folder holds only its own results (no unfiltered/ without --also-unfiltered)."""
     images, out = cup_run
+    copy = tmp_path / "out"
+    shutil.copytree(out, copy)
+    record = json.loads((copy / "database.json").read_text())
+    assert [n for n, _ in record["images"]] == sorted(p.name for p in images.iterdir())
+    assert record["max_image_size"] == 640 and record["matcher"] == "exhaustive"
+    monkeypatch.setenv("MAST3R_SFM_DPP_CACHE", str(tmp_path / "cache"))
+    command = ["-q", "colmap", "--out", str(copy), "--weights", str(tiny_checkpoint), "--image-size", "160",
+               "--max-image-size", "640", "--no-viewer"]
+    before = sha256(copy / "database.db")
+    assert main([*command, str(images)]) == 0
+    assert sha256(copy / "database.db") == before and not (copy / "unfiltered").exists()
+    three = tmp_path / "three"
+    three.mkdir()
     for path in sorted(images.iterdir())[:3]:
-        (tmp_path / path.name).write_bytes(path.read_bytes())
-    with pytest.raises(UserError, match="holds 4 images, not the 3"):
-        run_colmap(tmp_path, out, None, ColmapRunConfig())
+        (three / path.name).write_bytes(path.read_bytes())
+    assert main([*command, str(three)]) == 0
+    with closing(read_only(copy / "database.db")) as con:
+        assert sorted(r[0] for r in con.execute("SELECT name FROM images")) == sorted(p.name for p in three.iterdir())
+    summary = json.loads((copy / "summary.json").read_text())
+    assert summary["images"] == 3 and summary["filtered"]["num_registered"] <= 3
+    assert len(json.loads((copy / "database.json").read_text())["images"]) == 3
+
+
+def test_database_record_changes_with_every_option_that_shapes_the_database(tmp_path):
+    from mast3r_sfm_dpp.sfm.images import ImageFile
+
+    files = [ImageFile(tmp_path, "a.jpg", (8, 8), "1" * 64), ImageFile(tmp_path, "b.jpg", (8, 8), "2" * 64)]
+    base = ColmapConfig()
+    record = database_record(files, base, ScoringConfig(), "w")
+    (tmp_path / "database.db").write_bytes(b"db")
+    (tmp_path / "database.json").write_text(json.dumps(record))
+    assert _reusable_database(tmp_path, database_record(files, base, ScoringConfig(), "w"))
+    assert _reusable_database(tmp_path, database_record(files, ColmapConfig(mapper="global", min_model_size=5),
+                                                        ScoringConfig(), "w"))  # mapping options: a copy is mapped
+    others = [ColmapConfig(max_num_features=1024), ColmapConfig(max_image_size=640), ColmapConfig(camera_mode="single"),
+              ColmapConfig(matcher="sequential"), ColmapConfig(seed=3)]
+    for config in others:
+        assert not _reusable_database(tmp_path, database_record(files, config, ScoringConfig(), "w")), config
+    renamed = [files[0], ImageFile(tmp_path, "c.jpg", (8, 8), "2" * 64)]
+    edited = [files[0], ImageFile(tmp_path, "b.jpg", (8, 8), "3" * 64)]
+    for changed in (renamed, edited, files[:1]):
+        assert not _reusable_database(tmp_path, database_record(changed, base, ScoringConfig(), "w"))
+    (tmp_path / "database.json").unlink()  # a database whose options nobody recorded is rebuilt
+    assert not _reusable_database(tmp_path, record)
