@@ -15,6 +15,7 @@ from mast3r_sfm_dpp.cli.common import (
     run_config,
 )
 from mast3r_sfm_dpp.cli.run import print_summary
+from mast3r_sfm_dpp.core.lock import folder_lock
 from mast3r_sfm_dpp.sfm.layout import OutputLayout
 from mast3r_sfm_dpp.sfm.pipeline import RunManifest, align_output
 
@@ -29,7 +30,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    saved = RunManifest.read(OutputLayout(args.out).config).config
-    config = run_config(args, [path for paths in OPTIONS.values() for path in paths], base=saved)
-    print_summary(align_output(args.out, config))
+    layout = OutputLayout(args.out)
+    if not layout.config.is_file():
+        RunManifest.read(layout.config)  # the clear error, before the folder is locked (or created)
+    with folder_lock(layout.root, "align"):  # the saved options are read from a folder nobody is rewriting
+        saved = RunManifest.read(layout.config).config
+        config = run_config(args, [path for paths in OPTIONS.values() for path in paths], base=saved)
+        print_summary(align_output(args.out, config))
     return 0

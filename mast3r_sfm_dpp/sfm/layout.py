@@ -21,7 +21,7 @@ Layout of ``OUT`` (written by ``run``; everything but ``config.json`` and ``arte
     OUT/components/000/mesh.ply, mesh.glb optional (--tsdf VOXEL): TSDF-fused surface mesh, vertex colours
     OUT/geo/geo_eval.json                 written by ``geo-eval`` when run on OUT (geotag inliers/outliers)
     OUT/.lock                             held by the command writing OUT (:mod:`mast3r_sfm_dpp.core.lock`)
-    OUT/.staging/                         that command's new results until it succeeds (:mod:`~.core.staging`)
+    OUT/.staging/                         its new results until it succeeds (:mod:`mast3r_sfm_dpp.core.staging`)
 
 Components are numbered from 000 by decreasing size; each has its own world frame (gauge) and
 scale: they are not placed relative to each other.

@@ -226,8 +226,8 @@ def run_pairwise(images: str | os.PathLike, out: str | os.PathLike, config: RunC
     config = _check_config(config)
     layout = OutputLayout(Path(out))
     images_root = _check_images_folder(images)
-    weights_path, wid = check_weights(config)
-    job = PairwiseJob(images=images, out=layout.root, weights=str(weights_path), graph=config.graph,
+    weights, _ = check_weights(config)
+    job = PairwiseJob(images=images, out=layout.root, weights=weights, graph=config.graph,
                       pairs_file=config.pairs_file, preprocess=config.preprocess, pairwise=config.pairwise,
                       on_bad_image=config.on_bad_image, seed=config.seed, progress=progress,
                       timeout_s=config.timeout_s)
@@ -236,7 +236,8 @@ def run_pairwise(images: str | os.PathLike, out: str | os.PathLike, config: RunC
     prepare_output(layout)
     with _staged(layout, "pairwise") as stage:
         pw = run_pairwise_job(job)
-        saved = replace(config, weights=_weights_record(config.weights, weights_path), weights_id=pw.weights_id)
+        _check_weights_id(weights, pw.weights_id, config.weights_id)  # a known name downloaded just now
+        saved = replace(config, weights=weights, weights_id=pw.weights_id)
         RunManifest(saved, images=str(images_root), inputs=[(f.name, f.sha256) for f in pw.images],
                     pairs=[tuple(p) for p in pw.pairs],
                     producer_id=config.pairwise.producer_id(pw.weights_id, config.preprocess),
@@ -245,36 +246,39 @@ def run_pairwise(images: str | os.PathLike, out: str | os.PathLike, config: RunC
     return pw
 
 
-def check_weights(config: RunConfig) -> tuple[Path, str | None]:
-    """The weights file of ``config`` and its SHA-256 when ``config.weights_id`` asks for one (else None).
+def check_weights(config: RunConfig) -> tuple[str, str | None]:
+    """The weights of ``config`` for the pairwise job, checked against ``config.weights_id`` when it is set.
+
+    Returns the weights as the manifest records them (a file as its absolute path, a known name as it is)
+    and the SHA-256 checked (None when none was: no recorded id, or a known name not downloaded yet, which the
+    job downloads and whose id is checked after).
 
     Raises:
         UserError: the file is missing, or its content is not the one ``config.weights_id`` records.
     """
-    from backbone.weights import resolve_weights
+    from backbone.weights import KNOWN_WEIGHTS, DownloadError, resolve_weights
     from mast3r_sfm_dpp.network import weights_id
 
     try:
-        path = resolve_weights(config.weights)
+        path = resolve_weights(config.weights, download=False)
+    except DownloadError:  # a known name not in the cache yet: downloaded (and verified) by the job
+        return config.weights, None
     except UserError as exc:
         if config.weights_id:
             raise UserError(f"{exc}; the configuration records weights of SHA-256 {config.weights_id}: pass "
                             "--weights with that file") from None
         raise
+    weights = config.weights if config.weights in KNOWN_WEIGHTS else str(path.resolve())
     if not config.weights_id:
-        return path, None
-    found = weights_id(path)
-    if found != config.weights_id:
+        return weights, None
+    _check_weights_id(path, weights_id(path), config.weights_id)
+    return weights, config.weights_id
+
+
+def _check_weights_id(path: str | os.PathLike, found: str, recorded: str | None) -> None:
+    if recorded and found != recorded:
         raise UserError(f"{path}: these weights (SHA-256 {found}) are not the ones the configuration records "
-                        f"(SHA-256 {config.weights_id}); pass --weights to use them anyway (a new run)")
-    return path, found
-
-
-def _weights_record(weights: str, path: Path) -> str:
-    """``weights`` as the manifest records it: a known name as it is, a file as its absolute path."""
-    from backbone.weights import KNOWN_WEIGHTS
-
-    return weights if weights in KNOWN_WEIGHTS else str(Path(path).resolve())
+                        f"(SHA-256 {recorded}); pass --weights to use them anyway (a new run)")
 
 
 def _check_config(config: RunConfig) -> RunConfig:

@@ -300,7 +300,7 @@ def test_weights_given_explicitly_replace_the_recorded_ones(tmp_path, finished, 
 
     cfg = run_config(args, [p for paths in run_command.OPTIONS.values() for p in paths])
     assert cfg.weights == str(other) and cfg.weights_id is None
-    assert pipeline.check_weights(cfg) == (other, None)
+    assert pipeline.check_weights(cfg) == (str(other), None)
     with pytest.raises(UserError, match="not the ones the configuration records"):
         pipeline.check_weights(RunConfig(weights=str(other), weights_id=file_sha256(weights)))
 
