@@ -237,7 +237,8 @@ def run_pairwise(images: str | os.PathLike, out: str | os.PathLike, config: RunC
     with _staged(layout, "pairwise") as stage:
         pw = run_pairwise_job(job)
         _check_weights_id(weights, pw.weights_id, config.weights_id)  # a known name downloaded just now
-        saved = replace(config, weights=weights, weights_id=pw.weights_id)
+        saved = replace(config, weights=weights, weights_id=pw.weights_id,  # paths that do not depend on the cwd
+                        pairs_file=str(Path(config.pairs_file).resolve()) if config.pairs_file else None)
         RunManifest(saved, images=str(images_root), inputs=[(f.name, f.sha256) for f in pw.images],
                     pairs=[tuple(p) for p in pw.pairs],
                     producer_id=config.pairwise.producer_id(pw.weights_id, config.preprocess),

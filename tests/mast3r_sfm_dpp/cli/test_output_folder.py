@@ -266,10 +266,13 @@ def test_replay_from_another_folder_uses_the_recorded_weights(tmp_path, images, 
     (tmp_path / "b" / "ckpt.pth").write_bytes(b"checkpoint B, another network")
     monkeypatch.chdir(tmp_path / "a")
     out = tmp_path / "out"
-    assert main(["-q", "pairwise", str(images), "--out", str(out), "--weights", "ckpt.pth"]) == 0
+    (tmp_path / "a" / "pairs.txt").write_text("img_000.png img_001.png\n")
+    assert main(["-q", "pairwise", str(images), "--out", str(out), "--weights", "ckpt.pth", "--pairs",
+                 "pairs.txt"]) == 0
     saved = RunManifest.read(out / "config.json").config
     assert saved.weights == str(tmp_path / "a" / "ckpt.pth")  # absolute: a hint that does not depend on the cwd
     assert saved.weights_id == file_sha256(tmp_path / "a" / "ckpt.pth")
+    assert saved.pairs_file == str(tmp_path / "a" / "pairs.txt")
 
     monkeypatch.chdir(tmp_path / "b")  # a file of the same name here: not the one replayed
     assert main(["-q", "pairwise", str(images), "--out", str(tmp_path / "out2"), "--config",
