@@ -12,11 +12,11 @@ columns such as the published number of matches are ignored):
 * ``.npy`` -- the Doppelgangers ``pairs_metadata`` files (``train_pairs_flip.npy``,
   ``train_pairs_noflip.npy``, ``train_pairs_megadepth.npy``, ``test_pairs.npy``) and the VisymScenes
   train/test files (same row layout as far as documented; the released files could not be fetched
-  here, so this reader is tested on files written in that layout). The published files are NumPy *object* arrays, which NumPy can only read with
-  ``allow_pickle=True`` -- a full, code-executing unpickler. We do not do that: the pickle stream
-  is read with an unpickler that only resolves the globals NumPy itself needs to rebuild an array
-  (``_reconstruct``, ``ndarray``, ``dtype``, ``scalar``); anything else is refused before it is
-  called, with an error naming the file and the global. Cells must then be plain ``str`` (image
+  here, so this reader is tested on files written in that layout). The published files are NumPy *object*
+  arrays, which NumPy can only read with ``allow_pickle=True`` -- a full, code-executing unpickler. We do
+  not do that: the pickle stream is read with an unpickler that only resolves the globals NumPy itself
+  needs to rebuild an array (``_reconstruct``, ``ndarray``, ``dtype``, ``scalar``); anything else is refused before
+  it is called, with an error naming the file and the global. Cells must then be plain ``str`` (image
   names), ``int``/``float`` (label, extra numbers); any other value is rejected. Plain string
   arrays (no pickle) are read as well.
 * ``.csv`` -- ``image1,image2,label`` with an optional header row of exactly those names; blank lines
@@ -33,6 +33,7 @@ from __future__ import annotations
 import csv
 import logging
 import math
+import os
 import pickle
 from dataclasses import dataclass
 from pathlib import Path
@@ -119,6 +120,10 @@ def _load_npy(path: Path) -> np.ndarray:
         with open(path, "rb") as f:
             shape, _, dtype = read_npy_header(f)
             if not dtype.hasobject:
+                data = int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
+                if f.tell() + data != os.fstat(f.fileno()).st_size:
+                    raise ValueError(f"the header says {shape} {dtype} ({data} bytes) but the file holds "
+                                     f"{os.fstat(f.fileno()).st_size - f.tell()} bytes of data")
                 f.seek(0)
                 return np.load(f, allow_pickle=False)
             array = _ArrayOnlyUnpickler(f, path).load()
@@ -148,7 +153,8 @@ def _rows_of(array: np.ndarray, path: Path) -> list[list]:
         rows = []
         for i, r in enumerate(array):
             if not isinstance(r, (list, tuple, np.ndarray)):
-                raise UserError(f"{path}: row {i} is a {type(r).__name__}, expected a sequence (image1, image2, label, ...)")
+                raise UserError(f"{path}: row {i} is a {type(r).__name__}, expected a sequence "
+                                "(image1, image2, label, ...)")
             rows.append(list(r))
     else:
         raise UserError(f"{path}: expected a 2-D array or a 1-D array of rows, got shape {array.shape} "

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import os
 import zipfile
+import zlib
 from collections.abc import Callable
 
 import numpy as np
@@ -27,7 +28,9 @@ def read_npz(path: str | os.PathLike, max_bytes: Callable[[str], int],
     """The arrays ``names`` (default: all) of ``path``, each refused if larger than ``max_bytes(name)``.
 
     Raises:
-        NpzError: unreadable archive, a member over its limit, or a header inconsistent with its size.
+        NpzError: unreadable archive, a member over its limit, a header inconsistent with its size, or
+            anything else that makes the file unusable (including ``MemoryError``): callers treat it as
+            "refuse" or "recompute", never as a crash.
     """
     try:
         with zipfile.ZipFile(path) as zf:
@@ -46,8 +49,16 @@ def read_npz(path: str | os.PathLike, max_bytes: Callable[[str], int],
             return out
     except NpzError:
         raise
-    except (zipfile.BadZipFile, OSError, EOFError, ValueError, KeyError) as exc:
+    except (zipfile.BadZipFile, zlib.error, OSError, EOFError, ValueError, KeyError, MemoryError,
+            NotImplementedError, RuntimeError) as exc:
         raise NpzError(f"unreadable ({type(exc).__name__}: {exc})") from None
+
+
+def archive_size_limit(path: str | os.PathLike) -> Callable[[str], int]:
+    """A ``max_bytes`` for :func:`read_npz` of an uncompressed archive (``np.savez``): no member can hold
+    more than the whole file, so a genuine file always fits and a deflated one cannot inflate past it."""
+    size = os.path.getsize(path)
+    return lambda name: size
 
 
 def _array_name(filename: str) -> str:

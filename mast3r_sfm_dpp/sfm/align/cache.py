@@ -12,7 +12,9 @@ File: ``<folder>/<key>.npz`` (no pickles), written atomically, holding the camer
 depths and confidences, sparse points with their observations, the edges and the stats, plus a digest
 of all arrays. A file is never trusted: on reading, the format version, the key, the digest, the shapes
 and the finiteness of the cameras are checked, and a file that fails any check is reported and
-recomputed (then overwritten). Image colours are not stored: they come back from the image metadata
+recomputed (then overwritten). It is read through the bounded reader of :mod:`mast3r_sfm_dpp.core.npz`
+(no member may be larger than the file itself: the cache is written uncompressed), so a damaged or hostile
+file costs no more memory than its size. Image colours are not stored: they come back from the image metadata
 (which the key covers).
 """
 from __future__ import annotations
@@ -21,7 +23,6 @@ import hashlib
 import json
 import logging
 import os
-import zipfile
 from collections.abc import Mapping, Sequence
 from dataclasses import asdict
 from pathlib import Path
@@ -31,6 +32,7 @@ import numpy as np
 from mast3r_sfm_dpp.core import __version__
 from mast3r_sfm_dpp.core.files import atomic_write_bytes
 from mast3r_sfm_dpp.core.jsonsafe import json_safe
+from mast3r_sfm_dpp.core.npz import archive_size_limit, read_npz
 from mast3r_sfm_dpp.core.types import AlignedComponent, RegisteredImage, SparsePoints
 from mast3r_sfm_dpp.sfm.align.config import AlignConfig
 from mast3r_sfm_dpp.sfm.align.inputs import ImageMeta
@@ -167,7 +169,7 @@ class AlignCache:
             return None
         try:
             comp = self._read(path, key, images)
-        except (CacheError, OSError, ValueError, KeyError, zipfile.BadZipFile, EOFError) as exc:
+        except (CacheError, OSError, ValueError, KeyError, TypeError, IndexError, MemoryError) as exc:
             log.warning("alignment cache %s unusable (%s): aligning again", path, exc)
             self.misses += 1
             return None
@@ -175,9 +177,10 @@ class AlignCache:
         return comp
 
     def _read(self, path: Path, key: str, images: Mapping[str, ImageMeta] | None) -> AlignedComponent:
-        with np.load(path, allow_pickle=False) as npz:
-            arrays = {k: npz[k] for k in npz.files}
+        arrays = read_npz(path, archive_size_limit(path))  # NpzError is a ValueError
         meta = json.loads(str(arrays.pop("meta")))
+        if not isinstance(meta, dict):
+            raise CacheError("the meta record is not an object")
         if meta.get("format") != FORMAT or meta.get("version") != VERSION:
             raise CacheError(f"format {meta.get('format')} v{meta.get('version')}, expected {FORMAT} v{VERSION}")
         if meta.get("key") != key:

@@ -20,13 +20,18 @@ from pathlib import Path
 
 import numpy as np
 
+from backbone.preprocess import MAX_SIZE
 from mast3r_sfm_dpp.core.errors import UserError
 from mast3r_sfm_dpp.core.files import atomic_write_bytes
+from mast3r_sfm_dpp.core.npz import HEADER_SLACK, NpzError, read_npz
 from mast3r_sfm_dpp.core.types import RegisteredImage
 from mast3r_sfm_dpp.sfm.layout import ComponentLayout
 
 DIMMED = 0.3
 """Brightness of the preview where the pixel is not kept."""
+MAX_MEMBER_BYTES = 4 * MAX_SIZE * MAX_SIZE + HEADER_SLACK
+"""Largest member of a depth map file read back (a float32 map at the largest network size)."""
+_SHAPES = {"K": (3, 3), "cam2world": (4, 4), "name": (), "conf_threshold": ()}
 
 
 @dataclass
@@ -70,14 +75,30 @@ def depth_map_bytes(image: RegisteredImage, kept: np.ndarray, conf_threshold: fl
 
 
 def read_depth_map(path: Path) -> DepthMap:
-    """Read a depth map ``.npz`` written by :func:`write_depth_maps` (confidence ``None`` if it had none)."""
+    """Read a depth map ``.npz`` written by :func:`write_depth_maps` (confidence ``None`` if it had none).
+
+    Read with bounded memory (no member over :data:`MAX_MEMBER_BYTES`, no pickles) and checked in shape;
+    :class:`UserError` naming the file otherwise.
+    """
     path = Path(path)
     try:
-        with np.load(path, allow_pickle=False) as data:
-            conf = data["confidence"]
-            return DepthMap(str(data["name"]), data["depth"], None if np.isnan(conf).all() else conf,
-                            data["kept"], data["K"], data["cam2world"], float(data["conf_threshold"]))
-    except (OSError, ValueError, KeyError) as exc:
+        data = read_npz(path, lambda name: MAX_MEMBER_BYTES)
+        missing = sorted({"depth", "confidence", "kept", *_SHAPES} - set(data))
+        if missing:
+            raise ValueError(f"missing {', '.join(missing)}")
+        depth, conf, kept = data["depth"], data["confidence"], data["kept"]
+        if depth.ndim != 2 or depth.dtype.kind != "f" or conf.shape != depth.shape or conf.dtype.kind != "f" \
+                or kept.shape != depth.shape or kept.dtype != bool:
+            raise ValueError("depth, confidence and kept must be maps of one shape (float, float, bool)")
+        for name, shape in _SHAPES.items():
+            if data[name].shape != shape:
+                raise ValueError(f"{name} has shape {data[name].shape}, expected {shape}")
+        if data["name"].dtype.kind != "U":
+            raise ValueError("name is not a string")
+        return DepthMap(str(data["name"]), depth, None if np.isnan(conf).all() else conf, kept,
+                        data["K"].astype(np.float64), data["cam2world"].astype(np.float64),
+                        float(data["conf_threshold"]))
+    except (NpzError, OSError, ValueError, TypeError) as exc:
         raise UserError(f"{path}: not a depth map file ({exc})") from None
 
 
@@ -120,9 +141,9 @@ def write_depth_maps(folder: ComponentLayout, images: list[RegisteredImage], kep
             continue
         npz, png = folder.depth_npz(image.name), folder.depth_png(image.name)
         data = depth_map_bytes(image, mask, conf_threshold)
-        atomic_write_bytes(npz, lambda f: f.write(data))
+        atomic_write_bytes(npz, lambda f, data=data: f.write(data))
         picture = preview_png(image, mask)
-        atomic_write_bytes(png, lambda f: f.write(picture))
+        atomic_write_bytes(png, lambda f, picture=picture: f.write(picture))
         written += [npz, png]
     for path in folder.depth_dir.iterdir():
         if path.is_file() and path not in written:

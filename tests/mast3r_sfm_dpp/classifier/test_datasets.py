@@ -216,3 +216,19 @@ def test_color_jitter_factors():
     red = torch.tensor([1.0, -1.0, -1.0]).reshape(1, 3, 1, 1).expand(1, 3, 2, 2)
     green = torch.tensor([-1.0, 1.0, -1.0]).reshape(1, 3, 1, 1).expand(1, 3, 2, 2)
     torch.testing.assert_close(color_jitter(red, 1.0, 1.0, 1.0, 1 / 3), green, atol=1e-5, rtol=0)
+
+
+def test_npy_whose_header_claims_a_huge_shape_is_refused_unread(tmp_path):
+    import io
+    import tracemalloc
+
+    header = io.BytesIO()
+    np.lib.format.write_array_header_1_0(header, {"descr": "<U20", "fortran_order": False, "shape": (10**9, 3)})
+    path = tmp_path / "pairs.npy"
+    path.write_bytes(header.getvalue() + b"\x00" * 240)
+    tracemalloc.start()
+    with pytest.raises(UserError, match="pairs.npy.*header says"):
+        read_pairs(path)
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    assert peak < 8 << 20
