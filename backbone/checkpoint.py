@@ -108,10 +108,25 @@ def _check_format(path: Path) -> bool:
         if not zipfile.is_zipfile(path):
             raise CheckpointError(f"{path}: truncated or damaged checkpoint (its zip directory is missing; "
                                   f"an interrupted download or copy?)")
+        _check_crc(path)
         return True
     if head[:1] != b"\x80":  # torch's legacy format starts with a binary pickle
         raise CheckpointError(f"{path}: not a PyTorch checkpoint ({'empty file' if not head else 'unknown format'})")
     return False
+
+
+def _check_crc(path: Path) -> None:
+    """Every member of a zip checkpoint against its CRC-32: ``torch.load`` does not check them, so flipped
+    bytes would otherwise load silently and change every output (about 0.25 s a GB)."""
+    try:
+        with zipfile.ZipFile(path) as zf:
+            bad = zf.testzip()
+    except (zipfile.BadZipFile, OSError, EOFError, ValueError, NotImplementedError, RuntimeError) as exc:
+        raise CheckpointError(f"{path}: damaged checkpoint (its zip archive is unreadable: {exc}); download or "
+                              "copy it again") from None
+    if bad is not None:
+        raise CheckpointError(f"{path}: damaged checkpoint: the member {bad!r} fails its CRC check (flipped or "
+                              "overwritten bytes); download or copy it again")
 
 
 def _load_error(path: Path, exc: Exception) -> CheckpointError:
@@ -309,7 +324,8 @@ def _materialise(skeleton: MASt3R, config: ModelConfig, device: torch.device) ->
 
 
 # ---------------------------------------------------------------------- writing
-def save_checkpoint(path: str | os.PathLike, model: MASt3R, extra_args: dict[str, Any] | None = None, **others: Any) -> Path:
+def save_checkpoint(path: str | os.PathLike, model: MASt3R, extra_args: dict[str, Any] | None = None,
+                    **others: Any) -> Path:
     """Write ``model`` in the official layout, atomically; returns the path.
 
     The file holds ``model`` (the state dict), ``args`` (an :class:`argparse.Namespace` with

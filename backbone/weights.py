@@ -6,11 +6,19 @@ is a file path and is returned as is. Cache folder: ``$MAST3R_SFM_DPP_CACHE``, e
 ``$XDG_CACHE_HOME/mast3r_sfm_dpp``, else ``~/.cache/mast3r_sfm_dpp``. Each name's URL can be
 replaced for a mirror with ``MAST3R_SFM_DPP_URL_<NAME>`` (``-`` written as ``_``, e.g.
 ``MAST3R_SFM_DPP_URL_DGPP_DG``).
+
+Verification: an entry's ``size`` and ``sha256`` are checked after every download and on the first use of a
+cached file; a field left ``None`` skips its check (the official entries have none: their published sizes
+and hashes could not be fetched here). A cached file that passed is recorded in a sidecar
+``<file>.verified`` (its size, modification time and SHA-256), so a 1 GB file is hashed once, not on every
+run; a file that changes afterwards (other size or time) is hashed again. A cached file that fails is
+downloaded again. Checkpoints are also CRC-checked before loading (:mod:`backbone.checkpoint`).
 """
 from __future__ import annotations
 
 import http.client
 import importlib.metadata
+import json
 import logging
 import os
 import re
@@ -55,9 +63,11 @@ class KnownWeights:
     description: str
     """One line for ``weights list``."""
     size: int | None = None
-    """Size in bytes, verified when set (unknown here: the files could not be fetched)."""
+    """Size in bytes, verified after download and on first use when set; ``None`` skips the check (the
+    official sizes are unknown here: the files could not be fetched)."""
     sha256: str | None = None
-    """SHA-256 (hex), verified when set."""
+    """SHA-256 (hex), verified after download and on first use (then cached, see the module docstring) when
+    set; ``None`` skips the check."""
 
     @property
     def url_env(self) -> str:
@@ -120,16 +130,65 @@ def resolve_weights(name_or_path: str | os.PathLike, cache_dir: str | os.PathLik
     spec = KNOWN_WEIGHTS[key]
     target = cached_path(key, cache_dir)
     if target.is_file():
-        if spec.size is None or target.stat().st_size == spec.size:
+        problem = cached_file_problem(target, spec)
+        if problem is None:
             log.debug("weights %r: cache hit %s", key, target)
             return target
-        log.warning("%s has %d bytes, expected %d: downloading again", target, target.stat().st_size, spec.size)
+        log.warning("%s %s: downloading again", target, problem)
     url = spec.effective_url()
     hint = f"(set {spec.url_env} to use a mirror, or {CACHE_ENV} to use another cache folder)"
     if not download:
         raise DownloadError(f"weights {key!r} are not in the cache: download {url} by hand and put it at "
                             f"{target} {hint}")
-    return download_file(url, target, size=spec.size, sha256=spec.sha256, hint=hint)
+    path = download_file(url, target, size=spec.size, sha256=spec.sha256, hint=hint)
+    if spec.sha256 is not None:
+        _record_verified(path, spec.sha256.lower())
+    return path
+
+
+def verified_sidecar(path: str | os.PathLike) -> Path:
+    """The file recording that ``path`` passed its SHA-256 check: ``<path>.verified``."""
+    path = Path(path)
+    return path.with_name(path.name + ".verified")
+
+
+def _stamp(path: Path) -> dict:
+    st = path.stat()
+    return {"size": st.st_size, "mtime_ns": st.st_mtime_ns}
+
+
+def _record_verified(path: Path, sha256: str) -> None:
+    """Write the sidecar of ``path`` (best effort: a read-only cache only costs a hash on the next run)."""
+    try:
+        verified_sidecar(path).write_text(json.dumps({**_stamp(path), "sha256": sha256}))
+    except OSError as exc:
+        log.debug("could not record the verification of %s (%s)", path, exc)
+
+
+def cached_file_problem(path: Path, spec: KnownWeights) -> str | None:
+    """Why the cached file ``path`` is not the weights ``spec`` (size, then SHA-256), or ``None`` if it is.
+
+    The SHA-256 is computed only when the sidecar does not vouch for this very file (same size and
+    modification time, same expected hash); a pass is recorded in the sidecar.
+    """
+    size = path.stat().st_size
+    if spec.size is not None and size != spec.size:
+        return f"has {size} bytes, expected {spec.size}"
+    if spec.sha256 is None:
+        return None
+    expected = spec.sha256.lower()
+    try:
+        record = json.loads(verified_sidecar(path).read_text())
+    except (OSError, ValueError):
+        record = None
+    if isinstance(record, dict) and record == {**_stamp(path), "sha256": expected}:
+        return None
+    digest = file_sha256(path)
+    if digest != expected:
+        verified_sidecar(path).unlink(missing_ok=True)
+        return f"has SHA-256 {digest}, expected {expected}"
+    _record_verified(path, expected)
+    return None
 
 
 def download_file(url: str, target: str | os.PathLike, size: int | None = None, sha256: str | None = None,

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import argparse
 import pickletools
+import struct
 import zipfile
 from pathlib import Path
 
@@ -87,6 +88,26 @@ def test_truncated_checkpoint_is_reported(tmp_path, keep):
     with pytest.raises(CheckpointError, match="truncated") as err:
         read_checkpoint(bad)
     assert str(bad) in str(err.value)
+
+
+@pytest.mark.parametrize("where", [0.3, 0.5, 0.7])
+def test_flipped_byte_in_the_tensor_data_is_refused(tmp_path, where):
+    """A flipped byte inside the tensor data is invisible to torch.load (the weights just change); the CRC
+    check refuses the file, naming it and the member."""
+    good = _save(tmp_path / "good.pth", {"model": {"w": torch.arange(20000, dtype=torch.float32)}})
+    with zipfile.ZipFile(good) as zf:
+        info = next(i for i in zf.infolist() if i.filename.endswith("/data/0"))
+    data = bytearray(good.read_bytes())
+    name_len, extra_len = struct.unpack("<HH", data[info.header_offset + 26:info.header_offset + 30])
+    start = info.header_offset + 30 + name_len + extra_len  # the local header, then the member's data
+    data[start + int(info.compress_size * where)] ^= 0x10
+    bad = tmp_path / "flipped.pth"
+    bad.write_bytes(bytes(data))
+    with pytest.raises(CheckpointError, match="fails its CRC check") as err:
+        read_checkpoint(bad)
+    assert str(bad) in str(err.value) and "data/0" in str(err.value)
+    state, _, _ = read_checkpoint(good)
+    assert torch.equal(state["w"], torch.arange(20000, dtype=torch.float32))
 
 
 @pytest.mark.parametrize("content", [b"", b"hello, not a checkpoint\n", b"\x93NUMPY\x01\x00garbage"])

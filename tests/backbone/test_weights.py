@@ -243,6 +243,50 @@ def test_sha256_is_verified(serve, payload, cache, monkeypatch):
     assert resolve_weights("dgpp").read_bytes() == payload
 
 
+def test_sha256_mismatch_after_download_keeps_no_file_and_no_sidecar(serve, payload, cache, monkeypatch):
+    server = serve(payload[:-1] + bytes([payload[-1] ^ 1]))  # one flipped bit on the way
+    monkeypatch.setenv("MAST3R_SFM_DPP_URL_DGPP", server.url)
+    monkeypatch.setitem(KNOWN_WEIGHTS, "dgpp", replace(KNOWN_WEIGHTS["dgpp"],
+                                                       sha256=hashlib.sha256(payload).hexdigest()))
+    with pytest.raises(DownloadError, match="SHA-256 of the download"):
+        resolve_weights("dgpp")
+    assert _files(cache) == []
+
+
+def test_cached_weights_are_verified_once_then_trusted_by_their_sidecar(serve, payload, cache, monkeypatch):
+    """First use hashes the cached file and records it; later uses do not hash again; a cached file whose bytes
+    changed (other mtime) is hashed again and, failing, downloaded again."""
+    server = serve(payload)
+    monkeypatch.setenv("MAST3R_SFM_DPP_URL_DGPP", server.url)
+    digest = hashlib.sha256(payload).hexdigest()
+    monkeypatch.setitem(KNOWN_WEIGHTS, "dgpp", replace(KNOWN_WEIGHTS["dgpp"], size=len(payload), sha256=digest))
+    hashed = []
+    real = weights.file_sha256
+    monkeypatch.setattr(weights, "file_sha256", lambda path: hashed.append(Path(path).name) or real(path))
+    target = cached_path("dgpp")
+    target.parent.mkdir(parents=True)
+    target.write_bytes(payload)  # put there by hand: never verified
+    assert resolve_weights("dgpp") == target and hashed == [FILENAME] and server.requests == []
+    assert weights.verified_sidecar(target).is_file()
+    assert resolve_weights("dgpp") == target and hashed == [FILENAME]  # trusted: no second hash
+    damaged = bytearray(payload)
+    damaged[len(damaged) // 2] ^= 0xFF  # same size, other content
+    target.write_bytes(bytes(damaged))
+    os.utime(target, ns=(target.stat().st_atime_ns, target.stat().st_mtime_ns + 10**9))
+    assert resolve_weights("dgpp").read_bytes() == payload  # hashed, refused, downloaded again
+    assert server.requests == [None] and len(hashed) == 3
+    assert resolve_weights("dgpp") == target and len(hashed) == 3  # the download was recorded too
+
+
+def test_none_skips_the_checks_of_an_entry(serve, payload, cache, monkeypatch):
+    target = cached_path("dgpp")
+    target.parent.mkdir(parents=True)
+    target.write_bytes(b"anything")
+    monkeypatch.setitem(KNOWN_WEIGHTS, "dgpp", replace(KNOWN_WEIGHTS["dgpp"], size=None, sha256=None))
+    assert resolve_weights("dgpp", download=False) == target
+    assert not weights.verified_sidecar(target).exists()
+
+
 def test_known_size_is_verified(serve, payload, tmp_path):
     server = serve(payload)
     with pytest.raises(DownloadError, match=f"offers {len(payload)} bytes, expected {len(payload) + 1}"):
