@@ -94,8 +94,13 @@ class PreprocessConfig:
     (``'loader'``: yes, ``'sfm'``: no)."""
 
     def __post_init__(self) -> None:
-        if self.frontend not in FRONTENDS:
-            raise UserError(f"unknown preprocessing front-end {self.frontend!r} (choose from {', '.join(FRONTENDS)})")
+        if not isinstance(self.frontend, str) or self.frontend not in FRONTENDS:
+            raise UserError(f"frontend: unknown preprocessing front-end {self.frontend!r} "
+                            f"(choose from {', '.join(FRONTENDS)})")
+        if not isinstance(self.square_ok, bool):
+            raise TypeError(f"PreprocessConfig.square_ok must be true or false, got {self.square_ok!r}")
+        if self.exif is not None and not isinstance(self.exif, bool):
+            raise TypeError(f"PreprocessConfig.exif must be true, false or None, got {self.exif!r}")
         if isinstance(self.size, bool) or not isinstance(self.size, int) or not MIN_SIZE <= self.size <= MAX_SIZE \
                 or self.size % PATCH:
             raise UserError(f"size (long side of the network image) must be a multiple of {PATCH} in "

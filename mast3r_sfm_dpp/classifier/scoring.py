@@ -22,7 +22,13 @@ from backbone.model import MASt3R
 from backbone.preprocess import PreprocessConfig, PreprocessedImage
 from heads.vote import DEFAULT_TAU, VOTE_RULES, keep, softmax_probs, vote_probs, vote_rule
 from mast3r_sfm_dpp.classifier.score_cache import ScoreCache
-from mast3r_sfm_dpp.core.checks import check_batch_size, check_tau
+from mast3r_sfm_dpp.core.checks import (
+    check_batch_size,
+    check_index_pairs,
+    check_sequence,
+    check_tau,
+    check_type,
+)
 from mast3r_sfm_dpp.core.errors import UserError
 from mast3r_sfm_dpp.core.files import atomic_write_bytes
 from mast3r_sfm_dpp.sfm.pairwise.precision import guarded_runner
@@ -56,7 +62,7 @@ class PairScore:
 def score_pairs(images: Sequence[str | os.PathLike | PreprocessedImage], pairs: Sequence[tuple[int, int]],
                 model: MASt3R, names: Sequence[str] | None = None, tau: float = DEFAULT_TAU, vote: str = "four",
                 batch_size: int = 4, device: str | None = None, autocast: str | None = None,
-                preprocess: PreprocessConfig = PreprocessConfig(), progress: bool = True,
+                preprocess: PreprocessConfig | None = None, progress: bool = True,
                 cache: ScoreCache | None = None, fast_cpu: bool = False) -> list[PairScore]:
     """Doppelgangers++ scores of ``pairs`` (index pairs into ``images``), in the given order.
 
@@ -67,6 +73,17 @@ def score_pairs(images: Sequence[str | os.PathLike | PreprocessedImage], pairs: 
     again and every newly scored pair is appended to it at once (``images`` must then be paths).
     ``fast_cpu``: the opt-in int8 CPU mode behind its accuracy guard (:mod:`mast3r_sfm_dpp.sfm.pairwise.precision`).
     """
+    images = check_sequence("images", images, "image paths or prepared images", allow_empty=False)
+    for k, image in enumerate(images):
+        check_type(f"images[{k}]", image, (str, os.PathLike, PreprocessedImage), "a path or a PreprocessedImage")
+    pairs = check_index_pairs("pairs", pairs, len(images))
+    check_type("model", model, MASt3R, "a MASt3R network (from mast3r_sfm_dpp.load_network)")
+    if names is not None:
+        names = check_sequence("names", names, "image names")
+        if len(names) != len(images) or not all(isinstance(n, str) for n in names):
+            raise ValueError(f"names must be {len(images)} strings (one per image), got {names!r:.80}")
+    preprocess = PreprocessConfig() if preprocess is None else preprocess
+    check_type("preprocess", preprocess, PreprocessConfig, "a PreprocessConfig or None")
     if vote not in VOTE_RULES:
         raise UserError(f"vote must be one of {VOTE_RULES}, got {vote!r}")
     check_tau(tau)

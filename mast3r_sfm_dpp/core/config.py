@@ -146,3 +146,63 @@ def resolve_path(cls: type, path: str) -> tuple[type, str]:
             raise KeyError(f"{cls.__name__} has no field {head!r}")
         return cls, head
     return resolve_path(typing.cast(type, field_types(cls)[head]), rest)
+
+
+class FieldTypeError(UserError, TypeError):
+    """A config field of the wrong type: a ``TypeError`` for library callers, a :class:`UserError` (message,
+    no traceback) on the command line."""
+
+
+def check_field_types(config: Any) -> None:
+    """Check every field of the dataclass instance ``config`` against its annotation (call it first thing in
+    ``__post_init__``).
+
+    The simple annotations are checked: ``str``, ``int`` (not ``bool``), ``float`` (an int or float, not
+    ``bool``, not NaN), ``bool``, ``Literal[...]``, a nested dataclass, and unions of these with ``None``;
+    others (containers, ``Any``) are left to the class. Raises :class:`FieldTypeError` (a ``TypeError``) naming
+    ``Class.field`` for a value of the wrong type, :class:`UserError` for a value of the right type outside a
+    ``Literal``'s choices or a NaN. Call it before anything uses the values (the ``check_*`` helpers of
+    :mod:`mast3r_sfm_dpp.core.checks` check types themselves and may come first, for their own messages).
+    """
+    if not dataclasses.is_dataclass(config) or isinstance(config, type):
+        raise TypeError(f"check_field_types expects a dataclass instance, got {config!r}")
+    hints = field_types(type(config))
+    for f in dataclasses.fields(config):
+        where = f"{type(config).__name__}.{f.name}"
+        problem = _type_problem(hints[f.name], getattr(config, f.name))
+        if problem is not None:
+            kind, expected = problem
+            value = getattr(config, f.name)
+            message = f"{where} must be {expected}, got {value!r:.80} ({type(value).__name__})"
+            raise (UserError(message) if kind == "value" else FieldTypeError(message))
+
+
+def _type_problem(tp: Any, value: Any) -> tuple[str, str] | None:
+    """``None`` if ``value`` fits ``tp`` (or ``tp`` is not a simple annotation), else ``(kind, expected)`` with
+    kind ``"type"`` (wrong type) or ``"value"`` (right type, not one of a Literal's choices)."""
+    origin, args = get_origin(tp), get_args(tp)
+    if origin in (Union, types.UnionType):
+        if value is None and type(None) in args:
+            return None
+        problems = [_type_problem(arg, value) for arg in args if arg is not type(None)]
+        if any(p is None for p in problems):
+            return None
+        expected = " or ".join(p[1] for p in problems) + (" or None" if type(None) in args else "")
+        return ("value" if any(p[0] == "value" for p in problems) else "type"), expected
+    if origin is Literal:
+        if any(value == a and type(value) is type(a) for a in args):
+            return None
+        expected = "one of " + ", ".join(map(repr, args))
+        return ("value" if any(type(value) is type(a) for a in args) else "type"), expected
+    if dataclasses.is_dataclass(tp):
+        return None if isinstance(value, tp) else ("type", f"a {tp.__name__}")
+    simple = {bool: (lambda v: isinstance(v, bool), "true or false"),
+              int: (lambda v: isinstance(v, int) and not isinstance(v, bool), "an integer"),
+              float: (lambda v: isinstance(v, (int, float)) and not isinstance(v, bool), "a number"),
+              str: (lambda v: isinstance(v, str), "a string")}
+    if tp in simple:
+        fits, expected = simple[tp]
+        if not fits(value):
+            return "type", expected
+        return ("value", "a number, not NaN") if tp is float and math.isnan(value) else None
+    return None

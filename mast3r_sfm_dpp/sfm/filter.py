@@ -12,13 +12,14 @@ import csv
 import io
 import json
 import math
+import numbers
 import os
 from collections.abc import Iterable, Sequence
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-from typing import Union
 
 from heads.vote import DEFAULT_TAU, keep
+from mast3r_sfm_dpp.core.checks import check_sequence, check_type
 from mast3r_sfm_dpp.core.files import atomic_write_bytes
 from mast3r_sfm_dpp.sfm.layout import OutputLayout
 from mast3r_sfm_dpp.sfm.pairwise.artefact import PairArtefact
@@ -56,7 +57,17 @@ class Edge:
         return cls(str(i), str(j), float(score), int(rest[0]) if rest else None)
 
 
-EdgeLike = Union[Edge, PairArtefact, tuple]
+EdgeLike = Edge | PairArtefact | tuple
+
+
+def _edge(k: int, item: object) -> Edge:
+    """``Edge.of(item)``, or a ``TypeError`` naming ``edges[k]``."""
+    if not isinstance(item, (Edge, PairArtefact)) and not (
+            isinstance(item, (tuple, list)) and len(item) in (3, 4) and not isinstance(item[2], bool)
+            and isinstance(item[2], numbers.Real)):
+        raise TypeError(f"edges[{k}] must be an Edge, a PairArtefact or a tuple (name_i, name_j, score"
+                        f"[, num_matches]), got {type(item).__name__} {item!r:.80}")
+    return Edge.of(item)
 
 
 @dataclass
@@ -199,8 +210,14 @@ def filter_graph(edges: Iterable[EdgeLike], tau: float = DEFAULT_TAU, min_matche
 
     ``images`` lists every input image (so that images in no pair are reported too); images that only
     appear in ``edges`` are added. A repeated unordered pair is evaluated once (later copies dropped).
+    Raises ``TypeError`` naming the argument for anything else than a list of edges / artefacts /
+    ``(name_i, name_j, score[, num_matches])`` tuples, or ``images`` that is not a list of names.
     """
-    edges = [Edge.of(e) for e in edges]
+    edges = [_edge(k, e) for k, e in enumerate(check_sequence("edges", edges, "edges, PairArtefacts or tuples"))]
+    if images is not None:
+        images = check_sequence("images", images, "image names")
+        for k, name in enumerate(images):
+            check_type(f"images[{k}]", name, str, "an image name")
     names = list(dict.fromkeys([*(images or []), *(n for e in edges for n in (e.image_i, e.image_j))]))
     uf = _UnionFind(names)
     seen: set[frozenset] = set()

@@ -27,11 +27,15 @@ from backbone.preprocess import PreprocessConfig
 from heads.vote import DEFAULT_TAU, keep
 from mast3r_sfm_dpp.core.checks import (
     check_finite,
+    check_int,
     check_min_matches,
+    check_positive,
+    check_sequence,
     check_tau,
     check_timeout_s,
+    check_type,
 )
-from mast3r_sfm_dpp.core.config import config_from_dict, config_to_dict
+from mast3r_sfm_dpp.core.config import check_field_types, config_from_dict, config_to_dict
 from mast3r_sfm_dpp.core.errors import NothingToDo, UserError
 from mast3r_sfm_dpp.core.files import atomic_write_bytes
 from mast3r_sfm_dpp.core.types import Reconstruction
@@ -58,6 +62,7 @@ from mast3r_sfm_dpp.sfm.pairwise.job import (
     run_pairwise_job,
 )
 from mast3r_sfm_dpp.sfm.pairwise.stage import PairwiseConfig
+from mast3r_sfm_dpp.sfm.scene_graph.graphs import parse_graph
 
 log = logging.getLogger(__name__)
 
@@ -120,6 +125,12 @@ class RunConfig:
         check_min_matches(self.min_matches)
         check_timeout_s(self.timeout_s)
         check_finite("conf_threshold", "dense points kept iff their confidence > this", self.conf_threshold)
+        check_int("seed", "seed of the retrieval graph", self.seed, 0, 2**32 - 1)
+        if self.tsdf_voxel is not None:
+            check_positive("tsdf_voxel", "TSDF voxel size in world units (--tsdf)", self.tsdf_voxel)
+        check_field_types(self)
+        if self.graph is not None:
+            parse_graph(self.graph)
         # one tau for the whole run; without the filter every pair needs its geometry
         self.pairwise = replace(self.pairwise, tau=self.tau,
                                 geometry="all" if not self.filter_enabled and self.pairwise.geometry == "kept"
@@ -218,10 +229,30 @@ def run_pairwise(images: str | os.PathLike, out: str | os.PathLike, config: RunC
     if pw is None:
         return None
     RunManifest(config, images=str(Path(images).resolve()), inputs=[(f.name, f.sha256) for f in pw.images],
-                pairs=[tuple(p) for p in pw.pairs], producer_id=config.pairwise.producer_id(pw.weights_id, config.preprocess),
+                pairs=[tuple(p) for p in pw.pairs],
+                producer_id=config.pairwise.producer_id(pw.weights_id, config.preprocess),
                 skipped=dict(pw.skipped)).write(layout.config)
     record_scene_graph(pw.artefacts, [f.name for f in pw.images], layout, config)
     return pw
+
+
+def _check_reconstruct_arguments(artefacts, images, out, config, names, aligner) -> None:
+    """The types of :func:`reconstruct_from_artefacts`'s arguments (``TypeError`` naming the first bad one)."""
+    artefacts = check_sequence("artefacts", artefacts, "PairArtefacts")
+    for k, art in enumerate(artefacts if isinstance(artefacts, (list, tuple)) else ()):  # lazy ones load later
+        check_type(f"artefacts[{k}]", art, PairArtefact, "a PairArtefact")
+    if images is not None:
+        check_type("images", images, dict, "a dict of ImageMeta by image name, or None")
+        for name, meta in images.items():
+            check_type(f"images[{name!r}]", meta, ImageMeta, "an ImageMeta")
+    check_type("out", out, (str, os.PathLike), "an output folder path")
+    if config is not None:
+        check_type("config", config, RunConfig, "a RunConfig or None")
+    if names is not None:
+        for k, name in enumerate(check_sequence("names", names, "image names")):
+            check_type(f"names[{k}]", name, str, "an image name")
+    if aligner is not None and not callable(aligner):
+        raise TypeError(f"aligner must be callable like align_scene, got {type(aligner).__name__}")
 
 
 def reconstruct_from_artefacts(artefacts: list[PairArtefact], images: dict[str, ImageMeta] | None,
@@ -232,8 +263,10 @@ def reconstruct_from_artefacts(artefacts: list[PairArtefact], images: dict[str, 
 
     ``images``: per-image metadata (sizes, ``to_orig``, colours) by name, or None (derived from the
     artefacts); ``names``: every input image, so that images in no pair are reported; ``aligner``: the back end
-    (:data:`Aligner`, default the MASt3R-SfM alignment).
+    (:data:`Aligner`, default the MASt3R-SfM alignment). Arguments of the wrong type are refused first
+    (``TypeError`` naming the argument), before anything in ``out`` is touched.
     """
+    _check_reconstruct_arguments(artefacts, images, out, config, names, aligner)
     cfg = config or RunConfig()
     layout = OutputLayout(Path(out))
     prepare_output(layout)

@@ -6,10 +6,13 @@ independent of the scene's scale. Angles are radians, focal-related terms are re
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Literal, get_args
 
 from mast3r_sfm_dpp.core.checks import check_finite, check_int
+from mast3r_sfm_dpp.core.config import check_field_types
+from mast3r_sfm_dpp.core.errors import UserError
 from mast3r_sfm_dpp.distributed import resolve_device
 
 Level = Literal["coarse", "refine", "refine+depth"]
@@ -23,6 +26,22 @@ degraded translations, focals and depths there)."""
 
 Init = Literal["global", "tree"]
 INITS: tuple[str, ...] = get_args(Init)
+KERNELS = ("cauchy", "geman-mcclure", "l1", "gamma-<g>")
+"""Robust kernels (``g`` a positive number), see :func:`~mast3r_sfm_dpp.sfm.align.losses.robust`."""
+
+
+def check_kernel(name: str, value: str) -> None:
+    """``value`` names one of :data:`KERNELS`; :class:`UserError` naming the option otherwise."""
+    if value in KERNELS[:3]:
+        return
+    if value.startswith("gamma-"):
+        try:
+            g = float(value[len("gamma-"):])
+        except ValueError:
+            g = math.nan
+        if math.isfinite(g) and g > 0:
+            return
+    raise UserError(f"{name} (robust kernel) must be one of {', '.join(KERNELS)} with g > 0, got {value!r}")
 
 
 @dataclass
@@ -140,6 +159,17 @@ class AlignConfig:
             check_finite(name, "a positive alignment parameter", getattr(self, name), 1e-12, 1e6)
         check_finite("epipolar_depth_sigma", "a non-negative alignment parameter", self.epipolar_depth_sigma,
                      0.0, 1e6)
+        for name in ("coarse_scale", "fine_scale", "focal_prior", "pp_prior", "depth_prior"):
+            check_finite(name, "a positive alignment parameter", getattr(self, name), 1e-12, 1e6)
+        check_finite("coarse_anneal", "initial/final coarse kernel scale", self.coarse_anneal, 1.0, 1e6)
+        check_finite("fine_depth_weight", "a non-negative alignment weight", self.fine_depth_weight, 0.0, 1e6)
+        check_finite("fine_outlier_factor", "a positive alignment parameter", self.fine_outlier_factor, 1e-12, 1e6)
+        if self.fine_step_px is not None:
+            check_finite("fine_step_px", "initial fine step in pixels", self.fine_step_px, 1e-12, 1e6)
+        check_int("weiszfeld_iters", "focal initialisation iterations", self.weiszfeld_iters, 0, 10**6)
+        check_field_types(self)
+        check_kernel("coarse_loss", self.coarse_loss)
+        check_kernel("fine_loss", self.fine_loss)
         if self.init not in INITS:
             raise ValueError(f"init must be one of {INITS}, got {self.init!r}")
         resolve_device(self.device)

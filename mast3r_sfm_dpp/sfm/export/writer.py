@@ -70,8 +70,13 @@ def export_component(component: AlignedComponent, folder: ComponentLayout, index
             kept = [None if im.depth is None else kept_mask(im, conf_threshold) for im in images]
             write_depth_maps(folder, component.images, kept, conf_threshold)
         if tsdf_voxel is not None:
-            write_mesh(fuse_tsdf(images, tsdf_voxel, conf_threshold), folder.mesh_ply, folder.mesh_glb)
-            mesh = True
+            fused = fuse_tsdf(images, tsdf_voxel, conf_threshold)
+            if len(fused.faces):
+                write_mesh(fused, folder.mesh_ply, folder.mesh_glb)
+                mesh = True
+            else:
+                log.warning("component %03d: the TSDF fusion (voxel %g) found no surface: no mesh written "
+                            "(try a voxel nearer the spacing of the dense points)", index, fused.voxel)
     elif tsdf_voxel is not None:
         log.warning("component %03d: no TSDF mesh with sparse_only (it fuses the dense depth maps)", index)
     model = component_to_model(component)

@@ -24,6 +24,9 @@ from typing import NamedTuple
 
 import torch
 
+from mast3r_sfm_dpp.core.checks import check_finite, check_int
+from mast3r_sfm_dpp.core.config import check_field_types
+
 _BLOCK_ELEMENTS = 1 << 20
 """Similarity entries per matrix-multiply block (4 MiB of float32: stays in the CPU caches)."""
 _CHUNK = 64
@@ -55,10 +58,13 @@ class MatchingConfig:
     """Drop matches closer than this many pixels to the edge of either image (0 keeps all)."""
 
     def __post_init__(self) -> None:
-        if self.subsample < 1 or self.max_iter < 1 or self.block_size < 1:
-            raise ValueError(f"subsample, max_iter and block_size must be >= 1: {self}")
-        if self.pixel_tol < 0 or self.border < 0:
-            raise ValueError(f"pixel_tol and border must be >= 0: {self}")
+        check_int("subsample", "grid step of the match start points", self.subsample, 1, 1024)
+        check_int("max_iter", "matching iterations", self.max_iter, 1, 10**6)
+        check_int("block_size", "database rows per similarity block", self.block_size, 1, 1 << 24)
+        check_finite("pixel_tol", "round-trip tolerance in pixels", self.pixel_tol, 0.0, 1e6)
+        check_finite("min_conf", "smallest match confidence", self.min_conf, 0.0, 1e12)
+        check_int("border", "pixels dropped at the image edges", self.border, 0, 1 << 16)
+        check_field_types(self)
 
 
 class PassDescriptors(NamedTuple):
@@ -210,7 +216,8 @@ def _both_ways(desc_a: torch.Tensor, desc_b: torch.Tensor, subsample: int, max_i
     return [from_a, (idx_a, idx_b)]
 
 
-def _merge(runs: Sequence[tuple[torch.Tensor, torch.Tensor]], n_b: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def _merge(runs: Sequence[tuple[torch.Tensor, torch.Tensor]], n_b: int
+           ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Union of runs of flat pairs, de-duplicated, sorted by (idx_a, idx_b).
 
     Returns idx_a (M,), idx_b (M,) and (M,) the position in the concatenated runs of each pair's

@@ -29,7 +29,8 @@ from heads.vote import (
     keep,
     vote_probs,
 )
-from mast3r_sfm_dpp.core.checks import check_batch_size, check_finite, check_tau
+from mast3r_sfm_dpp.core.checks import check_batch_size, check_finite, check_int, check_tau
+from mast3r_sfm_dpp.core.config import check_field_types
 from mast3r_sfm_dpp.core.errors import UserError
 from mast3r_sfm_dpp.core.files import file_sha256
 from mast3r_sfm_dpp.distributed import resolve_device
@@ -88,8 +89,10 @@ class PairwiseConfig:
             raise ValueError(f"precision must be 'float16' or 'float32', got {self.precision!r}")
         check_tau(self.tau)
         check_batch_size(self.batch_size)
+        check_int("partner_stride", "stride of the stored partner point maps", self.partner_stride, 1, 256)
         if self.encoding_budget_mb is not None:
             check_finite("encoding_budget_mb", "a memory budget in MiB", self.encoding_budget_mb, 0.0, 1e9)
+        check_field_types(self)
         resolve_device(self.device)
 
     def producer_id(self, weights_id: str, preprocess: PreprocessConfig) -> str:
@@ -123,8 +126,8 @@ class PairwiseStats:
 
 
 def run_pairwise(images: Sequence[ImageFile], pairs: Sequence[tuple[int, int]], model: MASt3R,
-                 weights_id: str, store: ArtefactStore, config: PairwiseConfig = PairwiseConfig(),
-                 preprocess: PreprocessConfig = PreprocessConfig(), progress: bool = True,
+                 weights_id: str, store: ArtefactStore, config: PairwiseConfig | None = None,
+                 preprocess: PreprocessConfig | None = None, progress: bool = True,
                  inference: PairInference | None = None, prepared: Sequence[PreprocessedImage] | None = None
                  ) -> tuple[list[PairArtefact], PairwiseStats]:
     """Artefacts for ``pairs`` (indices into ``images``), computing only what the store lacks.
@@ -133,7 +136,10 @@ def run_pairwise(images: Sequence[ImageFile], pairs: Sequence[tuple[int, int]], 
     ``prepared``: the images already preprocessed with ``preprocess`` (same order as ``images``).
 
     Returns the artefacts in the order of ``pairs`` (oriented as given) and run statistics.
+    ``config`` / ``preprocess``: None = the defaults.
     """
+    config = PairwiseConfig() if config is None else config
+    preprocess = PreprocessConfig() if preprocess is None else preprocess
     hashes = [im.sha256 or file_sha256(im.path) for im in images]
     producer = config.producer_id(weights_id, preprocess)
     results: dict[int, PairArtefact] = {}

@@ -3,19 +3,27 @@ from __future__ import annotations
 
 import dataclasses
 import json
-from typing import Literal
+import math
+import types
+import typing
+from typing import Literal, Union
 
 import pytest
 
+from backbone.preprocess import PreprocessConfig
 from mast3r_sfm_dpp.core.config import (
+    check_field_types,
     config_from_dict,
     config_to_dict,
     field_docs,
+    field_types,
     replace_path,
     resolve_path,
 )
 from mast3r_sfm_dpp.core.errors import UserError
 from mast3r_sfm_dpp.sfm.align.config import AlignConfig
+from mast3r_sfm_dpp.sfm.pairwise.matching import MatchingConfig
+from mast3r_sfm_dpp.sfm.pairwise.stage import PairwiseConfig
 from mast3r_sfm_dpp.sfm.pipeline import RunConfig
 
 
@@ -81,3 +89,75 @@ def test_paths_into_nested_configs():
     assert cfg.align.niter2 == 0 and RunConfig().align.niter2 != 0
     with pytest.raises(KeyError):
         resolve_path(RunConfig, "align.speed")
+
+
+# --- every config of a run checks its fields on construction --------------------------------------------------
+
+CONFIGS = (RunConfig, AlignConfig, PairwiseConfig, MatchingConfig, PreprocessConfig)
+
+
+def bad_values(tp) -> list:
+    """Values that do not fit the annotation ``tp`` (derived from it, not from the class)."""
+    origin, args = typing.get_origin(tp), typing.get_args(tp)
+    if origin in (Union, types.UnionType):
+        inner = [a for a in args if a is not type(None)]
+        return [v for v in bad_values(inner[0]) if v is not None] if len(inner) == 1 else []
+    if origin is Literal:
+        return ["nonsense", 64, None]
+    if dataclasses.is_dataclass(tp):
+        return [64, "coarse", None]
+    return {str: [5, None, b"x"], int: ["1", 1.5, True, None], float: ["0.5", True, math.nan, None],
+            bool: [1, "yes", None]}.get(tp, [])
+
+
+TYPE_CASES = [(cls, name, value) for cls in CONFIGS for name, tp in field_types(cls).items()
+              for value in bad_values(tp)]
+
+
+@pytest.mark.parametrize("cls, name, value", TYPE_CASES, ids=lambda v: repr(v)[:20])
+def test_every_field_of_the_wrong_type_is_refused_naming_it(cls, name, value):
+    with pytest.raises((TypeError, UserError, ValueError), match=name):
+        cls(**{name: value})
+
+
+RANGE_CASES = [
+    (RunConfig, "tsdf_voxel", 0), (RunConfig, "tsdf_voxel", -1.0), (RunConfig, "tsdf_voxel", math.inf),
+    (RunConfig, "graph", "swin"), (RunConfig, "graph", "swin-0"), (RunConfig, "graph", "coarse"),
+    (RunConfig, "seed", -1), (RunConfig, "conf_threshold", math.inf), (RunConfig, "tau", 1.5),
+    (RunConfig, "min_matches", -1), (RunConfig, "timeout_s", 0),
+    (AlignConfig, "coarse_loss", "huber"), (AlignConfig, "fine_loss", "gamma-0"), (AlignConfig, "fine_loss", "gamma-x"),
+    (AlignConfig, "coarse_scale", 0), (AlignConfig, "fine_scale", -3.0), (AlignConfig, "fine_step_px", 0.0),
+    (AlignConfig, "weiszfeld_iters", -1), (AlignConfig, "focal_prior", -0.01), (AlignConfig, "depth_prior", 0),
+    (AlignConfig, "pp_prior", math.inf), (AlignConfig, "coarse_anneal", 0.5), (AlignConfig, "niter1", -1),
+    (AlignConfig, "fine_depth_weight", -1), (AlignConfig, "fine_outlier_factor", 0), (AlignConfig, "subsample", 0),
+    (PairwiseConfig, "partner_stride", 0), (PairwiseConfig, "batch_size", 0),
+    (PairwiseConfig, "encoding_budget_mb", -1),
+    (MatchingConfig, "min_conf", -1.0), (MatchingConfig, "border", -1), (MatchingConfig, "block_size", 0),
+    (MatchingConfig, "max_iter", 0), (MatchingConfig, "pixel_tol", math.inf),
+]
+
+
+@pytest.mark.parametrize("cls, name, value", RANGE_CASES, ids=lambda v: repr(v)[:20])
+def test_values_out_of_range_are_refused_naming_the_field(cls, name, value):
+    with pytest.raises(UserError, match=name):
+        cls(**{name: value})
+
+
+def test_good_values_are_accepted_and_ints_stand_for_floats():
+    assert RunConfig(tau=1, tsdf_voxel=1, graph="swin-3", seed=5).tsdf_voxel == 1
+    assert AlignConfig(coarse_loss="gamma-1.5", fine_step_px=1).fine_step_px == 1
+    assert MatchingConfig(pixel_tol=2).pixel_tol == 2
+
+
+def test_check_field_types_messages():
+    @dataclasses.dataclass
+    class Small:
+        mode: Literal["a", "b"] | None = "a"
+        count: int = 1
+
+    with pytest.raises(UserError, match=r"Small.mode must be one of 'a', 'b' or None, got 'c' \(str\)"):
+        check_field_types(Small(mode="c"))
+    with pytest.raises(TypeError, match=r"Small.count must be an integer, got True \(bool\)"):
+        check_field_types(Small(count=True))
+    with pytest.raises(TypeError, match="dataclass instance"):
+        check_field_types(Small)

@@ -179,7 +179,7 @@ def test_depth_maps_mesh_files_and_their_removal(room, tmp_path):
     assert comp.depth_npz("sub/dir/b.png").name == "sub__dir__b.png.npz" == depth_map_stem("sub/dir/b.png") + ".npz"
     points = read_ply(comp.points_ply)
     lifted = []
-    for k, im in enumerate(images):
+    for im in images:
         dm = read_depth_map(comp.depth_npz(im.name))
         assert dm.name == im.name and dm.depth.shape == dm.confidence.shape == dm.kept.shape == (H, W)
         assert dm.depth.dtype == np.float32 and dm.kept.dtype == bool and dm.conf_threshold == 3.0
@@ -208,3 +208,12 @@ def test_depth_maps_mesh_files_and_their_removal(room, tmp_path):
         f"{depth_map_stem(im.name)}.{ext}" for im in images[:2] for ext in ("npz", "png"))
     export_reconstruction(recon, tmp_path, None, viewer=False, sparse_only=True, tsdf_voxel=0.25)
     assert not comp.depth_dir.exists() and not comp.mesh_ply.exists() and not comp.points_ply.exists()
+
+
+def test_an_empty_tsdf_mesh_is_a_warning_not_a_crash(room, tmp_path, caplog):
+    """No pixel above the threshold: the fusion finds no surface, the export warns and writes no mesh."""
+    recon = Reconstruction([AlignedComponent(list(room[:2]), SparsePoints(np.zeros((0, 3)), np.zeros((0, 3))))])
+    export_reconstruction(recon, tmp_path, None, conf_threshold=10.0, viewer=False, tsdf_voxel=0.25)
+    comp = OutputLayout(tmp_path).component(0)
+    assert "found no surface" in caplog.text
+    assert not comp.mesh_ply.exists() and not comp.mesh_glb.exists() and comp.points_ply.is_file()

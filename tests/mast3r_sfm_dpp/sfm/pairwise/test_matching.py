@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 import torch
 
+from mast3r_sfm_dpp.core.errors import UserError
 from mast3r_sfm_dpp.sfm.pairwise.matching import (
     MatchingConfig,
     PassDescriptors,
@@ -115,7 +116,8 @@ def chain_pair():
     d1, d2 = torch.zeros(8, 8, 8), torch.zeros(8, 8, 8)
     d1[..., 2:] = unit((8, 8, 6), 7)
     d2[..., 2:] = unit((8, 8, 6), 8)
-    circle = lambda deg: torch.tensor([math.cos(math.radians(deg)), math.sin(math.radians(deg))] + [0.0] * 6)
+    def circle(deg):
+        return torch.tensor([math.cos(math.radians(deg)), math.sin(math.radians(deg))] + [0.0] * 6)
     d1[4, 4], d1[0, 7] = circle(0), circle(18)
     d2[1, 1], d2[2, 6] = circle(10), circle(20)
     d2[4, 4] = d1[0, 0]
@@ -217,10 +219,12 @@ def test_symmetric_single_pass_and_pixel_tol():
 
 
 def test_bad_values_and_shapes_rejected():
-    with pytest.raises(ValueError):
+    with pytest.raises(UserError, match="subsample"):
         MatchingConfig(subsample=0)
-    with pytest.raises(ValueError):
+    with pytest.raises(UserError, match="pixel_tol"):
         MatchingConfig(pixel_tol=-1)
+    with pytest.raises(UserError, match="pixel_tol"):
+        MatchingConfig(pixel_tol=float("nan"))
     with pytest.raises(ValueError):
         match_pair_symmetric([])
     d1, d2 = shifted_pair()
