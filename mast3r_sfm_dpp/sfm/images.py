@@ -6,6 +6,7 @@ cache downstream).
 """
 from __future__ import annotations
 
+import errno
 import logging
 import os
 from dataclasses import dataclass, field, replace
@@ -83,8 +84,9 @@ def scan_folder(folder: str | os.PathLike, recursive: bool = False) -> FolderSca
                 dirnames[:] = [d for d in dirnames if not d.startswith(".")]
                 rel = Path(dirpath).relative_to(root)
                 names += [(rel / f).as_posix() for f in filenames if not f.startswith(".")]
-        else:
-            names = [p.name for p in root.iterdir() if p.is_file() and not p.name.startswith(".")]
+        else:  # broken links too (is_file() is False for them): they are reported as bad images, not lost
+            names = [p.name for p in root.iterdir() if not p.name.startswith(".")
+                     and (p.is_file() or (p.is_symlink() and not p.is_dir()))]
     except OSError as exc:
         raise UserError(f"{root}: cannot read image folder ({exc.strerror or exc})") from None
     names.sort()
@@ -107,11 +109,26 @@ def discover_images(folder: str | os.PathLike, recursive: bool = False) -> list[
     return scan.images
 
 
+def name_problem(name: str) -> str | None:
+    """Why an image name cannot go through the line-based outputs (pairs file, COLMAP text), or ``None``.
+
+    Spaces inside a name are fine (``IMG 0001.jpg``, ``Photo (1).jpg``: pairs files then separate the two
+    names with a tab, COLMAP's ``images.txt`` puts the name last on its line); tabs, line breaks and other
+    control characters are not, nor is white space at the start or end of a name (lines are stripped).
+    """
+    if not name.isprintable():
+        return "contains a tab, a line break or another control character"
+    if name != name.strip():
+        return "starts or ends with white space"
+    return None
+
+
 def check_name(name: str) -> None:
-    """Raise :class:`UserError` if an image name cannot be written into a pairs file ('name1 name2' lines)."""
-    if not name.isprintable() or any(c.isspace() for c in name):
-        raise UserError(f"{name!r}: image name contains whitespace or control characters and cannot go into a "
-                        "pairs file ('name1 name2' per line); rename the file")
+    """Raise :class:`UserError` if an image name cannot go into the outputs (:func:`name_problem`)."""
+    problem = name_problem(name)
+    if problem is not None:
+        raise UserError(f"{name!r}: image name {problem} and cannot be written to a pairs file or COLMAP text "
+                        "export; rename the file")
 
 
 def check_image(path: str | os.PathLike, preprocess: PreprocessConfig | None = None) -> tuple[int, int]:
@@ -121,8 +138,12 @@ def check_image(path: str | os.PathLike, preprocess: PreprocessConfig | None = N
     ``preprocess``, one it can prepare), so an oversized or degenerate image is refused without decoding.
 
     Raises:
-        UserError: naming the file and the problem (unknown format, truncated or corrupt data, size).
+        UserError: naming the file and the problem (a dangling link or a link loop, unknown format, truncated
+            or corrupt data, size).
     """
+    link = _link_problem(Path(path))
+    if link is not None:
+        raise UserError(f"{path}: {link}")
     try:
         with Image.open(path) as im:
             size = im.size
@@ -137,6 +158,19 @@ def check_image(path: str | os.PathLike, preprocess: PreprocessConfig | None = N
             return im.size
     except Exception as exc:  # Pillow's decoders raise many types for corrupt data; any of them means unusable
         raise UserError(f"{path}: unreadable image ({type(exc).__name__}: {exc})") from None
+
+
+def _link_problem(path: Path) -> str | None:
+    """Why the symbolic link ``path`` leads to no file (a loop, a missing target), or ``None``."""
+    if not path.is_symlink():
+        return None
+    try:
+        path.resolve(strict=True)
+    except (RuntimeError, OSError) as exc:  # RuntimeError: a loop before Python 3.13
+        if isinstance(exc, RuntimeError) or getattr(exc, "errno", None) == errno.ELOOP:
+            return "symbolic link loop (the link leads back to itself)"
+        return f"dangling symbolic link (its target {os.readlink(path)!r} does not exist)"
+    return None
 
 
 def validate_images(files: list[ImageFile], on_error: str = "skip", min_images: int = 2,

@@ -188,8 +188,9 @@ def _nearest_pairs(dist: np.ndarray, k: int, block: int = 1024) -> set[Pair]:
 def read_pairs_file(path: str | os.PathLike, names: list[str]) -> list[Pair]:
     """Read an hloc/COLMAP pairs file (``name1 name2`` per line) into index pairs of ``names``.
 
-    Blank lines and lines starting with ``#`` are ignored; self pairs and duplicates (in either
-    order) are dropped.
+    A line with a tab is split on the tab (names with spaces, as :func:`write_pairs_file` writes them), any
+    other line on white space. Blank lines and lines starting with ``#`` are ignored; self pairs and
+    duplicates (in either order) are dropped.
 
     Raises:
         UserError: missing file, a line without exactly two names, or a name not in ``names``.
@@ -205,9 +206,10 @@ def read_pairs_file(path: str | os.PathLike, names: list[str]) -> list[Pair]:
         line = line.strip()
         if not line or line.startswith("#"):
             continue
-        fields = line.split()
+        fields = [f.strip() for f in line.split("\t")] if "\t" in line else line.split()
         if len(fields) != 2:
-            raise UserError(f"{path}:{lineno}: expected 'name1 name2', got {line!r}")
+            raise UserError(f"{path}:{lineno}: expected 'name1 name2' (or 'name 1<TAB>name 2' for names with "
+                            f"spaces), got {line!r}")
         for name in fields:
             if name not in index:
                 raise UserError(f"{path}:{lineno}: unknown image {name!r} (not among the {len(names)} input images)")
@@ -218,16 +220,18 @@ def read_pairs_file(path: str | os.PathLike, names: list[str]) -> list[Pair]:
 
 
 def write_pairs_file(path: str | os.PathLike, pairs: Sequence[tuple[str, str]]) -> None:
-    """Write ``(name1, name2)`` pairs as ``name1 name2`` lines (atomically).
+    """Write ``(name1, name2)`` pairs as ``name1 name2`` lines (atomically); a pair with a space in a name is
+    written ``name 1<TAB>name 2``, which :func:`read_pairs_file` reads back.
 
     Raises:
-        UserError: a name contains white space (it could not be read back).
+        UserError: a name that no line format can hold (a tab, a line break, white space at either end).
     """
     buf = io.StringIO()
     for a, b in pairs:
         for name in (a, b):
-            if any(c.isspace() for c in name):
-                raise UserError(f"{path}: image name {name!r} contains white space and cannot go into a pairs file")
-        buf.write(f"{a} {b}\n")
+            if not name.isprintable() or name != name.strip():
+                raise UserError(f"{path}: image name {name!r} has a tab, a line break or white space at one end "
+                                "and cannot go into a pairs file")
+        buf.write(f"{a}\t{b}\n" if " " in a or " " in b else f"{a} {b}\n")
     atomic_write_bytes(Path(path), lambda f: f.write(buf.getvalue().encode("utf-8")))
     log.info("wrote %d pairs to %s", len(pairs), path)

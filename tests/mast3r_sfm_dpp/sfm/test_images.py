@@ -92,3 +92,35 @@ def test_png_with_alpha_loads_as_rgb(tmp_path):
     out = load_image(good[0].path, 512)  # 512x384 needs neither resize nor crop
     assert out.img.shape == (1, 3, 384, 512)
     np.testing.assert_array_equal(out.rgb, rgba[..., :3])  # alpha dropped, colours untouched
+
+
+@pytest.mark.parametrize("recursive", [False, True])
+def test_broken_links_are_skipped_with_a_reason_not_lost(tmp_path, recursive):
+    for i in range(2):
+        _jpeg(tmp_path / f"img{i}.jpg", seed=i)
+    (tmp_path / "loop.jpg").symlink_to(tmp_path / "loop.jpg")
+    (tmp_path / "gone.jpg").symlink_to(tmp_path / "deleted.jpg")
+    (tmp_path / "good link.jpg").symlink_to(tmp_path / "img0.jpg")
+    files = discover_images(tmp_path, recursive=recursive)
+    assert [f.name for f in files] == ["gone.jpg", "good link.jpg", "img0.jpg", "img1.jpg", "loop.jpg"]
+    good, bad = validate_images(files)
+    assert [f.name for f in good] == ["good link.jpg", "img0.jpg", "img1.jpg"]
+    assert "symbolic link loop" in bad["loop.jpg"]
+    assert "dangling symbolic link" in bad["gone.jpg"] and "deleted.jpg" in bad["gone.jpg"]
+
+
+@pytest.mark.parametrize("name", ["IMG 0001.jpg", "Photo (1).jpg", "a  b.jpg"])
+def test_names_with_inner_spaces_are_valid(tmp_path, name):
+    _jpeg(tmp_path / name)
+    _jpeg(tmp_path / "other.jpg", seed=1)
+    good, bad = validate_images(discover_images(tmp_path))
+    assert name in [f.name for f in good] and not bad
+
+
+@pytest.mark.parametrize("name", ["tab\there.jpg", " lead.jpg", "line\nbreak.jpg"])
+def test_names_no_line_format_can_hold_are_skipped_with_a_reason(tmp_path, name):
+    for i in range(2):
+        _jpeg(tmp_path / f"img{i}.jpg", seed=i)
+    _jpeg(tmp_path / name, seed=3)
+    good, bad = validate_images(discover_images(tmp_path))
+    assert len(good) == 2 and name in bad and "rename the file" in bad[name]

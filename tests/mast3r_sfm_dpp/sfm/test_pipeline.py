@@ -61,3 +61,41 @@ def test_a_component_that_cannot_be_aligned_is_reported_not_fatal(tmp_path):
         assert "alignment of its component failed" in result.reconstruction.unregistered[name]
     report = json.loads((tmp_path / "out" / "report.json").read_text())
     assert set(report["unregistered"]) == second
+
+
+SPACED = ["IMG 0001.jpg", "Photo (1).jpg", "dir/IMG  0003.jpg", "plain.jpg"]
+
+
+@pytest.mark.slow
+def test_names_with_spaces_go_through_every_output(tmp_path):
+    """Phone-style names (spaces, brackets) through a whole run: the scene graph, pairs.txt (read back),
+    the scene graph CSV and the COLMAP models (text read back by our reader, binary by pycolmap if installed)."""
+    import csv
+    from dataclasses import replace
+
+    from mast3r_sfm_dpp.sfm.export.colmap_model import read_model
+    from mast3r_sfm_dpp.sfm.layout import OutputLayout
+    from mast3r_sfm_dpp.sfm.scene_graph.graphs import read_pairs_file
+
+    scene = make_scene(SyntheticConfig(n_images=4, width=96, height=72, graph="complete", seed=2))
+    rename = dict(zip(scene.names, SPACED))
+    arts = [replace(a, image_i=rename[a.image_i], image_j=rename[a.image_j]) for a in scene.artefacts]
+    images = {rename[n]: replace(m, name=rename[n]) for n, m in scene.images.items()}
+    cfg = RunConfig(viewer=False, align=AlignConfig(level="coarse", niter1=100), depth_maps=False)
+    result = reconstruct_from_artefacts(arts, images, tmp_path, cfg, names=SPACED)
+    assert sorted(result.reconstruction.components[0].names) == sorted(SPACED)
+    layout = OutputLayout(tmp_path)
+    lines = layout.pairs.read_text().splitlines()
+    assert lines and all(line.count("\t") == 1 for line in lines if " " in line)
+    kept = {frozenset((e.image_i, e.image_j)) for e in result.graph.record.edges if e.kept}
+    assert {frozenset((SPACED[i], SPACED[j])) for i, j in read_pairs_file(layout.pairs, SPACED)} == kept
+    with open(layout.scene_graph_csv, newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert [(r["image_i"], r["image_j"]) for r in rows] == [(e.image_i, e.image_j) for e in result.graph.record.edges]
+    assert {n for r in rows for n in (r["image_i"], r["image_j"])} == set(SPACED)
+    text = layout.component(0).sparse_text
+    assert sorted(im.name for im in read_model(text).images.values()) == sorted(SPACED)
+    pycolmap = pytest.importorskip("pycolmap")  # COLMAP's own text reader cuts a name at its first space
+    # (measured with pycolmap 4.2.1; the export warns), its binary reader keeps it whole
+    binary = layout.component(0).sparse_model
+    assert sorted(im.name for im in pycolmap.Reconstruction(str(binary)).images.values()) == sorted(SPACED)

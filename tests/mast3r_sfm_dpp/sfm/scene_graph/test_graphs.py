@@ -182,3 +182,40 @@ def test_retrieval_graph_of_5000_images_in_seconds():
     pairs = make_pairs(5000, "retrieval-20-10", sim=x @ x.T)
     assert time.perf_counter() - t0 < 30  # about 1.5 s on a loaded 2-core machine
     assert 5000 * 10 / 2 <= len(pairs) <= 5000 * 10 + 190 + 5000
+
+
+def _random_names(rng: np.random.Generator, count: int) -> list[str]:
+    """Distinct names built from letters, spaces (also doubled), brackets, dots, slashes and non-ASCII,
+    never starting or ending with a space (what :func:`~mast3r_sfm_dpp.sfm.images.check_name` accepts)."""
+    alphabet = list("abcXYZ019") + [" ", " ", "  ", "(", ")", "-", "_", ".", "/", "é", "日", "#"]
+    names: set[str] = set()
+    while len(names) < count:
+        body = "".join(rng.choice(alphabet, size=int(rng.integers(1, 12))))
+        names.add(f"x{body}{rng.integers(100)}.jpg".replace("/.", "/x."))
+    return sorted(names)
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_pairs_file_round_trip_of_names_with_spaces(tmp_path, seed):
+    rng = np.random.default_rng(seed)
+    names = _random_names(rng, 40)
+    pairs = sorted({tuple(sorted(map(int, rng.choice(len(names), 2, replace=False)))) for _ in range(60)})
+    path = tmp_path / "pairs.txt"
+    write_pairs_file(path, [(names[i], names[j]) for i, j in pairs])
+    assert read_pairs_file(path, names) == pairs
+    for line in path.read_text(encoding="utf-8").splitlines():  # plain hloc lines where no name has a space
+        a, b = line.split("\t") if "\t" in line else line.split(" ")
+        assert ("\t" in line) == (" " in a or " " in b)
+
+
+def test_pairs_file_tab_lines_and_plain_lines_mix(tmp_path):
+    names = ["IMG 0001.jpg", "Photo (1).jpg", "a.jpg", "b.jpg"]
+    path = tmp_path / "pairs.txt"
+    path.write_text("IMG 0001.jpg\tPhoto (1).jpg\na.jpg b.jpg\n  a.jpg\tIMG 0001.jpg  \n", encoding="utf-8")
+    assert read_pairs_file(path, names) == [(0, 1), (0, 2), (2, 3)]
+    path.write_text("IMG 0001.jpg Photo (1).jpg\n", encoding="utf-8")  # ambiguous without a tab: refused
+    with pytest.raises(UserError, match="pairs.txt:1: expected 'name1 name2'.*TAB"):
+        read_pairs_file(path, names)
+    for bad in ("tab\tname.jpg", " lead.jpg", "line\nbreak.jpg"):
+        with pytest.raises(UserError, match="cannot go into a pairs file"):
+            write_pairs_file(tmp_path / "out.txt", [(bad, "a.jpg")])
