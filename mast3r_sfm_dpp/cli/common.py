@@ -75,5 +75,10 @@ def add_preprocess_options(p: argparse.ArgumentParser) -> None:
     add_config_options(p, RunConfig, PREPROCESS_OPTIONS)
 
 
+def add_kept_pairs_option(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--kept-pairs", metavar="FILE", help="also write the kept pairs (score >= tau) as 'name1 name2' "
+                                                          "lines, the pairs format of hloc and COLMAP")
+
+
 def preprocess_from_args(args: argparse.Namespace) -> PreprocessConfig:
     return apply_options(RunConfig(), args, PREPROCESS_OPTIONS, only_given=False).preprocess

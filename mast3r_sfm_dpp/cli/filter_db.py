@@ -4,9 +4,11 @@ from __future__ import annotations
 import argparse
 
 from mast3r_sfm_dpp.cli.colmap import add_scoring_options, prepare, scoring_config
+from mast3r_sfm_dpp.cli.common import add_kept_pairs_option
 from mast3r_sfm_dpp.core.errors import UserError
 from mast3r_sfm_dpp.integrations.colmap.run import filter_db
 from mast3r_sfm_dpp.network import load_network
+from mast3r_sfm_dpp.sfm.scene_graph.graphs import write_pairs_file
 
 HELP = ("copy a COLMAP database without the verified pairs whose Doppelgangers++ score is < tau "
         "(the original is never modified)")
@@ -18,6 +20,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--images", help="image folder the database was built from (needed unless --scores)")
     p.add_argument("--scores", help="reuse a scores CSV (columns image1, image2, score; e.g. from 'score' or "
                                     "'colmap') instead of running the network; pairs missing from it are kept")
+    add_kept_pairs_option(p)
     add_scoring_options(p)
 
 
@@ -30,5 +33,7 @@ def run(args: argparse.Namespace) -> int:
         model, _ = load_network(args.weights)
     result = filter_db(args.database, args.out, scoring_config(args), scores_csv=args.scores, images=args.images,
                        model=model, progress=not getattr(args, "quiet", False))
+    if args.kept_pairs:
+        write_pairs_file(args.kept_pairs, [(p.image1, p.image2) for p in result.kept])
     print(f"{args.out}: {len(result.kept)} verified pairs kept, {len(result.dropped)} dropped (score < {args.tau:g})")
     return 0

@@ -10,13 +10,13 @@ FOLDER, FILE = "folder", "file"
 OUTPUTS: dict[str, list[tuple[str, str]]] = {
     "run": [("out", FOLDER)],
     "pairwise": [("out", FOLDER)],
-    "score": [("out", FILE)],
+    "score": [("out", FILE), ("kept_pairs", FILE)],
     "train": [("out", FOLDER), ("cache_dir", FOLDER)],
     "evaluate": [("out", FOLDER)],
     "geo-eval": [("out", FOLDER)],
     "mine-pairs": [("out", FILE)],
     "colmap": [("out", FOLDER)],
-    "filter-db": [("out", FILE)],
+    "filter-db": [("out", FILE), ("kept_pairs", FILE)],
     "view": [("output", FILE), ("screenshot", FILE)],
     "weights": [("cache_dir", FOLDER)],
 }

@@ -10,6 +10,7 @@ from mast3r_sfm_dpp.classifier.scoring import score_pairs, write_scores_csv
 from mast3r_sfm_dpp.cli.common import (
     add_device_options,
     add_fast_cpu_option,
+    add_kept_pairs_option,
     add_preprocess_options,
     add_tau_option,
     add_vote_option,
@@ -19,9 +20,10 @@ from mast3r_sfm_dpp.cli.common import (
 from mast3r_sfm_dpp.core.errors import UserError
 from mast3r_sfm_dpp.distributed import distributed_session
 from mast3r_sfm_dpp.integrations.colmap.run import ScoringConfig
+from mast3r_sfm_dpp.integrations.pair_lists import read_pair_list
 from mast3r_sfm_dpp.network import load_network
 from mast3r_sfm_dpp.sfm.images import discover_images, validate_images
-from mast3r_sfm_dpp.sfm.scene_graph.graphs import read_pairs_file
+from mast3r_sfm_dpp.sfm.scene_graph.graphs import write_pairs_file
 
 HELP = "score image pairs with the Doppelgangers++ classifier (CSV out; keep iff score >= tau)"
 ALL_PAIRS_WARNING = 300
@@ -31,8 +33,11 @@ log = logging.getLogger(__name__)
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("images", help="folder of images")
-    p.add_argument("--pairs", help="pair list, one 'name1 name2' per line (names relative to IMAGES); "
+    p.add_argument("--pairs", help="pair list (names relative to IMAGES): an hloc/COLMAP pairs file ('name1 name2' "
+                                   "per line), a COLMAP database (.db: every pair with matches or two-view "
+                                   "geometry) or a two-column CSV (image1,image2; header optional); "
                                    "default: every pair of the folder")
+    add_kept_pairs_option(p)
     p.add_argument("--out", required=True, help="CSV to write (atomically at the end); scored pairs are cached in "
                                                 "OUT.cache as they finish, so a rerun resumes")
     add_weights_option(p)
@@ -49,7 +54,7 @@ def run(args: argparse.Namespace) -> int:
     files = discover_images(args.images)
     names = [f.name for f in files]
     if args.pairs:
-        pairs = read_pairs_file(args.pairs, names)
+        pairs = read_pair_list(args.pairs, names)
         if not pairs:
             raise UserError(f"{args.pairs}: the pair list is empty")
     else:
@@ -63,7 +68,8 @@ def run(args: argparse.Namespace) -> int:
     with distributed_session(args.device) as session:  # one process unless started by torchrun
         model, wid = load_network(args.weights)
         precision = "int8" if args.fast_cpu else config.autocast  # fast-mode scores are cached apart
-        cache = ScoreCache.beside(args.out, ScoreCache.producer_id(wid, config.preprocess, precision), session.info.rank)
+        producer = ScoreCache.producer_id(wid, config.preprocess, precision)
+        cache = ScoreCache.beside(args.out, producer, session.info.rank)
         scores = session.map_pairs(pairs, lambda share: score_pairs(
             paths, share, model, names=names, tau=config.tau, vote=config.vote, batch_size=config.batch_size,
             device=str(session.device), autocast=config.autocast, preprocess=config.preprocess,
@@ -71,6 +77,8 @@ def run(args: argparse.Namespace) -> int:
     if not session.is_main:
         return 0
     write_scores_csv(args.out, scores)
+    if args.kept_pairs:
+        write_pairs_file(args.kept_pairs, [(s.image1, s.image2) for s in scores if s.keep])
     kept = sum(s.keep for s in scores)
     log.info("wrote %s: %d pairs, %d kept at tau=%.3g", args.out, len(scores), kept, args.tau)
     return 0

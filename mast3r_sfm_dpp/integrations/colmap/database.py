@@ -154,6 +154,39 @@ def read_database(database: str | os.PathLike) -> DatabaseContents:
         return _read_open(db)
 
 
+MAX_IMAGE_ID = 2**31 - 1
+"""COLMAP's ``kMaxNumImages``: ``pair_id = MAX_IMAGE_ID * id1 + id2`` with ``id1 < id2``."""
+
+
+def pair_id_to_image_ids(pair_id: int) -> tuple[int, int]:
+    """The two image ids of a COLMAP ``pair_id`` (no pycolmap needed)."""
+    return int(pair_id) // MAX_IMAGE_ID, int(pair_id) % MAX_IMAGE_ID
+
+
+def database_pairs(database: str | os.PathLike) -> list[tuple[str, str]]:
+    """Every image pair of a COLMAP database that has matches or a two-view geometry (``rows > 0``), as names
+    in sort order (read with sqlite3 from a scratch copy; pycolmap is not needed).
+
+    Raises:
+        UserError: naming the file, when it is not a COLMAP database.
+    """
+    database = Path(database)
+    with scratch_copy(database) as copy:
+        _check_tables(copy, database)
+        with closing(sqlite3.connect(f"{copy.absolute().as_uri()}?mode=ro", uri=True)) as con:
+            names = dict(con.execute("SELECT image_id, name FROM images"))
+            ids = [row[0] for row in con.execute("SELECT pair_id FROM matches WHERE rows > 0 UNION "
+                                                 "SELECT pair_id FROM two_view_geometries WHERE rows > 0")]
+    pairs = set()
+    for pair_id in ids:
+        id1, id2 = pair_id_to_image_ids(pair_id)
+        if id1 not in names or id2 not in names:
+            raise UserError(f"{database}: pair {pair_id} refers to image id {id1 if id1 not in names else id2}, "
+                            "which is not in its images table")
+        pairs.add(tuple(sorted((names[id1], names[id2]))))
+    return sorted(pairs)
+
+
 @dataclass
 class FilterResult:
     """What :func:`filter_database` did."""

@@ -83,8 +83,11 @@ def test_tau_from_the_command_line_decides(database, tmp_path):
     write_scores(tmp_path / "scores.csv", scores)
     tau = 0.5  # a score equal to tau is kept
     assert main(["filter-db", str(db), "--scores", str(tmp_path / "scores.csv"), "--tau", str(tau),
-                 "--out", str(tmp_path / "f.db")]) == 0
+                 "--out", str(tmp_path / "f.db"), "--kept-pairs", str(tmp_path / "kept.txt")]) == 0
     assert table_pairs(tmp_path / "f.db", "two_view_geometries") == {p for p, s in scores.items() if s != 0.25}
+    lines = [line.split() for line in (tmp_path / "kept.txt").read_text().splitlines()]
+    assert all(len(f) == 2 for f in lines)  # hloc / COLMAP pairs format
+    assert {frozenset(f) for f in lines} == {p for p, s in scores.items() if s != 0.25}
 
 
 def test_network_scores_are_written_and_applied(database, tiny_checkpoint, tmp_path, monkeypatch):
