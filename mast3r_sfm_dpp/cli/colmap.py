@@ -80,6 +80,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     m.add_argument("--also-unfiltered", action="store_true",
                    help="also map the unfiltered database into OUT/unfiltered, for comparison")
     p.add_argument("--no-viewer", action="store_true", help="do not write viewer.html")
+    p.add_argument("--export-splat", action="store_true",
+                   help="also write components/NNN/splat/ (undistorted photos, PINHOLE sparse/0, nerfstudio "
+                        "transforms.json) for 3DGS, gsplat and nerfstudio")
     add_scoring_options(p)
 
 
@@ -92,7 +95,8 @@ def run(args: argparse.Namespace) -> int:
                           seed=args.seed, num_threads=args.threads)
     model, weights_id = load_network(args.weights)
     config = ColmapRunConfig(colmap=colmap, scoring=scoring_config(args), weights_id=weights_id,
-                             also_unfiltered=args.also_unfiltered, viewer=not args.no_viewer)
+                             also_unfiltered=args.also_unfiltered, viewer=not args.no_viewer,
+                             export_splat=args.export_splat)
     result = run_colmap(args.images, args.out, model, config, progress=not getattr(args, "quiet", False))
     s = result.summary
     print(f"{s['verified_pairs']} verified pairs: {s['kept_pairs']} kept, {s['dropped_pairs']} dropped "

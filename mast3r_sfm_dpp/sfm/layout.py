@@ -19,6 +19,8 @@ Layout of ``OUT`` (written by ``run``; everything but ``config.json`` and ``arte
     OUT/components/000/depth/NAME.npz     per image: depth, confidence, kept mask (points.ply), K, cam2world
     OUT/components/000/depth/NAME.png     preview of the same: depth | confidence (dimmed where not kept)
     OUT/components/000/mesh.ply, mesh.glb optional (--tsdf VOXEL): TSDF-fused surface mesh, vertex colours
+    OUT/components/000/splat/             optional (--export-splat): images/, sparse/0 (PINHOLE), transforms.json
+                                          for 3DGS, gsplat and nerfstudio (:mod:`mast3r_sfm_dpp.sfm.export.splat`)
     OUT/geo/geo_eval.json                 written by ``geo-eval`` when run on OUT (geotag inliers/outliers)
 
 Components are numbered from 000 by decreasing size; each has its own world frame (gauge) and
@@ -52,6 +54,7 @@ SCENE_GLB = "scene.glb"
 DEPTH_DIR = "depth"
 MESH_PLY = "mesh.ply"
 MESH_GLB = "mesh.glb"
+SPLAT = "splat"
 
 _COMPONENT_NAME = re.compile(r"^\d{3,}$")
 
@@ -114,6 +117,11 @@ class ComponentLayout:
     def mesh_glb(self) -> Path:
         """TSDF mesh (GLB, y-up like ``scene.glb``)."""
         return self.root / MESH_GLB
+
+    @property
+    def splat(self) -> Path:
+        """Folder for splatting / NeRF trainers (``--export-splat``)."""
+        return self.root / SPLAT
 
 
 def depth_map_stem(image_name: str) -> str:

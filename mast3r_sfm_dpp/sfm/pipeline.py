@@ -39,6 +39,7 @@ from mast3r_sfm_dpp.distributed import DEFAULT_TIMEOUT_S
 from mast3r_sfm_dpp.sfm.align.component import align_scene
 from mast3r_sfm_dpp.sfm.align.config import AlignConfig
 from mast3r_sfm_dpp.sfm.align.inputs import ImageMeta
+from mast3r_sfm_dpp.sfm.export.splat import SplatSource, check_splat_source
 from mast3r_sfm_dpp.sfm.export.writer import (
     DEFAULT_CONF_THRESHOLD,
     export_reconstruction,
@@ -114,6 +115,10 @@ class RunConfig:
     size, in the component's world units; none = no mesh."""
     depth_maps: bool = True
     """Write per-image depth and confidence maps (depth/NAME.npz and a PNG preview) in each component folder."""
+    export_splat: bool = False
+    """Also write components/NNN/splat/ for Gaussian splatting and NeRF trainers (3DGS, gsplat, nerfstudio):
+    the photos (hard links, or undistorted copies), a PINHOLE COLMAP model in sparse/0 and nerfstudio's
+    transforms.json; needs the input photos."""
 
     def __post_init__(self) -> None:
         check_tau(self.tau)
@@ -181,6 +186,8 @@ class RunResult:
     """Input files that were not used, with the reason."""
     images: dict[str, ImageMeta] | None = None
     """Metadata of every valid input image (None when the caller gave none)."""
+    image_folder: Path | None = None
+    """The input folder (None when the caller gave none)."""
 
 
 def reconstruct(images: str | os.PathLike, out: str | os.PathLike, config: RunConfig | None = None,
@@ -197,7 +204,7 @@ def reconstruct(images: str | os.PathLike, out: str | os.PathLike, config: RunCo
         return None
     timings = {"pairwise": time.perf_counter() - t0}
     return reconstruct_from_artefacts(pw.artefacts, image_metas(pw), out, cfg, names=[f.name for f in pw.images],
-                                      skipped=pw.skipped, timings=timings, aligner=aligner)
+                                      skipped=pw.skipped, timings=timings, aligner=aligner, image_folder=images)
 
 
 def run_pairwise(images: str | os.PathLike, out: str | os.PathLike, config: RunConfig,
@@ -227,12 +234,14 @@ def run_pairwise(images: str | os.PathLike, out: str | os.PathLike, config: RunC
 def reconstruct_from_artefacts(artefacts: list[PairArtefact], images: dict[str, ImageMeta] | None,
                                out: str | os.PathLike, config: RunConfig | None = None,
                                names: list[str] | None = None, skipped: dict[str, str] | None = None,
-                               timings: dict[str, float] | None = None, aligner: Aligner | None = None) -> RunResult:
+                               timings: dict[str, float] | None = None, aligner: Aligner | None = None,
+                               image_folder: str | os.PathLike | None = None) -> RunResult:
     """Filtering, alignment and export from pair artefacts of any pairwise predictor.
 
     ``images``: per-image metadata (sizes, ``to_orig``, colours) by name, or None (derived from the
     artefacts); ``names``: every input image, so that images in no pair are reported; ``aligner``: the back end
-    (:data:`Aligner`, default the MASt3R-SfM alignment).
+    (:data:`Aligner`, default the MASt3R-SfM alignment; its ``undistort`` method, if any, undistorts the
+    photos of ``export_splat``); ``image_folder``: the photos (needed by ``config.export_splat``).
     """
     cfg = config or RunConfig()
     layout = OutputLayout(Path(out))
@@ -244,6 +253,13 @@ def reconstruct_from_artefacts(artefacts: list[PairArtefact], images: dict[str, 
     graph = filter_graph(artefacts, cfg.tau, cfg.min_matches, cfg.filter_enabled, images=names)
     if not graph.components:
         _stop(layout, graph, _nothing_kept_message(graph, cfg))
+    splat = None
+    if cfg.export_splat:  # checked before the alignment
+        if image_folder is None:
+            raise UserError("--export-splat needs the input photos, and this run does not know their folder")
+        splat = SplatSource(Path(image_folder), exif=cfg.preprocess.use_exif,
+                            undistort=getattr(aligner, "undistort", None))
+        check_splat_source(splat, sorted({n for comp in graph.components for n in comp}))
     t0 = time.perf_counter()
     if aligner is None:
         recon = align_scene(artefacts, graph, images, config=cfg.align, cache=layout.align_cache)
@@ -258,10 +274,12 @@ def reconstruct_from_artefacts(artefacts: list[PairArtefact], images: dict[str, 
 
     report = export_reconstruction(recon, layout.root, graph.record, conf_threshold=cfg.conf_threshold,
                                    sparse_only=cfg.sparse_only, glb=cfg.glb, viewer=cfg.viewer, timings=timings,
-                                   clean_depth=cfg.clean_depth, tsdf_voxel=cfg.tsdf_voxel, depth_maps=cfg.depth_maps)
+                                   clean_depth=cfg.clean_depth, tsdf_voxel=cfg.tsdf_voxel, depth_maps=cfg.depth_maps,
+                                   splat=splat)
     log.info("done: %d component(s), %d unregistered image(s); outputs in %s", len(recon.components),
              len(recon.unregistered), layout.root)
-    return RunResult(recon, graph, list(artefacts), layout, report, skipped, images)
+    return RunResult(recon, graph, list(artefacts), layout, report, skipped, images,
+                     None if image_folder is None else Path(image_folder))
 
 
 def align_output(out: str | os.PathLike, config: RunConfig | None = None) -> RunResult:
@@ -281,7 +299,8 @@ def align_output(out: str | os.PathLike, config: RunConfig | None = None) -> Run
                 manifest.skipped).write(layout.config)
     record_scene_graph(artefacts, [name for name, _ in manifest.inputs], layout, cfg)
     return reconstruct_from_artefacts(artefacts, _metas_from_folder(manifest, cfg.preprocess), layout.root, cfg,
-                                      names=[name for name, _ in manifest.inputs], skipped=manifest.skipped)
+                                      names=[name for name, _ in manifest.inputs], skipped=manifest.skipped,
+                                      image_folder=manifest.images)
 
 
 def load_run_artefacts(manifest: RunManifest, store: ArtefactStore) -> list[PairArtefact]:

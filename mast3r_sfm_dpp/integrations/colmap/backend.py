@@ -44,6 +44,7 @@ from mast3r_sfm_dpp.integrations.colmap.stages import (
     check_mapper,
     map_database,
 )
+from mast3r_sfm_dpp.integrations.colmap.undistort import ModelUndistorter
 from mast3r_sfm_dpp.sfm.align.config import AlignConfig
 from mast3r_sfm_dpp.sfm.align.inputs import ImageMeta, metas_for
 from mast3r_sfm_dpp.sfm.filter import FilteredGraph
@@ -95,6 +96,8 @@ class ColmapAligner:
 
     def __init__(self, out: str | os.PathLike, config: ColmapBackendConfig | None = None):
         self.out = Path(out)
+        self.images: Path | None = None
+        """The photos (for :meth:`undistort`)."""
         self.config = config or ColmapBackendConfig()
         self.mapping = self.config.mapping()
         check_mapper(self.mapping)  # before any work
@@ -115,6 +118,13 @@ class ColmapAligner:
         for c in recon.components:
             c.stats["backend"] = f"colmap-{self.config.mapper}"
         return recon
+
+    def undistort(self, component: AlignedComponent, folder: Path):
+        """``--export-splat``: undistorted photos of the component's COLMAP model (its photos are those of
+        :attr:`images`, set by :func:`run_with_backend`)."""
+        if self.images is None:
+            return None
+        return ModelUndistorter(self.out, self.images)(component, folder)
 
 
 def to_network(component: AlignedComponent, metas: dict[str, ImageMeta],
@@ -188,7 +198,9 @@ def run_with_backend(images: str | os.PathLike, out: str | os.PathLike, config: 
     if backend == "mast3r":
         return reconstruct(images, out, config, progress)
     if backend == "colmap":
-        result = reconstruct(images, out, config, progress, aligner=ColmapAligner(out, colmap))
+        aligner = ColmapAligner(out, colmap)
+        aligner.images = Path(images)
+        result = reconstruct(images, out, config, progress, aligner=aligner)
         if result is not None:
             _add_to_report(result, {"backend": _backend_record(colmap)})
         return result
@@ -207,9 +219,12 @@ def compare_with_colmap(first: RunResult, out: str | os.PathLike, config: RunCon
     Returns the COLMAP result, or ``first`` when COLMAP registered nothing (its report says so).
     """
     names = sorted(set(first.images or {}) | set(first.graph.isolated))
+    aligner = ColmapAligner(out, colmap)
+    aligner.images = first.image_folder
     try:
         second = reconstruct_from_artefacts(first.artefacts, first.images, out, config, names=names,
-                                            skipped=first.skipped_images, aligner=ColmapAligner(out, colmap))
+                                            skipped=first.skipped_images, aligner=aligner,
+                                            image_folder=first.image_folder)
     except NothingToDo as exc:  # the default back end's outputs stand; the report says why COLMAP has none
         log.warning("COLMAP back end: %s", exc)
         _add_to_report(first, {"backends": {"mast3r": summary(first.reconstruction),

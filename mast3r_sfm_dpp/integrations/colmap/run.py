@@ -69,6 +69,8 @@ from mast3r_sfm_dpp.integrations.colmap.stages import (
     build_database,
     map_database,
 )
+from mast3r_sfm_dpp.integrations.colmap.undistort import ModelUndistorter
+from mast3r_sfm_dpp.sfm.export.splat import SplatSource, check_splat_source
 from mast3r_sfm_dpp.sfm.export.writer import export_reconstruction
 from mast3r_sfm_dpp.sfm.filter import Edge, FilteredGraph, filter_graph
 from mast3r_sfm_dpp.sfm.images import ImageFile, discover_images, validate_images
@@ -159,6 +161,8 @@ class ColmapRunConfig:
     """Also map the unfiltered database into ``OUT/unfiltered`` for comparison."""
     viewer: bool = True
     """Write viewer.html (needs plotly: pip install '.[viz]')."""
+    export_splat: bool = False
+    """Also write components/NNN/splat/ (photos undistorted by pycolmap, PINHOLE model, transforms.json)."""
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -229,6 +233,10 @@ def run_colmap(images: str | os.PathLike, out: str | os.PathLike, model: MASt3R,
     files, bad = validate_images(discover_images(images), on_error="skip", preprocess=cfg.scoring.preprocess)
     names = [f.name for f in files]
     database = layout.root / DATABASE
+    splat = None
+    if cfg.export_splat:
+        splat = SplatSource(Path(images), undistort=ModelUndistorter(layout.root, images))
+        check_splat_source(splat, names)
 
     if database.is_file():
         log.info("reusing %s (delete it to extract and match again)", database)
@@ -277,7 +285,8 @@ def run_colmap(images: str | os.PathLike, out: str | os.PathLike, model: MASt3R,
                               timings={"mapping": timings["mapping_unfiltered"]})
         summary["unfiltered"] = {"models": _model_summary(unfiltered), "mapping_seconds": timings["mapping_unfiltered"]}
 
-    export_reconstruction(recon, layout.root, graph.record, sparse_only=True, viewer=cfg.viewer, timings=timings)
+    export_reconstruction(recon, layout.root, graph.record, sparse_only=True, viewer=cfg.viewer, timings=timings,
+                          splat=splat)
     summary["timings"] = timings
     text = json.dumps(summary, indent=1).encode()
     atomic_write_bytes(layout.root / SUMMARY, lambda f: f.write(text))

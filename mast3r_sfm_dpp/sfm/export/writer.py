@@ -32,6 +32,7 @@ from mast3r_sfm_dpp.sfm.export.ply import (
     write_ply,
 )
 from mast3r_sfm_dpp.sfm.export.report import write_report
+from mast3r_sfm_dpp.sfm.export.splat import SplatSource, write_splat
 from mast3r_sfm_dpp.sfm.export.tsdf import fuse_tsdf, write_mesh
 from mast3r_sfm_dpp.sfm.export.viewer import write_viewer
 from mast3r_sfm_dpp.sfm.filter import SceneGraphRecord, write_scene_graph
@@ -44,12 +45,14 @@ log = logging.getLogger(__name__)
 def export_component(component: AlignedComponent, folder: ComponentLayout, index: int,
                      conf_threshold: float = DEFAULT_CONF_THRESHOLD, sparse_only: bool = False,
                      glb: bool = False, dense_stride: int = 1, clean_depth: bool = True,
-                     tsdf_voxel: float | None = None, depth_maps: bool = True) -> int | None:
+                     tsdf_voxel: float | None = None, depth_maps: bool = True,
+                     splat: SplatSource | None = None) -> int | None:
     """Write one component folder; returns the number of dense points written (``None`` if sparse only).
 
     Dense outputs (not with ``sparse_only``): ``points.ply`` after the clean-up across views
     (:mod:`~mast3r_sfm_dpp.sfm.export.depth_clean`, unless ``clean_depth`` is False), the per-image depth
-    maps (``depth_maps``) and, with ``tsdf_voxel``, the TSDF mesh.
+    maps (``depth_maps``) and, with ``tsdf_voxel``, the TSDF mesh. With ``splat``, also ``splat/``
+    (:mod:`~mast3r_sfm_dpp.sfm.export.splat`).
     """
     comment = f"mast3r_sfm_dpp component {index:03d}"
     write_cameras(folder.cameras_json, component.images)
@@ -79,21 +82,24 @@ def export_component(component: AlignedComponent, folder: ComponentLayout, index
     write_model(model, folder.sparse_text, binary=False)
     if glb:
         write_glb(folder.scene_glb, dense if dense is not None else sparse, component.images)
-    _remove_stale_files(folder, sparse_only, glb, mesh, depth_maps and not sparse_only)
+    if splat is not None:
+        write_splat(component, model, folder.splat, splat)
+    _remove_stale_files(folder, sparse_only, glb, mesh, depth_maps and not sparse_only, splat is not None)
     return None if dense is None else len(dense)
 
 
 def _remove_stale_files(folder: ComponentLayout, sparse_only: bool, glb: bool, mesh: bool = False,
-                        depth_maps: bool = False) -> None:
+                        depth_maps: bool = False, splat: bool = False) -> None:
     stale = (([folder.points_ply] if sparse_only else []) + ([] if glb else [folder.scene_glb])
              + ([] if mesh else [folder.mesh_ply, folder.mesh_glb]))
     for path in stale:
         if path.is_file():
             path.unlink()
             log.info("removed %s (left by an earlier export)", path)
-    if not depth_maps and folder.depth_dir.is_dir():
-        shutil.rmtree(folder.depth_dir)
-        log.info("removed %s (left by an earlier export)", folder.depth_dir)
+    for keep, path in ((depth_maps, folder.depth_dir), (splat, folder.splat)):
+        if not keep and path.is_dir():
+            shutil.rmtree(path)
+            log.info("removed %s (left by an earlier export)", path)
 
 
 def _remove_stale_components(layout: OutputLayout, count: int) -> None:
@@ -107,7 +113,8 @@ def export_reconstruction(recon: Reconstruction, out: Path, scene_graph_record: 
                           conf_threshold: float = DEFAULT_CONF_THRESHOLD, sparse_only: bool = False,
                           glb: bool = False, viewer: bool = True, dense_stride: int = 1,
                           timings: dict[str, float] | None = None, clean_depth: bool = True,
-                          tsdf_voxel: float | None = None, depth_maps: bool = True) -> dict:
+                          tsdf_voxel: float | None = None, depth_maps: bool = True,
+                          splat: SplatSource | None = None) -> dict:
     """Write all outputs of ``recon`` into ``out`` (see the module docstring); returns the report.
 
     ``conf_threshold``: dense points are kept iff confidence > it (default 1.5, the MASt3R demo's);
@@ -116,7 +123,8 @@ def export_reconstruction(recon: Reconstruction, out: Path, scene_graph_record: 
     ``timings``: stage -> seconds, copied into the report; ``clean_depth``: drop the dense points that
     another view sees through (:mod:`~mast3r_sfm_dpp.sfm.export.depth_clean`); ``tsdf_voxel``: also
     ``mesh.ply`` / ``mesh.glb`` fused at this voxel size (world units of each component);
-    ``depth_maps``: also ``depth/NAME.npz`` and ``.png`` per image.
+    ``depth_maps``: also ``depth/NAME.npz`` and ``.png`` per image; ``splat``: where the photos are, to
+    write ``splat/`` per component (:mod:`~mast3r_sfm_dpp.sfm.export.splat`).
     """
     layout = OutputLayout(out)
     layout.root.mkdir(parents=True, exist_ok=True)
@@ -128,7 +136,7 @@ def export_reconstruction(recon: Reconstruction, out: Path, scene_graph_record: 
     dense_counts = []
     for k, comp in enumerate(tqdm(recon.components, desc="export", unit="component", leave=False)):
         dense_counts.append(export_component(comp, layout.component(k), k, conf_threshold, sparse_only, glb,
-                                             dense_stride, clean_depth, tsdf_voxel, depth_maps))
+                                             dense_stride, clean_depth, tsdf_voxel, depth_maps, splat))
     report = write_report(layout.root, recon, scene_graph_record, dense_counts, timings)
     if viewer and importlib.util.find_spec("plotly") is None:
         log.warning("viewer.html not written: plotly is missing (pip install 'mast3r_sfm_dpp[viz]')")
