@@ -20,7 +20,7 @@ from mast3r_sfm_dpp.sfm.export.splat import SplatSource, write_splat
 pycolmap = pytest.importorskip("pycolmap")
 
 W, H, F, K1 = 160, 120, 100.0, -0.25
-POINT = np.array([0.35, 0.25, 2.0])
+POINT = np.array([1.2, 0.9, 2.0])
 
 
 def distorted_model(root, photos):
