@@ -204,7 +204,8 @@ def reconstruct(images: str | os.PathLike, out: str | os.PathLike, config: RunCo
         return None
     timings = {"pairwise": time.perf_counter() - t0}
     return reconstruct_from_artefacts(pw.artefacts, image_metas(pw), out, cfg, names=[f.name for f in pw.images],
-                                      skipped=pw.skipped, timings=timings, aligner=aligner, image_folder=images)
+                                      skipped=pw.skipped, timings=timings, aligner=aligner, image_folder=images,
+                                      report_extra={"changes": pw.changes})
 
 
 def run_pairwise(images: str | os.PathLike, out: str | os.PathLike, config: RunConfig,
@@ -215,6 +216,7 @@ def run_pairwise(images: str | os.PathLike, out: str | os.PathLike, config: RunC
     """
     layout = OutputLayout(Path(out))
     prepare_output(layout)
+    previous = previous_manifest(layout.config)
     remove_stale_results(layout)
     RunManifest(config, images=str(Path(images).resolve())).write(layout.config)
     job = PairwiseJob(images=images, out=layout.root, weights=config.weights, graph=config.graph,
@@ -224,9 +226,11 @@ def run_pairwise(images: str | os.PathLike, out: str | os.PathLike, config: RunC
     pw = run_pairwise_job(job)
     if pw is None:
         return None
-    RunManifest(config, images=str(Path(images).resolve()), inputs=[(f.name, f.sha256) for f in pw.images],
-                pairs=[tuple(p) for p in pw.pairs], producer_id=config.pairwise.producer_id(pw.weights_id, config.preprocess),
-                skipped=dict(pw.skipped)).write(layout.config)
+    manifest = RunManifest(config, images=str(Path(images).resolve()), inputs=[(f.name, f.sha256) for f in pw.images],
+                           pairs=[tuple(p) for p in pw.pairs], skipped=dict(pw.skipped),
+                           producer_id=config.pairwise.producer_id(pw.weights_id, config.preprocess))
+    manifest.write(layout.config)
+    pw.changes = input_changes(previous, manifest)
     record_scene_graph(pw.artefacts, [f.name for f in pw.images], layout, config)
     return pw
 
@@ -235,13 +239,15 @@ def reconstruct_from_artefacts(artefacts: list[PairArtefact], images: dict[str, 
                                out: str | os.PathLike, config: RunConfig | None = None,
                                names: list[str] | None = None, skipped: dict[str, str] | None = None,
                                timings: dict[str, float] | None = None, aligner: Aligner | None = None,
-                               image_folder: str | os.PathLike | None = None) -> RunResult:
+                               image_folder: str | os.PathLike | None = None,
+                               report_extra: dict | None = None) -> RunResult:
     """Filtering, alignment and export from pair artefacts of any pairwise predictor.
 
     ``images``: per-image metadata (sizes, ``to_orig``, colours) by name, or None (derived from the
     artefacts); ``names``: every input image, so that images in no pair are reported; ``aligner``: the back end
     (:data:`Aligner`, default the MASt3R-SfM alignment; its ``undistort`` method, if any, undistorts the
-    photos of ``export_splat``); ``image_folder``: the photos (needed by ``config.export_splat``).
+    photos of ``export_splat``); ``image_folder``: the photos (needed by ``config.export_splat``);
+    ``report_extra``: more keys for ``report.json`` (e.g. ``changes``, :func:`input_changes`).
     """
     cfg = config or RunConfig()
     layout = OutputLayout(Path(out))
@@ -275,7 +281,7 @@ def reconstruct_from_artefacts(artefacts: list[PairArtefact], images: dict[str, 
     report = export_reconstruction(recon, layout.root, graph.record, conf_threshold=cfg.conf_threshold,
                                    sparse_only=cfg.sparse_only, glb=cfg.glb, viewer=cfg.viewer, timings=timings,
                                    clean_depth=cfg.clean_depth, tsdf_voxel=cfg.tsdf_voxel, depth_maps=cfg.depth_maps,
-                                   splat=splat)
+                                   splat=splat, report_extra=report_extra)
     log.info("done: %d component(s), %d unregistered image(s); outputs in %s", len(recon.components),
              len(recon.unregistered), layout.root)
     return RunResult(recon, graph, list(artefacts), layout, report, skipped, images,
@@ -301,6 +307,43 @@ def align_output(out: str | os.PathLike, config: RunConfig | None = None) -> Run
     return reconstruct_from_artefacts(artefacts, _metas_from_folder(manifest, cfg.preprocess), layout.root, cfg,
                                       names=[name for name, _ in manifest.inputs], skipped=manifest.skipped,
                                       image_folder=manifest.images)
+
+
+def previous_manifest(path: Path) -> RunManifest | None:
+    """The manifest an earlier run left at ``path``, or None (none there, unreadable, or unfinished)."""
+    if not Path(path).is_file():
+        return None
+    try:
+        manifest = RunManifest.read(path)
+    except UserError as exc:
+        log.info("previous run manifest not usable, all photos count as new: %s", exc)
+        return None
+    return manifest if manifest.producer_id else None
+
+
+def input_changes(previous: RunManifest | None, current: RunManifest) -> dict:
+    """What is new in ``current`` compared with ``previous`` (the last run into the same folder), logged.
+
+    Photos are compared by name and content hash (a photo replaced under its name is new), pairs by the
+    content of their two photos; ``new_pairs`` are the pairs whose artefacts the run had to compute unless an
+    older run left them.
+    """
+    names = [name for name, _ in current.inputs]
+    pairs = [(current.inputs[i], current.inputs[j]) for i, j in current.pairs]
+    if previous is None:
+        log.info("no previous run in this folder: %d photos, %d pairs", len(names), len(pairs))
+        return {"previous_run": False, "new_images": names, "removed_images": [],
+                "new_pairs": [[a[0], b[0]] for a, b in pairs]}
+    before = set(previous.inputs)
+    before_pairs = {frozenset((previous.inputs[i][1], previous.inputs[j][1])) for i, j in previous.pairs}
+    new_images = [name for name, sha in current.inputs if (name, sha) not in before]
+    now = set(current.inputs)
+    removed = sorted(name for name, sha in previous.inputs if (name, sha) not in now)
+    new_pairs = [[a[0], b[0]] for a, b in pairs if frozenset((a[1], b[1])) not in before_pairs]
+    log.info("compared with the previous run: %d new photo(s)%s, %d removed, %d new pair(s) of %d", len(new_images),
+             f" ({', '.join(new_images[:5])}{', ...' if len(new_images) > 5 else ''})" if new_images else "",
+             len(removed), len(new_pairs), len(pairs))
+    return {"previous_run": True, "new_images": new_images, "removed_images": removed, "new_pairs": new_pairs}
 
 
 def load_run_artefacts(manifest: RunManifest, store: ArtefactStore) -> list[PairArtefact]:

@@ -22,6 +22,7 @@ camera's down axis) with centres and viewing directions, and the histogram of pa
 from __future__ import annotations
 
 import json
+import logging
 import math
 from pathlib import Path
 
@@ -32,6 +33,8 @@ from mast3r_sfm_dpp.core.jsonsafe import json_safe
 from mast3r_sfm_dpp.core.types import Reconstruction
 from mast3r_sfm_dpp.sfm.filter import EdgeRecord, SceneGraphRecord
 from mast3r_sfm_dpp.sfm.layout import COMPONENTS, OutputLayout
+
+log = logging.getLogger(__name__)
 
 FORMAT = "mast3r_sfm_dpp/report"
 VERSION = 1
@@ -142,11 +145,33 @@ def _histogram(ax, report: dict) -> None:
     ax.legend(fontsize=8)
 
 
+def empty_output_warnings(recon: Reconstruction, dense_counts: list[int | None] | None = None) -> list[str]:
+    """One line per empty output (a ``points.ply`` without points, a component without sparse points)."""
+    warnings = []
+    for k, comp in enumerate(recon.components):
+        dense = None if dense_counts is None or k >= len(dense_counts) else dense_counts[k]
+        if dense == 0:
+            warnings.append(f"component {k:03d}: points.ply is empty (the confidence threshold and the dense "
+                            "clean-up removed every point; try --no-clean-depth or a lower --conf-threshold)")
+        if len(comp.sparse.xyz) == 0:
+            warnings.append(f"component {k:03d}: no sparse points (sparse.ply and the COLMAP model have none)")
+    return warnings
+
+
 def write_report(out: Path, recon: Reconstruction, record: SceneGraphRecord | None,
-                 dense_counts: list[int | None] | None = None, timings: dict[str, float] | None = None) -> dict:
-    """Write ``out/report.json`` and ``out/report.png`` atomically; returns the report."""
+                 dense_counts: list[int | None] | None = None, timings: dict[str, float] | None = None,
+                 extra: dict | None = None) -> dict:
+    """Write ``out/report.json`` and ``out/report.png`` atomically; returns the report.
+
+    ``extra``: more keys for the report. Empty outputs (:func:`empty_output_warnings`) are logged as warnings
+    and listed under ``warnings``.
+    """
     layout = OutputLayout(out)
     report = build_report(recon, record, dense_counts, timings)
+    report.update(extra or {})
+    report["warnings"] = list(report.get("warnings", [])) + empty_output_warnings(recon, dense_counts)
+    for line in report["warnings"]:
+        log.warning("%s", line)
     text = json.dumps(report, indent=1, allow_nan=False).encode()
     atomic_write_bytes(layout.report_json, lambda f: f.write(text))
     figure = report_figure(recon, report)

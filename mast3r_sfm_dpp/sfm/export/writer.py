@@ -114,7 +114,7 @@ def export_reconstruction(recon: Reconstruction, out: Path, scene_graph_record: 
                           glb: bool = False, viewer: bool = True, dense_stride: int = 1,
                           timings: dict[str, float] | None = None, clean_depth: bool = True,
                           tsdf_voxel: float | None = None, depth_maps: bool = True,
-                          splat: SplatSource | None = None) -> dict:
+                          splat: SplatSource | None = None, report_extra: dict | None = None) -> dict:
     """Write all outputs of ``recon`` into ``out`` (see the module docstring); returns the report.
 
     ``conf_threshold``: dense points are kept iff confidence > it (default 1.5, the MASt3R demo's);
@@ -124,7 +124,8 @@ def export_reconstruction(recon: Reconstruction, out: Path, scene_graph_record: 
     another view sees through (:mod:`~mast3r_sfm_dpp.sfm.export.depth_clean`); ``tsdf_voxel``: also
     ``mesh.ply`` / ``mesh.glb`` fused at this voxel size (world units of each component);
     ``depth_maps``: also ``depth/NAME.npz`` and ``.png`` per image; ``splat``: where the photos are, to
-    write ``splat/`` per component (:mod:`~mast3r_sfm_dpp.sfm.export.splat`).
+    write ``splat/`` per component (:mod:`~mast3r_sfm_dpp.sfm.export.splat`); ``report_extra``: more keys for
+    ``report.json``.
     """
     layout = OutputLayout(out)
     layout.root.mkdir(parents=True, exist_ok=True)
@@ -137,7 +138,7 @@ def export_reconstruction(recon: Reconstruction, out: Path, scene_graph_record: 
     for k, comp in enumerate(tqdm(recon.components, desc="export", unit="component", leave=False)):
         dense_counts.append(export_component(comp, layout.component(k), k, conf_threshold, sparse_only, glb,
                                              dense_stride, clean_depth, tsdf_voxel, depth_maps, splat))
-    report = write_report(layout.root, recon, scene_graph_record, dense_counts, timings)
+    report = write_report(layout.root, recon, scene_graph_record, dense_counts, timings, report_extra)
     if viewer and importlib.util.find_spec("plotly") is None:
         log.warning("viewer.html not written: plotly is missing (pip install 'mast3r_sfm_dpp[viz]')")
         viewer = False

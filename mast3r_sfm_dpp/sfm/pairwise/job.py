@@ -106,6 +106,8 @@ class PairwiseOutput:
     """The scene graph actually used ('pairs file' for an explicit list)."""
     rank_stats: list[PairwiseStats] = field(default_factory=list)
     """Under torchrun: what each rank did with its share (index = rank); empty in one process."""
+    changes: dict = field(default_factory=dict)
+    """Photos and pairs new since the previous run into the same folder (set by the pipeline)."""
 
 
 class PreparedImages(Sequence):
