@@ -125,7 +125,8 @@ def resolve_weights(name_or_path: str | os.PathLike, cache_dir: str | os.PathLik
             return target
         log.warning("%s has %d bytes, expected %d: downloading again", target, target.stat().st_size, spec.size)
     url = spec.effective_url()
-    hint = f"(set {spec.url_env} to use a mirror, or {CACHE_ENV} to use another cache folder)"
+    hint = (f"(or pass --weights FILE with a copy you already have; set {spec.url_env} to use a mirror, or "
+            f"{CACHE_ENV} to use another cache folder)")
     if not download:
         raise DownloadError(f"weights {key!r} are not in the cache: download {url} by hand and put it at "
                             f"{target} {hint}")

@@ -220,6 +220,7 @@ def test_offline_error_names_url_and_target(cache, monkeypatch):
         resolve_weights("dgpp")
     message = str(err.value)
     assert url in message and str(cache / FILENAME) in message and "refused" in message.lower()
+    assert "--weights FILE" in message  # the way out without the network, beside the cache path
     assert _files(cache) == []
 
 
@@ -288,4 +289,5 @@ def test_cli_download_path_list(serve, payload, tmp_path, monkeypatch, capsys):
 def test_cli_offline_is_a_clean_error(tmp_path, monkeypatch, capsys):
     monkeypatch.setenv("MAST3R_SFM_DPP_URL_MAST3R", f"http://127.0.0.1:{_closed_port()}/x.pth")
     assert cli.main(["weights", "download", "mast3r", "--cache-dir", str(tmp_path)]) == DownloadError.exit_code
-    assert str(tmp_path / KNOWN_WEIGHTS["mast3r"].filename) in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert str(tmp_path / KNOWN_WEIGHTS["mast3r"].filename) in err and "--weights FILE" in err

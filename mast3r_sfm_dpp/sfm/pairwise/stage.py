@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import hashlib
 import logging
+import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field, replace
 from typing import Literal, get_args
@@ -123,8 +124,8 @@ class PairwiseStats:
 
 
 def run_pairwise(images: Sequence[ImageFile], pairs: Sequence[tuple[int, int]], model: MASt3R,
-                 weights_id: str, store: ArtefactStore, config: PairwiseConfig = PairwiseConfig(),
-                 preprocess: PreprocessConfig = PreprocessConfig(), progress: bool = True,
+                 weights_id: str, store: ArtefactStore, config: PairwiseConfig | None = None,
+                 preprocess: PreprocessConfig | None = None, progress: bool = True,
                  inference: PairInference | None = None, prepared: Sequence[PreprocessedImage] | None = None
                  ) -> tuple[list[PairArtefact], PairwiseStats]:
     """Artefacts for ``pairs`` (indices into ``images``), computing only what the store lacks.
@@ -134,6 +135,7 @@ def run_pairwise(images: Sequence[ImageFile], pairs: Sequence[tuple[int, int]], 
 
     Returns the artefacts in the order of ``pairs`` (oriented as given) and run statistics.
     """
+    config, preprocess = config or PairwiseConfig(), preprocess or PreprocessConfig()
     hashes = [im.sha256 or file_sha256(im.path) for im in images]
     producer = config.producer_id(weights_id, preprocess)
     results: dict[int, PairArtefact] = {}
@@ -168,10 +170,19 @@ def run_pairwise(images: Sequence[ImageFile], pairs: Sequence[tuple[int, int]], 
         cache.forget_unneeded()  # e.g. retrieval encodings of images whose pairs are all on disk
         index = {pairs[k]: k for k in todo}
         wants = _geometry_rule(config, model.has_dg_heads)
+        log.info("pairwise: %d pair(s) to compute at %dx%d; a time estimate follows the first pair", len(todo),
+                 shape[1], shape[0])
+        to_encode = len({v for k in todo for v in pairs[k]} - set(runner.encodings))
         with tqdm(total=len(todo), desc="pairs", unit="pair", disable=not progress) as bar:
             for batch in batches:
+                started, encoded = time.perf_counter(), cache.encoded
                 cache.ensure(batch)
+                decoding = time.perf_counter()
                 for res in runner.iter_pairs(batch, geometry=wants):
+                    if stats.computed == 0:  # the first decoder call of this machine: time the rest
+                        per_encoding = (decoding - started) / max(cache.encoded - encoded, 1)
+                        per_pair = (time.perf_counter() - decoding) / min(config.batch_size, len(batch))
+                        log_time_estimate(per_pair, per_encoding, len(todo), to_encode)
                     k = index[(res.i, res.j)]
                     shapes = runner.encodings[res.i].shape, runner.encodings[res.j].shape
                     art = _artefact(res, shapes, images, hashes, producer, weights_id, preprocess, config)
@@ -184,6 +195,16 @@ def run_pairwise(images: Sequence[ImageFile], pairs: Sequence[tuple[int, int]], 
         stats.encoded, stats.recomputed = cache.encoded, cache.recomputed
         log.info("pairwise: %s", cache.summary())
     return [results[k] for k in range(len(pairs))], stats
+
+
+def log_time_estimate(per_pair_s: float, per_encoding_s: float, num_pairs: int, num_encodings: int) -> float:
+    """Log (and return) the expected seconds of the stage: ``num_pairs`` decoder passes and ``num_encodings``
+    image encodings at the rates measured on this machine's first batch (encodings recomputed when the
+    encoding budget is small come on top)."""
+    total = num_pairs * per_pair_s + num_encodings * per_encoding_s
+    log.info("pairwise: ~%.0f s for %d pairs (measured on the first batch: %.2f s per pair, %.2f s per image "
+             "encoding, %d encodings)", total, num_pairs, per_pair_s, per_encoding_s, num_encodings)
+    return total
 
 
 def stage_runner(model: MASt3R, config: PairwiseConfig, load: Callable[[int], PreprocessedImage],
