@@ -3,7 +3,7 @@
 Everything but ``config.json`` and ``artefacts/`` (which ``run`` writes itself): the scene graph
 record and ``pairs.txt``, per component ``points.ply`` (cleaned across views) and the depth maps
 ``depth/`` (unless ``sparse_only``), ``sparse.ply``, ``cameras.json``, the COLMAP model (binary in
-``sparse/``, text in ``sparse/text/``) and optionally ``scene.glb`` and the TSDF mesh, then
+``sparse/``, text in ``sparse/text/``) and optionally ``scene.glb``, the TSDF mesh and ``splat/``, then
 ``report.json`` / ``report.png`` and ``viewer.html`` (skipped with a warning when plotly is not
 installed). Each file is written atomically; component folders and files that a
 previous export left and this one does not rewrite are removed, so ``OUT`` always describes one
