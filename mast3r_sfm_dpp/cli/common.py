@@ -28,7 +28,8 @@ PAIRWISE_OPTIONS = [*WEIGHTS_OPTIONS, *GRAPH_OPTIONS, "on_bad_image", *PREPROCES
 FILTER_OPTIONS = [*TAU_OPTIONS, "filter_enabled", "min_matches"]
 ALIGN_OPTIONS = ["align.level", "align.init", "align.shared_intrinsics", "align.known_intrinsics", "align.niter1",
                  "align.niter2", "align.device", "align.num_threads"]
-EXPORT_OPTIONS = ["conf_threshold", "sparse_only", "glb", "viewer", "clean_depth", "tsdf_voxel", "depth_maps"]
+EXPORT_OPTIONS = ["conf_threshold", "sparse_only", "glb", "viewer", "clean_depth", "tsdf_voxel", "depth_maps",
+                  "export_splat"]
 
 
 def add_option_groups(p: argparse.ArgumentParser, groups: dict[str, Sequence[str]]) -> None:
@@ -77,6 +78,11 @@ def add_device_options(p: argparse.ArgumentParser) -> None:
 
 def add_preprocess_options(p: argparse.ArgumentParser) -> None:
     add_config_options(p, RunConfig, PREPROCESS_OPTIONS)
+
+
+def add_kept_pairs_option(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--kept-pairs", metavar="FILE", help="also write the kept pairs (score >= tau) as 'name1 name2' "
+                                                          "lines, the pairs format of hloc and COLMAP")
 
 
 def preprocess_from_args(args: argparse.Namespace) -> PreprocessConfig:

@@ -50,6 +50,7 @@ from mast3r_sfm_dpp.distributed import DEFAULT_TIMEOUT_S, rank_info
 from mast3r_sfm_dpp.sfm.align.component import align_scene
 from mast3r_sfm_dpp.sfm.align.config import AlignConfig
 from mast3r_sfm_dpp.sfm.align.inputs import ImageMeta
+from mast3r_sfm_dpp.sfm.export.splat import SplatSource, check_splat_source
 from mast3r_sfm_dpp.sfm.export.writer import (
     DEFAULT_CONF_THRESHOLD,
     export_reconstruction,
@@ -131,6 +132,10 @@ class RunConfig:
     size, in the component's world units; none = no mesh."""
     depth_maps: bool = True
     """Write per-image depth and confidence maps (depth/NAME.npz and a PNG preview) in each component folder."""
+    export_splat: bool = False
+    """Also write components/NNN/splat/ for Gaussian splatting and NeRF trainers (3DGS, gsplat, nerfstudio):
+    the photos (hard links, or undistorted copies), a PINHOLE COLMAP model in sparse/0 and nerfstudio's
+    transforms.json; needs the input photos."""
 
     def __post_init__(self) -> None:
         check_tau(self.tau)
@@ -204,6 +209,8 @@ class RunResult:
     """Input files that were not used, with the reason."""
     images: dict[str, ImageMeta] | None = None
     """Metadata of every valid input image (None when the caller gave none)."""
+    image_folder: Path | None = None
+    """The input folder (None when the caller gave none)."""
 
 
 def reconstruct(images: str | os.PathLike, out: str | os.PathLike, config: RunConfig | None = None,
@@ -224,7 +231,7 @@ def reconstruct(images: str | os.PathLike, out: str | os.PathLike, config: RunCo
         timings = {"pairwise": time.perf_counter() - t0}
         return reconstruct_from_artefacts(pw.artefacts, image_metas(pw), out, cfg,
                                           names=[f.name for f in pw.images], skipped=pw.skipped, timings=timings,
-                                          aligner=aligner)
+                                          aligner=aligner, image_folder=images, report_extra={"changes": pw.changes})
 
 
 def run_pairwise(images: str | os.PathLike, out: str | os.PathLike, config: RunConfig,
@@ -245,15 +252,18 @@ def run_pairwise(images: str | os.PathLike, out: str | os.PathLike, config: RunC
     if not _is_main_rank():  # rank 0 holds the folder and writes its results
         return run_pairwise_job(job)
     prepare_output(layout)
+    previous = previous_manifest(layout.config)
     with _staged(layout, "pairwise") as stage:
         pw = run_pairwise_job(job)
         _check_weights_id(weights, pw.weights_id, config.weights_id)  # a known name downloaded just now
         saved = replace(config, weights=weights, weights_id=pw.weights_id,  # paths that do not depend on the cwd
                         pairs_file=str(Path(config.pairs_file).resolve()) if config.pairs_file else None)
-        RunManifest(saved, images=str(images_root), inputs=[(f.name, f.sha256) for f in pw.images],
-                    pairs=[tuple(p) for p in pw.pairs],
-                    producer_id=config.pairwise.producer_id(pw.weights_id, config.preprocess),
-                    skipped=dict(pw.skipped)).write(stage.path(CONFIG))
+        manifest = RunManifest(saved, images=str(images_root), inputs=[(f.name, f.sha256) for f in pw.images],
+                               pairs=[tuple(p) for p in pw.pairs],
+                               producer_id=config.pairwise.producer_id(pw.weights_id, config.preprocess),
+                               skipped=dict(pw.skipped))
+        manifest.write(stage.path(CONFIG))
+        pw.changes = input_changes(previous, manifest)
         record_scene_graph(pw.artefacts, [f.name for f in pw.images], stage.root, saved)
     return pw
 
@@ -341,13 +351,17 @@ def _check_reconstruct_arguments(artefacts, images, out, config, names, aligner)
 def reconstruct_from_artefacts(artefacts: list[PairArtefact], images: dict[str, ImageMeta] | None,
                                out: str | os.PathLike, config: RunConfig | None = None,
                                names: list[str] | None = None, skipped: dict[str, str] | None = None,
-                               timings: dict[str, float] | None = None, aligner: Aligner | None = None) -> RunResult:
+                               timings: dict[str, float] | None = None, aligner: Aligner | None = None,
+                               image_folder: str | os.PathLike | None = None,
+                               report_extra: dict | None = None) -> RunResult:
     """Filtering, alignment and export from pair artefacts of any pairwise predictor.
 
     ``images``: per-image metadata (sizes, ``to_orig``, colours) by name, or None (derived from the
     artefacts); ``names``: every input image, so that images in no pair are reported; ``aligner``: the back end
-    (:data:`Aligner`, default the MASt3R-SfM alignment). Arguments of the wrong type are refused first
-    (``TypeError`` naming the argument), before anything in ``out`` is touched.
+    (:data:`Aligner`, default the MASt3R-SfM alignment; its ``undistort`` method, if any, undistorts the
+    photos of ``export_splat``); ``image_folder``: the photos (needed by ``config.export_splat``);
+    ``report_extra``: more keys for ``report.json`` (e.g. ``changes``, :func:`input_changes`). Arguments of the
+    wrong type are refused first (``TypeError`` naming the argument), before anything in ``out`` is touched.
     """
     _check_reconstruct_arguments(artefacts, images, out, config, names, aligner)
     cfg = _check_config(config or RunConfig())
@@ -355,27 +369,36 @@ def reconstruct_from_artefacts(artefacts: list[PairArtefact], images: dict[str, 
     prepare_output(layout)
     with _staged(layout, "align") as stage:
         report, recon, graph = _align_and_export(artefacts, images, layout, stage, cfg, names, skipped, timings,
-                                                 aligner)
+                                                 aligner, image_folder, report_extra)
     log.info("done: %d component(s), %d unregistered image(s); outputs in %s", len(recon.components),
              len(recon.unregistered), layout.root)
-    return RunResult(recon, graph, list(artefacts), layout, report, dict(skipped or {}), images)
+    return RunResult(recon, graph, list(artefacts), layout, report, dict(skipped or {}), images,
+                     None if image_folder is None else Path(image_folder))
 
 
 def _align_and_export(artefacts: list[PairArtefact], images: dict[str, ImageMeta] | None, layout: OutputLayout,
                       stage: StagedOutput, cfg: RunConfig, names: list[str] | None, skipped: dict[str, str] | None,
-                      timings: dict[str, float] | None, aligner: Aligner | None
+                      timings: dict[str, float] | None, aligner: Aligner | None,
+                      image_folder: str | os.PathLike | None, report_extra: dict | None
                       ) -> tuple[dict, Reconstruction, FilteredGraph]:
     timings = dict(timings or {})
     skipped = dict(skipped or {})
     graph = filter_graph(artefacts, cfg.tau, cfg.min_matches, cfg.filter_enabled, images=names)
     if not graph.components:
         _stop(stage.root, graph, _nothing_kept_message(graph, cfg))
+    if aligner is not None and hasattr(aligner, "writing_into"):
+        aligner = aligner.writing_into(stage.root)
+    splat = None
+    if cfg.export_splat:  # checked before the alignment
+        if image_folder is None:
+            raise UserError("--export-splat needs the input photos, and this run does not know their folder")
+        splat = SplatSource(Path(image_folder), exif=cfg.preprocess.use_exif,
+                            undistort=getattr(aligner, "undistort", None))
+        check_splat_source(splat, sorted({n for comp in graph.components for n in comp}))
     t0 = time.perf_counter()
     if aligner is None:
         recon = align_scene(artefacts, graph, images, config=cfg.align, cache=layout.align_cache)
     else:
-        if hasattr(aligner, "writing_into"):
-            aligner = aligner.writing_into(stage.root)
         recon = aligner(artefacts, graph, images, config=cfg.align)
     timings["align"] = time.perf_counter() - t0
     if not recon.components:
@@ -386,7 +409,8 @@ def _align_and_export(artefacts: list[PairArtefact], images: dict[str, ImageMeta
 
     report = export_reconstruction(recon, stage.root, graph.record, conf_threshold=cfg.conf_threshold,
                                    sparse_only=cfg.sparse_only, glb=cfg.glb, viewer=cfg.viewer, timings=timings,
-                                   clean_depth=cfg.clean_depth, tsdf_voxel=cfg.tsdf_voxel, depth_maps=cfg.depth_maps)
+                                   clean_depth=cfg.clean_depth, tsdf_voxel=cfg.tsdf_voxel, depth_maps=cfg.depth_maps,
+                                   splat=splat, report_extra=report_extra)
     return report, recon, graph
 
 
@@ -414,7 +438,45 @@ def align_output(out: str | os.PathLike, config: RunConfig | None = None) -> Run
                     manifest.skipped).write(stage.path(CONFIG))
         record_scene_graph(artefacts, [name for name, _ in manifest.inputs], stage.root, cfg)
         return reconstruct_from_artefacts(artefacts, metas, layout.root, cfg,
-                                          names=[name for name, _ in manifest.inputs], skipped=manifest.skipped)
+                                          names=[name for name, _ in manifest.inputs], skipped=manifest.skipped,
+                                          image_folder=manifest.images)
+
+
+def previous_manifest(path: Path) -> RunManifest | None:
+    """The manifest an earlier run left at ``path``, or None (none there, unreadable, or unfinished)."""
+    if not Path(path).is_file():
+        return None
+    try:
+        manifest = RunManifest.read(path)
+    except UserError as exc:
+        log.info("previous run manifest not usable, all photos count as new: %s", exc)
+        return None
+    return manifest if manifest.producer_id else None
+
+
+def input_changes(previous: RunManifest | None, current: RunManifest) -> dict:
+    """What is new in ``current`` compared with ``previous`` (the last run into the same folder), logged.
+
+    Photos are compared by name and content hash (a photo replaced under its name is new), pairs by the
+    content of their two photos; ``new_pairs`` are the pairs whose artefacts the run had to compute unless an
+    older run left them.
+    """
+    names = [name for name, _ in current.inputs]
+    pairs = [(current.inputs[i], current.inputs[j]) for i, j in current.pairs]
+    if previous is None:
+        log.info("no previous run in this folder: %d photos, %d pairs", len(names), len(pairs))
+        return {"previous_run": False, "new_images": names, "removed_images": [],
+                "new_pairs": [[a[0], b[0]] for a, b in pairs]}
+    before = set(previous.inputs)
+    before_pairs = {frozenset((previous.inputs[i][1], previous.inputs[j][1])) for i, j in previous.pairs}
+    new_images = [name for name, sha in current.inputs if (name, sha) not in before]
+    now = set(current.inputs)
+    removed = sorted(name for name, sha in previous.inputs if (name, sha) not in now)
+    new_pairs = [[a[0], b[0]] for a, b in pairs if frozenset((a[1], b[1])) not in before_pairs]
+    log.info("compared with the previous run: %d new photo(s)%s, %d removed, %d new pair(s) of %d", len(new_images),
+             f" ({', '.join(new_images[:5])}{', ...' if len(new_images) > 5 else ''})" if new_images else "",
+             len(removed), len(new_pairs), len(pairs))
+    return {"previous_run": True, "new_images": new_images, "removed_images": removed, "new_pairs": new_pairs}
 
 
 def load_run_artefacts(manifest: RunManifest, store: ArtefactStore) -> list[PairArtefact]:

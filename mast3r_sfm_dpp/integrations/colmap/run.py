@@ -77,6 +77,8 @@ from mast3r_sfm_dpp.integrations.colmap.stages import (
     build_database,
     map_database,
 )
+from mast3r_sfm_dpp.integrations.colmap.undistort import ModelUndistorter
+from mast3r_sfm_dpp.sfm.export.splat import SplatSource, check_splat_source
 from mast3r_sfm_dpp.sfm.export.writer import export_reconstruction
 from mast3r_sfm_dpp.sfm.filter import Edge, FilteredGraph, filter_graph
 from mast3r_sfm_dpp.sfm.images import ImageFile, discover_images, validate_images
@@ -173,6 +175,8 @@ class ColmapRunConfig:
     """Also map the unfiltered database into ``OUT/unfiltered`` for comparison."""
     viewer: bool = True
     """Write viewer.html (needs plotly: pip install '.[viz]')."""
+    export_splat: bool = False
+    """Also write components/NNN/splat/ (photos undistorted by pycolmap, PINHOLE model, transforms.json)."""
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -287,6 +291,10 @@ def _run_colmap(images: str | os.PathLike, layout: OutputLayout, stage, model: M
     names = [f.name for f in files]
     if cfg.colmap.matcher == "pairs":
         read_pairs_file(cfg.colmap.pairs_file, names)  # before anything else
+    splat = None
+    if cfg.export_splat:
+        splat = SplatSource(Path(images), undistort=ModelUndistorter(stage.root, images))
+        check_splat_source(splat, names)
     record = database_record(files, cfg.colmap, cfg.scoring, cfg.weights_id)
     if _reusable_database(layout.root, record):
         database = layout.root / DATABASE
@@ -345,7 +353,8 @@ def _run_colmap(images: str | os.PathLike, layout: OutputLayout, stage, model: M
                               timings={"mapping": timings["mapping_unfiltered"]})
         summary["unfiltered"] = _models_record(unfiltered, timings["mapping_unfiltered"])
 
-    export_reconstruction(recon, stage.root, graph.record, sparse_only=True, viewer=cfg.viewer, timings=timings)
+    export_reconstruction(recon, stage.root, graph.record, sparse_only=True, viewer=cfg.viewer, timings=timings,
+                          splat=splat)
     summary["timings"] = timings
     text = json.dumps(summary, indent=1).encode()
     atomic_write_bytes(stage.path(SUMMARY), lambda f: f.write(text))
