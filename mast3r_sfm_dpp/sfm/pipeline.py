@@ -50,7 +50,15 @@ from mast3r_sfm_dpp.sfm.filter import (
     pairwise_edges,
     write_scene_graph,
 )
+from mast3r_sfm_dpp.sfm.images import ImageFile, scan_folder
 from mast3r_sfm_dpp.sfm.layout import OutputLayout
+from mast3r_sfm_dpp.sfm.masks import (
+    MaskFile,
+    check_masks,
+    mask_artefacts,
+    mask_depth_confidence,
+    with_masks,
+)
 from mast3r_sfm_dpp.sfm.pairwise.artefact import ArtefactStore, PairArtefact, pair_key
 from mast3r_sfm_dpp.sfm.pairwise.job import (
     PairwiseJob,
@@ -114,6 +122,11 @@ class RunConfig:
     size, in the component's world units; none = no mesh."""
     depth_maps: bool = True
     """Write per-image depth and confidence maps (depth/NAME.npz and a PNG preview) in each component folder."""
+    masks: str | None = None
+    """Folder of per-image masks, COLMAP's convention: NAME.png for image NAME (e.g. 0001.jpg.png; 0001.png is
+    accepted too), black = ignore. Masked pixels give no matches, no influence on the poses, no dense points
+    and no mesh; the doppelganger scores are computed on the whole images. An image without a mask keeps every
+    pixel; none = no masks."""
 
     def __post_init__(self) -> None:
         check_tau(self.tau)
@@ -144,6 +157,8 @@ class RunManifest:
     """Producer id of the pair artefacts (weights, preprocessing, precision, matching)."""
     skipped: dict[str, str] = field(default_factory=dict)
     """Input files not used, with the reason."""
+    masks: dict[str, str] = field(default_factory=dict)
+    """Image name -> SHA-256 of its mask file (:attr:`RunConfig.masks`); empty without masks."""
 
     def write(self, path: Path) -> None:
         text = json.dumps({"version": MANIFEST_VERSION, **config_to_dict(self)}, indent=1, default=str)
@@ -196,7 +211,8 @@ def reconstruct(images: str | os.PathLike, out: str | os.PathLike, config: RunCo
     if pw is None:  # a torchrun rank other than 0: its share of the pairs is on disk, rank 0 goes on
         return None
     timings = {"pairwise": time.perf_counter() - t0}
-    return reconstruct_from_artefacts(pw.artefacts, image_metas(pw), out, cfg, names=[f.name for f in pw.images],
+    metas = image_metas(pw, run_masks(cfg, pw.images))
+    return reconstruct_from_artefacts(pw.artefacts, metas, out, cfg, names=[f.name for f in pw.images],
                                       skipped=pw.skipped, timings=timings, aligner=aligner)
 
 
@@ -207,6 +223,7 @@ def run_pairwise(images: str | os.PathLike, out: str | os.PathLike, config: RunC
     Returns ``None`` on torchrun ranks other than 0.
     """
     layout = OutputLayout(Path(out))
+    masks = run_masks(config, scan_folder(images).images)  # before anything is written
     prepare_output(layout)
     remove_stale_results(layout)
     RunManifest(config, images=str(Path(images).resolve())).write(layout.config)
@@ -218,8 +235,9 @@ def run_pairwise(images: str | os.PathLike, out: str | os.PathLike, config: RunC
     if pw is None:
         return None
     RunManifest(config, images=str(Path(images).resolve()), inputs=[(f.name, f.sha256) for f in pw.images],
-                pairs=[tuple(p) for p in pw.pairs], producer_id=config.pairwise.producer_id(pw.weights_id, config.preprocess),
-                skipped=dict(pw.skipped)).write(layout.config)
+                pairs=[tuple(p) for p in pw.pairs],
+                producer_id=config.pairwise.producer_id(pw.weights_id, config.preprocess),
+                skipped=dict(pw.skipped), masks=_mask_hashes(masks, pw.images)).write(layout.config)
     record_scene_graph(pw.artefacts, [f.name for f in pw.images], layout, config)
     return pw
 
@@ -241,6 +259,8 @@ def reconstruct_from_artefacts(artefacts: list[PairArtefact], images: dict[str, 
     remove_stale_results(layout, keep=(layout.scene_graph_json, layout.scene_graph_csv, layout.pairs))
     timings = dict(timings or {})
     skipped = dict(skipped or {})
+    given = artefacts
+    artefacts = mask_artefacts(artefacts, images)  # unchanged without masks
     graph = filter_graph(artefacts, cfg.tau, cfg.min_matches, cfg.filter_enabled, images=names)
     if not graph.components:
         _stop(layout, graph, _nothing_kept_message(graph, cfg))
@@ -253,6 +273,7 @@ def reconstruct_from_artefacts(artefacts: list[PairArtefact], images: dict[str, 
     if not recon.components:
         reasons = sorted(set(recon.unregistered.values()))
         _stop(layout, graph, "no component could be aligned: " + "; ".join(reasons[:3]))
+    mask_depth_confidence(recon, images)
     for name, why in skipped.items():
         recon.unregistered.setdefault(name, why)
 
@@ -261,7 +282,7 @@ def reconstruct_from_artefacts(artefacts: list[PairArtefact], images: dict[str, 
                                    clean_depth=cfg.clean_depth, tsdf_voxel=cfg.tsdf_voxel, depth_maps=cfg.depth_maps)
     log.info("done: %d component(s), %d unregistered image(s); outputs in %s", len(recon.components),
              len(recon.unregistered), layout.root)
-    return RunResult(recon, graph, list(artefacts), layout, report, skipped, images)
+    return RunResult(recon, graph, list(given), layout, report, skipped, images)
 
 
 def align_output(out: str | os.PathLike, config: RunConfig | None = None) -> RunResult:
@@ -276,11 +297,21 @@ def align_output(out: str | os.PathLike, config: RunConfig | None = None) -> Run
     if not manifest.producer_id:
         raise UserError(f"{layout.config}: the pairwise stage of this folder did not finish; rerun it first")
     cfg = config or manifest.config
+    folder = Path(manifest.images) if manifest.images else None
+    if cfg.masks is not None and (folder is None or not folder.is_dir()):
+        raise UserError(f"{layout.config}: masks need the input images (to bring them to network resolution), "
+                        f"but the input folder {folder} is gone")
+    inputs = [ImageFile(folder, name) for name, _ in manifest.inputs] if folder is not None else []
+    masks = run_masks(cfg, inputs)  # before anything is written
     artefacts = load_run_artefacts(manifest, ArtefactStore(layout.artefacts))
+    metas = _metas_from_folder(manifest, cfg.preprocess)
+    if masks and metas is None:
+        raise UserError(f"{folder}: the input images cannot be re-read, so the masks cannot be applied")
+    metas = with_masks(metas, masks) if metas is not None else None
     RunManifest(cfg, manifest.images, manifest.inputs, manifest.pairs, manifest.producer_id,
-                manifest.skipped).write(layout.config)
+                manifest.skipped, _mask_hashes(masks, inputs)).write(layout.config)
     record_scene_graph(artefacts, [name for name, _ in manifest.inputs], layout, cfg)
-    return reconstruct_from_artefacts(artefacts, _metas_from_folder(manifest, cfg.preprocess), layout.root, cfg,
+    return reconstruct_from_artefacts(artefacts, metas, layout.root, cfg,
                                       names=[name for name, _ in manifest.inputs], skipped=manifest.skipped)
 
 
@@ -309,14 +340,26 @@ def record_scene_graph(artefacts: list[PairArtefact], names: list[str], layout: 
     return graph
 
 
-def image_metas(pw: PairwiseOutput) -> dict[str, ImageMeta]:
-    """Network size, original-resolution mapping and colours of every image (for the alignment)."""
+def image_metas(pw: PairwiseOutput, masks: dict[str, MaskFile] | None = None) -> dict[str, ImageMeta]:
+    """Network size, original-resolution mapping, colours and masks of every image (for the alignment)."""
     metas = {}
     for f, im in zip(pw.images, pw.prepared):
         h, w = im.shape
         metas[f.name] = ImageMeta(name=f.name, size=(w, h), orig_size=tuple(im.orig_size), to_orig=im.to_orig,
                                   colors=im.rgb)
-    return metas
+    return with_masks(metas, masks or {})
+
+
+def run_masks(config: RunConfig, images: list[ImageFile]) -> dict[str, MaskFile]:
+    """The checked masks of ``images`` (:attr:`RunConfig.masks`; empty without)."""
+    if config.masks is None:
+        return {}
+    return check_masks(config.masks, images, config.preprocess)
+
+
+def _mask_hashes(masks: dict[str, MaskFile], images: list[ImageFile]) -> dict[str, str]:
+    """Name -> mask hash of the images used (for the manifest)."""
+    return {f.name: masks[f.name].sha256 for f in images if f.name in masks}
 
 
 def _metas_from_folder(manifest: RunManifest, preprocess: PreprocessConfig) -> dict[str, ImageMeta] | None:

@@ -5,7 +5,7 @@ Key (:func:`component_key`): a hash of the package version, the alignment config
 of the component (names, image hashes, network shapes, partner stride and the bytes of every geometry
 array, each pair taken in name order so that the order of the pairs does not matter; scores are not
 part of it: they do not enter the alignment) and the metadata of its images (sizes, original sizes,
-``to_orig``, known ``K``, colours). Anything that changes the result changes the key, so entries are
+``to_orig``, known ``K``, colours, mask). Anything that changes the result changes the key, so entries are
 never invalidated in place: a new key is a new file.
 
 File: ``<folder>/<key>.npz`` (no pickles), written atomically, holding the cameras, intrinsics, dense
@@ -75,6 +75,9 @@ def _meta_digest(meta: ImageMeta | None, name: str) -> str:
         h.update(json.dumps([list(meta.size), None if meta.orig_size is None else list(meta.orig_size)]).encode())
         for a in (meta.to_orig, meta.K, meta.colors):
             _update_array(h, None if a is None else np.asarray(a))
+        if meta.mask is not None:  # only when set: keys without masks are those of earlier releases
+            h.update(b"mask")
+            _update_array(h, np.asarray(meta.mask, bool))
     return h.hexdigest()
 
 

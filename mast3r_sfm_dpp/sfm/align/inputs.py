@@ -27,6 +27,9 @@ class ImageMeta:
     """(H, W, 3) uint8 network-resolution image, used to colour sparse points."""
     K: np.ndarray | None = None
     """(3, 3) known intrinsics at network resolution (used with ``AlignConfig.known_intrinsics``)."""
+    mask: np.ndarray | None = None
+    """(H, W) bool network-resolution mask, True = use the pixel (:mod:`mast3r_sfm_dpp.sfm.masks`); ``None``:
+    every pixel."""
 
 
 def metas_for(artefacts: Iterable[PairArtefact], metas: Mapping[str, ImageMeta] | None) -> dict[str, ImageMeta]:
