@@ -11,7 +11,9 @@ import logging
 
 from mast3r_sfm_dpp.cli.common import (
     FILTER_OPTIONS,
+    MASK_OPTIONS,
     PAIRWISE_OPTIONS,
+    VIDEO_OPTIONS,
     add_config_file_option,
     add_option_groups,
     run_config,
@@ -21,13 +23,14 @@ from mast3r_sfm_dpp.sfm.layout import OutputLayout
 from mast3r_sfm_dpp.sfm.pipeline import run_pairwise
 
 HELP = "scene graph + one network pass per pair: artefacts (scores, point maps, matches) and the scene-graph record"
-OPTIONS = {"pairwise stage": PAIRWISE_OPTIONS, "doppelganger filter (for the record)": FILTER_OPTIONS}
+OPTIONS = {"pairwise stage": PAIRWISE_OPTIONS, "doppelganger filter (for the record)": FILTER_OPTIONS,
+           "masks": MASK_OPTIONS, "video input": VIDEO_OPTIONS}
 
 log = logging.getLogger(__name__)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("images", help="folder of images")
+    p.add_argument("images", help="folder of images, or a video file (frames go to OUT/frames)")
     p.add_argument("--out", required=True,
                    help="output folder: artefacts/, scene_graph.json/.csv, pairs.txt (kept edges), config.json; "
                         "a rerun resumes")

@@ -8,7 +8,9 @@ from mast3r_sfm_dpp.cli.common import (
     ALIGN_OPTIONS,
     EXPORT_OPTIONS,
     FILTER_OPTIONS,
+    MASK_OPTIONS,
     PAIRWISE_OPTIONS,
+    VIDEO_OPTIONS,
     add_config_file_option,
     add_option_groups,
     run_config,
@@ -23,8 +25,8 @@ from mast3r_sfm_dpp.integrations.colmap.stages import set_colmap_verbosity
 from mast3r_sfm_dpp.sfm.pipeline import RunResult
 
 HELP = "reconstruct a folder of images with the doppelganger filter (keep a pair iff score >= tau)"
-OPTIONS = {"pairwise stage": PAIRWISE_OPTIONS, "doppelganger filter": FILTER_OPTIONS,
-           "alignment": ALIGN_OPTIONS, "export": EXPORT_OPTIONS}
+OPTIONS = {"video input": VIDEO_OPTIONS, "pairwise stage": PAIRWISE_OPTIONS, "doppelganger filter": FILTER_OPTIONS,
+           "masks": MASK_OPTIONS, "alignment": ALIGN_OPTIONS, "export": EXPORT_OPTIONS}
 COLMAP_OPTIONS = ["mapper", "database.two_view", "database.camera_model"]
 """Options of the COLMAP back end (:class:`ColmapBackendConfig` fields), prefixed ``--colmap-``."""
 
@@ -32,7 +34,8 @@ log = logging.getLogger(__name__)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("images", help="folder of images (jpg, png, ...); other files are skipped and listed")
+    p.add_argument("images", help="folder of images (jpg, png, ...; other files are skipped and listed), or a video "
+                                  "file (mp4, mov, ...: frames go to OUT/frames, see 'video input')")
     p.add_argument("--out", required=True, help="output folder; rerunning with the same folder resumes")
     add_config_file_option(p)
     add_option_groups(p, OPTIONS)

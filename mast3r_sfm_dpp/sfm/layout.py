@@ -19,6 +19,7 @@ Layout of ``OUT`` (written by ``run``; everything but ``config.json`` and ``arte
     OUT/components/000/depth/NAME.npz     per image: depth, confidence, kept mask (points.ply), K, cam2world
     OUT/components/000/depth/NAME.png     preview of the same: depth | confidence (dimmed where not kept)
     OUT/components/000/mesh.ply, mesh.glb optional (--tsdf VOXEL): TSDF-fused surface mesh, vertex colours
+    OUT/frames/                           video input: the frames used (named by index and time stamp)
     OUT/geo/geo_eval.json                 written by ``geo-eval`` when run on OUT (geotag inliers/outliers)
 
 Components are numbered from 000 by decreasing size; each has its own world frame (gauge) and
@@ -41,6 +42,7 @@ VIEWER = "viewer.html"
 ARTEFACTS = "artefacts"
 ALIGN_CACHE = "align_cache"
 COMPONENTS = "components"
+FRAMES = "frames"
 GEO_EVAL = "geo/geo_eval.json"
 
 POINTS_PLY = "points.ply"
@@ -167,6 +169,11 @@ class OutputLayout:
     def align_cache(self) -> Path:
         """Cached component alignments (:mod:`mast3r_sfm_dpp.sfm.align.cache`)."""
         return self.root / ALIGN_CACHE
+
+    @property
+    def frames(self) -> Path:
+        """The frames taken from a video input (:mod:`mast3r_sfm_dpp.sfm.video`)."""
+        return self.root / FRAMES
 
     @property
     def components_dir(self) -> Path:

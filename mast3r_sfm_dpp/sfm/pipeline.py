@@ -34,6 +34,7 @@ from mast3r_sfm_dpp.core.checks import (
 from mast3r_sfm_dpp.core.config import config_from_dict, config_to_dict
 from mast3r_sfm_dpp.core.errors import NothingToDo, UserError
 from mast3r_sfm_dpp.core.files import atomic_write_bytes
+from mast3r_sfm_dpp.core.outputs import check_output_folder
 from mast3r_sfm_dpp.core.types import Reconstruction
 from mast3r_sfm_dpp.distributed import DEFAULT_TIMEOUT_S
 from mast3r_sfm_dpp.sfm.align.component import align_scene
@@ -66,6 +67,15 @@ from mast3r_sfm_dpp.sfm.pairwise.job import (
     run_pairwise_job,
 )
 from mast3r_sfm_dpp.sfm.pairwise.stage import PairwiseConfig
+from mast3r_sfm_dpp.sfm.scene_graph.graphs import sequential_graph
+from mast3r_sfm_dpp.sfm.video import (
+    VIDEO_EXTENSIONS,
+    FrameSelection,
+    VideoConfig,
+    check_video,
+    extract_frames,
+    is_video,
+)
 
 log = logging.getLogger(__name__)
 
@@ -122,6 +132,8 @@ class RunConfig:
     size, in the component's world units; none = no mesh."""
     depth_maps: bool = True
     """Write per-image depth and confidence maps (depth/NAME.npz and a PNG preview) in each component folder."""
+    video: VideoConfig = field(default_factory=VideoConfig)
+    """Video input (a video file, or a folder of frames with ``frames``): sampling and frame checks."""
     masks: str | None = None
     """Folder of per-image masks, COLMAP's convention: NAME.png for image NAME (e.g. 0001.jpg.png; 0001.png is
     accepted too), black = ignore. Masked pixels give no matches, no influence on the poses, no dense points
@@ -129,6 +141,8 @@ class RunConfig:
     pixel; none = no masks."""
 
     def __post_init__(self) -> None:
+        if self.masks is not None:  # absolute: `align OUT` may run from another folder
+            self.masks = str(Path(self.masks).resolve())
         check_tau(self.tau)
         check_min_matches(self.min_matches)
         check_timeout_s(self.timeout_s)
@@ -159,6 +173,9 @@ class RunManifest:
     """Input files not used, with the reason."""
     masks: dict[str, str] = field(default_factory=dict)
     """Image name -> SHA-256 of its mask file (:attr:`RunConfig.masks`); empty without masks."""
+    video: dict = field(default_factory=dict)
+    """Video input: the source and every sampled frame, used or skipped and why
+    (:meth:`~mast3r_sfm_dpp.sfm.video.FrameSelection.to_dict`); empty for a folder of photos."""
 
     def write(self, path: Path) -> None:
         text = json.dumps({"version": MANIFEST_VERSION, **config_to_dict(self)}, indent=1, default=str)
@@ -212,8 +229,12 @@ def reconstruct(images: str | os.PathLike, out: str | os.PathLike, config: RunCo
         return None
     timings = {"pairwise": time.perf_counter() - t0}
     metas = image_metas(pw, run_masks(cfg, pw.images))
-    return reconstruct_from_artefacts(pw.artefacts, metas, out, cfg, names=[f.name for f in pw.images],
-                                      skipped=pw.skipped, timings=timings, aligner=aligner)
+    result = reconstruct_from_artefacts(pw.artefacts, metas, out, cfg, names=[f.name for f in pw.images],
+                                        skipped=pw.skipped, timings=timings, aligner=aligner)
+    video = RunManifest.read(result.out.config).video
+    if video:
+        add_to_report(result, {"video": video})
+    return result
 
 
 def run_pairwise(images: str | os.PathLike, out: str | os.PathLike, config: RunConfig,
@@ -223,11 +244,20 @@ def run_pairwise(images: str | os.PathLike, out: str | os.PathLike, config: RunC
     Returns ``None`` on torchrun ranks other than 0.
     """
     layout = OutputLayout(Path(out))
+    video = None
+    if is_video(images) or config.video.frames:
+        video = video_frames(images, layout, config, progress)
+        images = layout.frames
     masks = run_masks(config, scan_folder(images).images)  # before anything is written
     prepare_output(layout)
     remove_stale_results(layout)
-    RunManifest(config, images=str(Path(images).resolve())).write(layout.config)
-    job = PairwiseJob(images=images, out=layout.root, weights=config.weights, graph=config.graph,
+    record = {} if video is None else video.to_dict()
+    RunManifest(config, images=str(Path(images).resolve()), video=record).write(layout.config)
+    graph = config.graph
+    if video is not None and graph is None and config.pairs_file is None:
+        graph = sequential_graph(len(video.used))
+        log.info("video: sequential scene graph %s", graph)
+    job = PairwiseJob(images=images, out=layout.root, weights=config.weights, graph=graph,
                       pairs_file=config.pairs_file, preprocess=config.preprocess, pairwise=config.pairwise,
                       on_bad_image=config.on_bad_image, seed=config.seed, progress=progress,
                       timeout_s=config.timeout_s)
@@ -237,7 +267,7 @@ def run_pairwise(images: str | os.PathLike, out: str | os.PathLike, config: RunC
     RunManifest(config, images=str(Path(images).resolve()), inputs=[(f.name, f.sha256) for f in pw.images],
                 pairs=[tuple(p) for p in pw.pairs],
                 producer_id=config.pairwise.producer_id(pw.weights_id, config.preprocess),
-                skipped=dict(pw.skipped), masks=_mask_hashes(masks, pw.images)).write(layout.config)
+                skipped=dict(pw.skipped), masks=_mask_hashes(masks, pw.images), video=record).write(layout.config)
     record_scene_graph(pw.artefacts, [f.name for f in pw.images], layout, config)
     return pw
 
@@ -309,10 +339,34 @@ def align_output(out: str | os.PathLike, config: RunConfig | None = None) -> Run
         raise UserError(f"{folder}: the input images cannot be re-read, so the masks cannot be applied")
     metas = with_masks(metas, masks) if metas is not None else None
     RunManifest(cfg, manifest.images, manifest.inputs, manifest.pairs, manifest.producer_id,
-                manifest.skipped, _mask_hashes(masks, inputs)).write(layout.config)
+                manifest.skipped, _mask_hashes(masks, inputs), manifest.video).write(layout.config)
     record_scene_graph(artefacts, [name for name, _ in manifest.inputs], layout, cfg)
-    return reconstruct_from_artefacts(artefacts, metas, layout.root, cfg,
-                                      names=[name for name, _ in manifest.inputs], skipped=manifest.skipped)
+    result = reconstruct_from_artefacts(artefacts, metas, layout.root, cfg,
+                                        names=[name for name, _ in manifest.inputs], skipped=manifest.skipped)
+    if manifest.video:
+        add_to_report(result, {"video": manifest.video})
+    return result
+
+
+def video_frames(source: str | os.PathLike, layout: OutputLayout, config: RunConfig,
+                 progress: bool = True) -> FrameSelection:
+    """The frames of a video (or of a folder of frames) chosen into ``layout.frames``; the source is checked
+    before the output folder is touched."""
+    source = Path(source)
+    if is_video(source):
+        check_video(source)
+    elif not source.is_dir():
+        raise UserError(f"{source}: not a folder of frames nor a video file ({', '.join(VIDEO_EXTENSIONS)})")
+    check_output_folder(layout.frames, [source] if source.is_dir() else [])
+    prepare_output(layout)
+    return extract_frames(source, layout.frames, config.video, progress)
+
+
+def add_to_report(result: RunResult, extra: dict) -> None:
+    """Add keys to ``report.json`` (rewritten atomically) and to ``result.report``."""
+    result.report.update(extra)
+    text = json.dumps(result.report, indent=1, allow_nan=False).encode()
+    atomic_write_bytes(result.out.report_json, lambda f: f.write(text))
 
 
 def load_run_artefacts(manifest: RunManifest, store: ArtefactStore) -> list[PairArtefact]:

@@ -19,7 +19,6 @@ pair artefacts; both ``report.json`` get a ``backends`` section comparing them (
 """
 from __future__ import annotations
 
-import json
 import logging
 import os
 import tempfile
@@ -30,7 +29,6 @@ from typing import Literal
 import numpy as np
 
 from mast3r_sfm_dpp.core.errors import NothingToDo
-from mast3r_sfm_dpp.core.files import atomic_write_bytes
 from mast3r_sfm_dpp.core.types import AlignedComponent, Reconstruction, RegisteredImage
 from mast3r_sfm_dpp.integrations.colmap.compare import compare_backends, summary
 from mast3r_sfm_dpp.integrations.colmap.convert import models_to_reconstruction
@@ -47,11 +45,11 @@ from mast3r_sfm_dpp.integrations.colmap.stages import (
 from mast3r_sfm_dpp.sfm.align.config import AlignConfig
 from mast3r_sfm_dpp.sfm.align.inputs import ImageMeta, metas_for
 from mast3r_sfm_dpp.sfm.filter import FilteredGraph
-from mast3r_sfm_dpp.sfm.layout import OutputLayout
 from mast3r_sfm_dpp.sfm.pairwise.artefact import PairArtefact
 from mast3r_sfm_dpp.sfm.pipeline import (
     RunConfig,
     RunResult,
+    add_to_report,
     reconstruct,
     reconstruct_from_artefacts,
 )
@@ -190,7 +188,7 @@ def run_with_backend(images: str | os.PathLike, out: str | os.PathLike, config: 
     if backend == "colmap":
         result = reconstruct(images, out, config, progress, aligner=ColmapAligner(out, colmap))
         if result is not None:
-            _add_to_report(result, {"backend": _backend_record(colmap)})
+            add_to_report(result, {"backend": _backend_record(colmap)})
         return result
     ColmapAligner(Path(out) / BOTH_SUBFOLDER, colmap)  # pycolmap and the options checked before the network
     first = reconstruct(images, out, config, progress)
@@ -212,22 +210,15 @@ def compare_with_colmap(first: RunResult, out: str | os.PathLike, config: RunCon
                                             skipped=first.skipped_images, aligner=ColmapAligner(out, colmap))
     except NothingToDo as exc:  # the default back end's outputs stand; the report says why COLMAP has none
         log.warning("COLMAP back end: %s", exc)
-        _add_to_report(first, {"backends": {"mast3r": summary(first.reconstruction),
-                                            "colmap": {"registered": 0, "error": str(exc)}}})
+        add_to_report(first, {"backends": {"mast3r": summary(first.reconstruction),
+                                           "colmap": {"registered": 0, "error": str(exc)}}})
         return first
     comparison = compare_backends({"mast3r": first.reconstruction, "colmap": second.reconstruction})
     comparison["folders"] = {"mast3r": ".", "colmap": os.path.relpath(out, first.out.root)}
-    _add_to_report(first, {"backends": comparison})
-    _add_to_report(second, {"backend": _backend_record(colmap), "backends": comparison})
+    add_to_report(first, {"backends": comparison})
+    add_to_report(second, {"backend": _backend_record(colmap), "backends": comparison})
     return second
 
 
 def _backend_record(colmap: ColmapBackendConfig) -> dict:
     return {"name": "colmap", "database": DATABASE, "models": SPARSE, **asdict(colmap)}
-
-
-def _add_to_report(result: RunResult, extra: dict) -> None:
-    """Add keys to ``report.json`` (rewritten atomically) and to ``result.report``."""
-    result.report.update(extra)
-    text = json.dumps(result.report, indent=1, allow_nan=False).encode()
-    atomic_write_bytes(OutputLayout(result.out.root).report_json, lambda f: f.write(text))

@@ -58,6 +58,12 @@ def default_graph(n: int) -> str:
     return "complete" if n <= COMPLETE_MAX_IMAGES else "retrieval-20-10"
 
 
+def sequential_graph(n: int) -> str:
+    """The graph of a video's ``n`` frames: ``logwin-K-noncyclic`` with offsets 1, 2, 4, ... up to the length
+    of the sequence (a window of close frames plus log-spaced loop candidates, about ``n log2 n`` pairs)."""
+    return f"logwin-{max(1, (n - 1).bit_length())}-noncyclic"
+
+
 def make_pairs(n: int, graph: str, sim: np.ndarray | None = None, seed: int = 0) -> list[Pair]:
     """Pairs of ``n`` images for a graph string (:data:`SYNTAX`).
 

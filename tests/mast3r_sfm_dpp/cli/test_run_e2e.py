@@ -1,10 +1,8 @@
 """``run`` end to end on real photos (a subset of the cup set) with the tiny reference network.
 
-The tiny reference weights are random: 99 % of their predicted points lie *behind* the camera, which
-no alignment can use. The test therefore makes its own checkpoint from them, shifting only the bias of
-the last 3D-head convolution so that the (still random) point maps lie in front of the cameras; the
-classifier, descriptors and everything else are the reference weights. What is checked is the
-pipeline — every output exists, parses and is consistent — not the quality of a random network.
+The network is the tiny reference one with its points moved in front of the cameras (the ``checkpoint``
+fixture of ``conftest.py``). What is checked is the pipeline — every output exists, parses and is
+consistent — not the quality of a random network.
 """
 from __future__ import annotations
 
@@ -19,32 +17,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
 import trimesh
 
-from backbone.checkpoint import load_model, read_checkpoint, save_checkpoint
-from backbone.preprocess import load_image
 from mast3r_sfm_dpp.sfm.export.colmap_model import read_model
 
 REPO = Path(__file__).resolve().parents[3]
 SIZE = 224
 N_IMAGES = 4
-
-
-@pytest.fixture(scope="module")
-def checkpoint(tiny_checkpoint, reference, manifest, tmp_path_factory):
-    model = load_model(tiny_checkpoint)
-    im = load_image(reference / manifest["cases"][0]["p"], size=SIZE)
-    with torch.no_grad():
-        tok, pos = model.encode(im.img, torch.as_tensor(im.true_shape))
-        lists = model.decode(tok, pos, tok, pos)
-        for branch, head in ((1, model.downstream_head1), (2, model.downstream_head2)):
-            raw = model.head_3d_raw(branch, lists[branch - 1], im.shape)[0, :3].mean((1, 2))
-            head.dpt.head[4].bias[:3] += torch.tensor([0.0, 0.0, 1.5]) - raw  # points ~expm1(1.5) ahead
-    path = tmp_path_factory.mktemp("ckpt") / "tiny_in_front.pth"
-    save_checkpoint(path, model)
-    assert read_checkpoint(path)[1] == model.config
-    return path
 
 
 @pytest.fixture(scope="module")
@@ -82,7 +61,8 @@ def test_all_outputs_exist_and_parse(finished, photos):
     manifest = json.loads((finished / "config.json").read_text())
     config = manifest["config"]
     assert config["tau"] == 0.0 and config["preprocess"]["size"] == SIZE
-    assert [name for name, _ in manifest["inputs"]] == names and len(manifest["pairs"]) == N_IMAGES * (N_IMAGES - 1) // 2
+    assert [name for name, _ in manifest["inputs"]] == names
+    assert len(manifest["pairs"]) == N_IMAGES * (N_IMAGES - 1) // 2
     graph = json.loads((finished / "scene_graph.json").read_text())
     assert len(graph["edges"]) == N_IMAGES * (N_IMAGES - 1) // 2
     for e in graph["edges"]:
@@ -148,7 +128,8 @@ def test_align_reruns_the_later_stages_without_the_network(finished, tmp_path):
     (out / "config.json").write_text(json.dumps(manifest))
     scores = sorted(e["score"] for e in json.loads((finished / "scene_graph.json").read_text())["edges"])
     tau = (scores[0] + scores[1]) / 2  # drops exactly the lowest-scoring pair
-    proc = run([sys.executable, "-m", "mast3r_sfm_dpp", "-q", "align", str(out), "--tau", str(tau), "--level", "coarse"])
+    proc = run([sys.executable, "-m", "mast3r_sfm_dpp", "-q", "align", str(out), "--tau", str(tau),
+                "--level", "coarse"])
     assert proc.returncode in (0, 3), proc.stderr
     edges = json.loads((out / "scene_graph.json").read_text())["edges"]
     assert [e["score"] >= tau for e in edges] == [e["kept"] or e["reason"].startswith("too few") for e in edges]
