@@ -3,16 +3,12 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import numpy as np
 import pytest
 from PIL import Image
-from scipy.ndimage import gaussian_filter
 
 from mast3r_sfm_dpp.core.errors import UserError
 from mast3r_sfm_dpp.sfm.scene_graph.graphs import make_pairs, sequential_graph
 from mast3r_sfm_dpp.sfm.video import VideoConfig, extract_frames, frame_name
-
-av = pytest.importorskip("av", reason="video input needs PyAV (pip install '.[video]')")
 
 FPS = 10
 N_FRAMES = 24
@@ -21,34 +17,10 @@ DUPLICATES = (9, 17)
 """Frame k in DUPLICATES repeats frame k - 1."""
 
 
-def write_video(path: Path, size=(160, 120), n=N_FRAMES, blurred=BLURRED, duplicates=DUPLICATES) -> Path:
-    """A textured pattern moving 6 px per frame; ``blurred`` frames strongly blurred, ``duplicates`` repeated
-    (lossless H.264, so a repeated frame decodes identical)."""
-    rng = np.random.default_rng(1)
-    w, h = size
-    texture = gaussian_filter(rng.random((h, w + 6 * n)), 1.5)
-    texture = (255 * (texture - texture.min()) / np.ptp(texture)).astype(np.uint8)
-    with av.open(str(path), "w") as container:
-        stream = container.add_stream("libx264", rate=FPS, options={"qp": "0"})
-        stream.width, stream.height, stream.pix_fmt = w, h, "yuv444p"
-        shift = 0
-        for k in range(n):
-            if k not in duplicates:
-                shift = 6 * k
-            grey = texture[:, shift:shift + w]
-            if k in blurred:
-                grey = gaussian_filter(grey.astype(float), 4).astype(np.uint8)
-            rgb = np.repeat(grey[..., None], 3, -1)
-            for packet in stream.encode(av.VideoFrame.from_ndarray(rgb, format="rgb24")):
-                container.mux(packet)
-        for packet in stream.encode():
-            container.mux(packet)
-    return path
-
-
 @pytest.fixture(scope="module")
-def video(tmp_path_factory) -> Path:
-    return write_video(tmp_path_factory.mktemp("video") / "walk.mp4")
+def video(tmp_path_factory, write_video) -> Path:
+    return write_video(tmp_path_factory.mktemp("video") / "walk.mp4", n=N_FRAMES, blurred=BLURRED,
+                       duplicates=DUPLICATES, fps=FPS)
 
 
 def test_blurred_and_duplicated_frames_are_skipped_with_their_reason(video, tmp_path):
