@@ -179,11 +179,13 @@ def mask_artefact(art: PairArtefact, keep_i: np.ndarray | None, keep_j: np.ndarr
     return replace(art, geometry=g)
 
 
-def mask_artefacts(artefacts: Sequence[PairArtefact], metas: Mapping[str, ImageMeta] | None) -> list[PairArtefact]:
-    """Every artefact through :func:`mask_artefact` with the masks of ``metas`` (unchanged without masks)."""
+def mask_artefacts(artefacts: Sequence[PairArtefact],
+                   metas: Mapping[str, ImageMeta] | None) -> Sequence[PairArtefact]:
+    """Every artefact through :func:`mask_artefact` with the masks of ``metas`` (a list); ``artefacts`` itself
+    when no image has a mask."""
     masks = {name: m.mask for name, m in (metas or {}).items() if m.mask is not None}
     if not masks:
-        return list(artefacts)
+        return artefacts
     out, before, after = [], 0, 0
     for art in artefacts:
         masked = mask_artefact(art, masks.get(art.image_i), masks.get(art.image_j))

@@ -248,7 +248,7 @@ def run_pairwise(images: str | os.PathLike, out: str | os.PathLike, config: RunC
     if is_video(images) or config.video.frames:
         video = video_frames(images, layout, config, progress)
         images = layout.frames
-    masks = run_masks(config, scan_folder(images).images)  # before anything is written
+    masks = run_masks(config, scan_folder(images).images) if config.masks else {}  # before anything is written
     prepare_output(layout)
     remove_stale_results(layout)
     record = {} if video is None else video.to_dict()

@@ -10,6 +10,7 @@ from PIL import Image
 from backbone.preprocess import PreprocessConfig
 from mast3r_sfm_dpp.core.errors import UserError
 from mast3r_sfm_dpp.core.types import AlignedComponent, Reconstruction, RegisteredImage, SparsePoints
+from mast3r_sfm_dpp.sfm.align.cache import component_key
 from mast3r_sfm_dpp.sfm.align.component import align_component
 from mast3r_sfm_dpp.sfm.align.config import AlignConfig
 from mast3r_sfm_dpp.sfm.align.inputs import ImageMeta
@@ -109,6 +110,21 @@ def test_masked_pixels_have_no_dense_confidence():
                             edges=[], stats={})
     mask_depth_confidence(Reconstruction([comp], {}), {"a": ImageMeta("a", (5, 4), mask=keep)})
     assert np.array_equal(im.depth_conf, np.where(keep, 3.0, 0.0))
+
+
+def test_masks_enter_the_alignment_cache_key():
+    scene = make_scene(SyntheticConfig(n_images=3, width=128, height=96))
+    cfg = AlignConfig()
+
+    def key(rows: int) -> str:
+        keep = np.ones((96, 128), bool)
+        keep[:rows] = False
+        metas = {n: replace(m, mask=keep) for n, m in scene.images.items()}
+        return component_key(mask_artefacts(scene.artefacts, metas), metas, cfg)
+
+    plain = component_key(scene.artefacts, scene.images, cfg)
+    assert key(0) != plain  # an all-keep mask changes no pair, but is recorded
+    assert len({plain, key(0), key(10), key(20)}) == 4 and key(10) == key(10)
 
 
 @pytest.mark.slow
