@@ -67,7 +67,7 @@ from mast3r_sfm_dpp.sfm.pairwise.job import (
     run_pairwise_job,
 )
 from mast3r_sfm_dpp.sfm.pairwise.stage import PairwiseConfig
-from mast3r_sfm_dpp.sfm.scene_graph.graphs import sequential_graph
+from mast3r_sfm_dpp.sfm.scene_graph.graphs import parse_graph, sequential_graph
 from mast3r_sfm_dpp.sfm.video import (
     VIDEO_EXTENSIONS,
     FrameSelection,
@@ -358,6 +358,8 @@ def video_frames(source: str | os.PathLike, layout: OutputLayout, config: RunCon
     elif not source.is_dir():
         raise UserError(f"{source}: not a folder of frames nor a video file ({', '.join(VIDEO_EXTENSIONS)})")
     check_output_folder(layout.frames, [source] if source.is_dir() else [])
+    if config.graph is not None and config.pairs_file is None:
+        parse_graph(config.graph)  # a bad string fails before the frames are decoded
     prepare_output(layout)
     return extract_frames(source, layout.frames, config.video, progress)
 
