@@ -100,7 +100,7 @@ class FrameSelection:
     """Where the chosen frames are (``OUT/frames``)."""
     config: dict
     decoded: int
-    """Frames decoded (video) or found (folder)."""
+    """Frames of the video up to the last one sampled, or images in the folder of frames."""
     frames: list[FrameRecord] = field(default_factory=list)
     """Every sampled frame, used or skipped."""
 
@@ -221,6 +221,24 @@ def _write_if_changed(path: Path, data: bytes) -> bool:
     return True
 
 
+def _video_frames(path: Path, config: VideoConfig) -> Iterator[tuple[int, float, str, Image.Image]]:
+    """``(index, time, file name, image)`` of the sampled frames of a video."""
+    for index, t, rgb in sampled_frames(path, config):
+        yield index, round(t, 3), frame_name(index, t), rgb
+
+
+def _folder_frames(folder: Path, config: VideoConfig) -> Iterator[tuple[int, None, str, Image.Image]]:
+    """``(position, None, file name, image)`` of every ``every``-th image of a folder of frames, in name order."""
+    for k, f in enumerate(scan_folder(folder).images):
+        if k % (config.every or 1) == 0:
+            try:
+                with Image.open(f.path) as im:
+                    rgb = im.convert("RGB")
+            except (OSError, SyntaxError, ValueError, Image.DecompressionBombError) as exc:
+                raise UserError(f"{f.path}: cannot read frame ({exc})") from None
+            yield k, None, f.name, rgb
+
+
 def extract_frames(source: str | os.PathLike, folder: str | os.PathLike, config: VideoConfig,
                    progress: bool = True) -> FrameSelection:
     """Sample, check and write the frames of ``source`` (a video, or a folder of frames with
@@ -231,31 +249,19 @@ def extract_frames(source: str | os.PathLike, folder: str | os.PathLike, config:
     """
     source, folder = Path(source), Path(folder)
     from_folder = source.is_dir()
-    records, thumbs = [], []
-    if from_folder:
-        files = scan_folder(source).images
-        decoded = len(files)
-        step = config.every or 1
-        items = ((k, None, f) for k, f in enumerate(files) if k % step == 0)
-    else:
+    if not from_folder:
         check_video(source)
-        decoded = 0
-        items = None
-    bar = tqdm(desc="frames", unit="frame", disable=not progress)
+    records, thumbs = [], []
+    decoded = 0
+    with tqdm(desc="frames", unit="frame", disable=not progress) as bar:
+        for index, t, name, rgb in (_folder_frames(source, config) if from_folder
+                                    else _video_frames(source, config)):
+            records.append(FrameRecord(index, t, name, sharpness(rgb)))
+            thumbs.append(thumbnail(rgb))
+            decoded = max(decoded, index + 1)
+            bar.update()
     if from_folder:
-        for k, _, f in items:
-            with Image.open(f.path) as im:
-                rgb = im.convert("RGB")
-            records.append(FrameRecord(k, None, f.name, sharpness(rgb)))
-            thumbs.append(thumbnail(rgb))
-            bar.update()
-    else:
-        for index, t, rgb in sampled_frames(source, config):
-            records.append(FrameRecord(index, round(t, 3), frame_name(index, t), sharpness(rgb)))
-            thumbs.append(thumbnail(rgb))
-            decoded = index + 1
-            bar.update()
-    bar.close()
+        decoded = len(scan_folder(source).images)
     select_frames(records, thumbs, config)
     for r in records:
         if not r.used:
