@@ -110,7 +110,7 @@ def check_masks(folder: str | os.PathLike, images: Sequence[ImageFile],
             continue
         try:
             size = _oriented_size(im.path, exif)
-        except (OSError, SyntaxError, ValueError):
+        except (OSError, SyntaxError, ValueError, Image.DecompressionBombError):
             continue  # an unreadable image is skipped (and reported) by the image checks
         read_mask(path, size)
         found[im.name] = MaskFile(im.name, path, file_sha256(path))
