@@ -21,6 +21,7 @@ Layout of ``OUT`` (written by ``run``; everything but ``config.json`` and ``arte
     OUT/components/000/mesh.ply, mesh.glb optional (--tsdf VOXEL): TSDF-fused surface mesh, vertex colours
     OUT/components/000/splat/             optional (--export-splat): images/, sparse/0 (PINHOLE), transforms.json
                                           for 3DGS, gsplat and nerfstudio (:mod:`mast3r_sfm_dpp.sfm.export.splat`)
+    OUT/frames/                           video input: the frames used (named by index and time stamp)
     OUT/geo/geo_eval.json                 written by ``geo-eval`` when run on OUT (geotag inliers/outliers)
     OUT/.lock                             held by the command writing OUT (:mod:`mast3r_sfm_dpp.core.lock`)
     OUT/.staging/                         its new results until it succeeds (:mod:`mast3r_sfm_dpp.core.staging`)
@@ -44,6 +45,7 @@ VIEWER = "viewer.html"
 ARTEFACTS = "artefacts"
 ALIGN_CACHE = "align_cache"
 COMPONENTS = "components"
+FRAMES = "frames"
 GEO_EVAL = "geo/geo_eval.json"
 
 # files of the COLMAP commands (``colmap``, ``run --backend colmap|both``) in the same folder
@@ -195,6 +197,11 @@ class OutputLayout:
     def align_cache(self) -> Path:
         """Cached component alignments (:mod:`mast3r_sfm_dpp.sfm.align.cache`)."""
         return self.root / ALIGN_CACHE
+
+    @property
+    def frames(self) -> Path:
+        """The frames taken from a video input (:mod:`mast3r_sfm_dpp.sfm.video`)."""
+        return self.root / FRAMES
 
     @property
     def components_dir(self) -> Path:

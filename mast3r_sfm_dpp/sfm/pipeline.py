@@ -44,6 +44,7 @@ from mast3r_sfm_dpp.core.checks import (
 from mast3r_sfm_dpp.core.config import check_field_types, config_from_dict, config_to_dict
 from mast3r_sfm_dpp.core.errors import NothingToDo, UserError
 from mast3r_sfm_dpp.core.files import atomic_write_bytes
+from mast3r_sfm_dpp.core.outputs import check_output_folder
 from mast3r_sfm_dpp.core.staging import StagedOutput, staged_output
 from mast3r_sfm_dpp.core.types import Reconstruction
 from mast3r_sfm_dpp.distributed import DEFAULT_TIMEOUT_S, rank_info
@@ -62,7 +63,15 @@ from mast3r_sfm_dpp.sfm.filter import (
     pairwise_edges,
     write_scene_graph,
 )
+from mast3r_sfm_dpp.sfm.images import ImageFile, scan_folder
 from mast3r_sfm_dpp.sfm.layout import CONFIG, RESULTS, OutputLayout
+from mast3r_sfm_dpp.sfm.masks import (
+    MaskFile,
+    check_masks,
+    mask_artefacts,
+    mask_depth_confidence,
+    with_masks,
+)
 from mast3r_sfm_dpp.sfm.pairwise.artefact import ArtefactStore, PairArtefact, pair_key
 from mast3r_sfm_dpp.sfm.pairwise.job import (
     PairwiseJob,
@@ -70,7 +79,15 @@ from mast3r_sfm_dpp.sfm.pairwise.job import (
     run_pairwise_job,
 )
 from mast3r_sfm_dpp.sfm.pairwise.stage import PairwiseConfig
-from mast3r_sfm_dpp.sfm.scene_graph.graphs import parse_graph
+from mast3r_sfm_dpp.sfm.scene_graph.graphs import parse_graph, sequential_graph
+from mast3r_sfm_dpp.sfm.video import (
+    VIDEO_EXTENSIONS,
+    FrameSelection,
+    VideoConfig,
+    check_video,
+    extract_frames,
+    is_video,
+)
 
 log = logging.getLogger(__name__)
 
@@ -136,8 +153,17 @@ class RunConfig:
     """Also write components/NNN/splat/ for Gaussian splatting and NeRF trainers (3DGS, gsplat, nerfstudio):
     the photos (hard links, or undistorted copies), a PINHOLE COLMAP model in sparse/0 and nerfstudio's
     transforms.json; needs the input photos."""
+    video: VideoConfig = field(default_factory=VideoConfig)
+    """Video input (a video file, or a folder of frames with ``frames``): sampling and frame checks."""
+    masks: str | None = None
+    """Folder of per-image masks, COLMAP's convention: NAME.png for image NAME (e.g. 0001.jpg.png; 0001.png is
+    accepted too), black = ignore. Masked pixels give no matches, no influence on the poses, no dense points
+    and no mesh; the doppelganger scores are computed on the whole images. An image without a mask keeps every
+    pixel; none = no masks."""
 
     def __post_init__(self) -> None:
+        if self.masks is not None:  # absolute: `align OUT` may run from another folder
+            self.masks = str(Path(self.masks).resolve())
         check_tau(self.tau)
         check_min_matches(self.min_matches)
         check_timeout_s(self.timeout_s)
@@ -172,6 +198,11 @@ class RunManifest:
     """Producer id of the pair artefacts (weights, preprocessing, precision, matching)."""
     skipped: dict[str, str] = field(default_factory=dict)
     """Input files not used, with the reason."""
+    masks: dict[str, str] = field(default_factory=dict)
+    """Image name -> SHA-256 of its mask file (:attr:`RunConfig.masks`); empty without masks."""
+    video: dict = field(default_factory=dict)
+    """Video input: the source and every sampled frame, used or skipped and why
+    (:meth:`~mast3r_sfm_dpp.sfm.video.FrameSelection.to_dict`); empty for a folder of photos."""
 
     def write(self, path: Path) -> None:
         text = json.dumps({"version": MANIFEST_VERSION, **config_to_dict(self)}, indent=1, default=str)
@@ -229,9 +260,11 @@ def reconstruct(images: str | os.PathLike, out: str | os.PathLike, config: RunCo
         t0 = time.perf_counter()
         pw = run_pairwise(images, out, cfg, progress)
         timings = {"pairwise": time.perf_counter() - t0}
-        return reconstruct_from_artefacts(pw.artefacts, image_metas(pw), out, cfg,
-                                          names=[f.name for f in pw.images], skipped=pw.skipped, timings=timings,
-                                          aligner=aligner, image_folder=images, report_extra={"changes": pw.changes})
+        metas = image_metas(pw, run_masks(cfg, pw.images))
+        extra = {"changes": pw.changes, **({"video": pw.video} if pw.video else {})}
+        return reconstruct_from_artefacts(pw.artefacts, metas, out, cfg, names=[f.name for f in pw.images],
+                                          skipped=pw.skipped, timings=timings, aligner=aligner,
+                                          image_folder=layout.frames if pw.video else images, report_extra=extra)
 
 
 def run_pairwise(images: str | os.PathLike, out: str | os.PathLike, config: RunConfig,
@@ -243,9 +276,18 @@ def run_pairwise(images: str | os.PathLike, out: str | os.PathLike, config: RunC
     """
     config = _check_config(config)
     layout = OutputLayout(Path(out))
+    video = None
+    if is_video(images) or config.video.frames:
+        video = video_frames(images, layout, config, progress)
+        images = layout.frames
+    masks = run_masks(config, scan_folder(images).images) if config.masks else {}  # before anything is written
     images_root = _check_images_folder(images)
     weights, _ = check_weights(config)
-    job = PairwiseJob(images=images, out=layout.root, weights=weights, graph=config.graph,
+    graph = config.graph
+    if video is not None and graph is None and config.pairs_file is None:
+        graph = sequential_graph(len(video.used))
+        log.info("video: sequential scene graph %s", graph)
+    job = PairwiseJob(images=images, out=layout.root, weights=weights, graph=graph,
                       pairs_file=config.pairs_file, preprocess=config.preprocess, pairwise=config.pairwise,
                       on_bad_image=config.on_bad_image, seed=config.seed, progress=progress,
                       timeout_s=config.timeout_s)
@@ -253,6 +295,7 @@ def run_pairwise(images: str | os.PathLike, out: str | os.PathLike, config: RunC
         return run_pairwise_job(job)
     prepare_output(layout)
     previous = previous_manifest(layout.config)
+    record = {} if video is None else video.to_dict()
     with _staged(layout, "pairwise") as stage:
         pw = run_pairwise_job(job)
         _check_weights_id(weights, pw.weights_id, config.weights_id)  # a known name downloaded just now
@@ -261,9 +304,10 @@ def run_pairwise(images: str | os.PathLike, out: str | os.PathLike, config: RunC
         manifest = RunManifest(saved, images=str(images_root), inputs=[(f.name, f.sha256) for f in pw.images],
                                pairs=[tuple(p) for p in pw.pairs],
                                producer_id=config.pairwise.producer_id(pw.weights_id, config.preprocess),
-                               skipped=dict(pw.skipped))
+                               skipped=dict(pw.skipped), masks=_mask_hashes(masks, pw.images), video=record)
         manifest.write(stage.path(CONFIG))
         pw.changes = input_changes(previous, manifest)
+        pw.video = record
         record_scene_graph(pw.artefacts, [f.name for f in pw.images], stage.root, saved)
     return pw
 
@@ -383,6 +427,7 @@ def _align_and_export(artefacts: list[PairArtefact], images: dict[str, ImageMeta
                       ) -> tuple[dict, Reconstruction, FilteredGraph]:
     timings = dict(timings or {})
     skipped = dict(skipped or {})
+    artefacts = mask_artefacts(artefacts, images)  # unchanged without masks
     graph = filter_graph(artefacts, cfg.tau, cfg.min_matches, cfg.filter_enabled, images=names)
     if not graph.components:
         _stop(stage.root, graph, _nothing_kept_message(graph, cfg))
@@ -404,6 +449,7 @@ def _align_and_export(artefacts: list[PairArtefact], images: dict[str, ImageMeta
     if not recon.components:
         reasons = sorted(set(recon.unregistered.values()))
         _stop(stage.root, graph, "no component could be aligned: " + "; ".join(reasons[:3]))
+    mask_depth_confidence(recon, images)
     for name, why in skipped.items():
         recon.unregistered.setdefault(name, why)
 
@@ -432,14 +478,24 @@ def align_output(out: str | os.PathLike, config: RunConfig | None = None) -> Run
         if not manifest.producer_id:
             raise UserError(f"{layout.config}: the pairwise stage of this folder did not finish; rerun it first")
         cfg = config or manifest.config
+        folder = Path(manifest.images) if manifest.images else None
+        if cfg.masks is not None and (folder is None or not folder.is_dir()):
+            raise UserError(f"{layout.config}: masks need the input images (to bring them to network resolution), "
+                            f"but the input folder {folder} is gone")
+        inputs = [ImageFile(folder, name) for name, _ in manifest.inputs] if folder is not None else []
+        masks = run_masks(cfg, inputs)  # before anything is written
         artefacts = load_run_artefacts(manifest, ArtefactStore(layout.artefacts))
         metas = _metas_from_folder(manifest, cfg.preprocess)
+        if masks and metas is None:
+            raise UserError(f"{folder}: the input images cannot be re-read, so the masks cannot be applied")
+        metas = with_masks(metas, masks) if metas is not None else None
         RunManifest(cfg, manifest.images, manifest.inputs, manifest.pairs, manifest.producer_id,
-                    manifest.skipped).write(stage.path(CONFIG))
+                    manifest.skipped, _mask_hashes(masks, inputs), manifest.video).write(stage.path(CONFIG))
         record_scene_graph(artefacts, [name for name, _ in manifest.inputs], stage.root, cfg)
         return reconstruct_from_artefacts(artefacts, metas, layout.root, cfg,
                                           names=[name for name, _ in manifest.inputs], skipped=manifest.skipped,
-                                          image_folder=manifest.images)
+                                          image_folder=manifest.images,
+                                          report_extra={"video": manifest.video} if manifest.video else None)
 
 
 def previous_manifest(path: Path) -> RunManifest | None:
@@ -479,6 +535,29 @@ def input_changes(previous: RunManifest | None, current: RunManifest) -> dict:
     return {"previous_run": True, "new_images": new_images, "removed_images": removed, "new_pairs": new_pairs}
 
 
+def video_frames(source: str | os.PathLike, layout: OutputLayout, config: RunConfig,
+                 progress: bool = True) -> FrameSelection:
+    """The frames of a video (or of a folder of frames) chosen into ``layout.frames``; the source is checked
+    before the output folder is touched."""
+    source = Path(source)
+    if is_video(source):
+        check_video(source)
+    elif not source.is_dir():
+        raise UserError(f"{source}: not a folder of frames nor a video file ({', '.join(VIDEO_EXTENSIONS)})")
+    check_output_folder(layout.frames, [source] if source.is_dir() else [])
+    if config.graph is not None and config.pairs_file is None:
+        parse_graph(config.graph)  # a bad string fails before the frames are decoded
+    prepare_output(layout)
+    return extract_frames(source, layout.frames, config.video, progress)
+
+
+def add_to_report(result: RunResult, extra: dict) -> None:
+    """Add keys to ``report.json`` (rewritten atomically) and to ``result.report``."""
+    result.report.update(extra)
+    text = json.dumps(result.report, indent=1, allow_nan=False).encode()
+    atomic_write_bytes(result.out.report_json, lambda f: f.write(text))
+
+
 def load_run_artefacts(manifest: RunManifest, store: ArtefactStore) -> list[PairArtefact]:
     """The artefacts of every pair of ``manifest``, named and oriented as the manifest says.
 
@@ -504,14 +583,26 @@ def record_scene_graph(artefacts: list[PairArtefact], names: list[str], folder: 
     return graph
 
 
-def image_metas(pw: PairwiseOutput) -> dict[str, ImageMeta]:
-    """Network size, original-resolution mapping and colours of every image (for the alignment)."""
+def image_metas(pw: PairwiseOutput, masks: dict[str, MaskFile] | None = None) -> dict[str, ImageMeta]:
+    """Network size, original-resolution mapping, colours and masks of every image (for the alignment)."""
     metas = {}
     for f, im in zip(pw.images, pw.prepared):
         h, w = im.shape
         metas[f.name] = ImageMeta(name=f.name, size=(w, h), orig_size=tuple(im.orig_size), to_orig=im.to_orig,
                                   colors=im.rgb)
-    return metas
+    return with_masks(metas, masks or {})
+
+
+def run_masks(config: RunConfig, images: list[ImageFile]) -> dict[str, MaskFile]:
+    """The checked masks of ``images`` (:attr:`RunConfig.masks`; empty without)."""
+    if config.masks is None:
+        return {}
+    return check_masks(config.masks, images, config.preprocess)
+
+
+def _mask_hashes(masks: dict[str, MaskFile], images: list[ImageFile]) -> dict[str, str]:
+    """Name -> mask hash of the images used (for the manifest)."""
+    return {f.name: masks[f.name].sha256 for f in images if f.name in masks}
 
 
 def _metas_from_folder(manifest: RunManifest, preprocess: PreprocessConfig) -> dict[str, ImageMeta] | None:

@@ -108,6 +108,8 @@ class PairwiseOutput:
     """Under torchrun: what each rank did with its share (index = rank); empty in one process."""
     changes: dict = field(default_factory=dict)
     """Photos and pairs new since the previous run into the same folder (set by the pipeline)."""
+    video: dict = field(default_factory=dict)
+    """The frames chosen from a video input, with the reasons for the skipped ones (set by the pipeline)."""
 
 
 class PreparedImages(Sequence):
