@@ -309,7 +309,8 @@ def _materialise(skeleton: MASt3R, config: ModelConfig, device: torch.device) ->
 
 
 # ---------------------------------------------------------------------- writing
-def save_checkpoint(path: str | os.PathLike, model: MASt3R, extra_args: dict[str, Any] | None = None, **others: Any) -> Path:
+def save_checkpoint(path: str | os.PathLike, model: MASt3R, extra_args: dict[str, Any] | None = None,
+                    **others: Any) -> Path:
     """Write ``model`` in the official layout, atomically; returns the path.
 
     The file holds ``model`` (the state dict), ``args`` (an :class:`argparse.Namespace` with

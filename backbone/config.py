@@ -77,7 +77,8 @@ class ModelConfig:
         for name in ("enc", "dec"):
             dim, heads = getattr(self, f"{name}_embed_dim"), getattr(self, f"{name}_num_heads")
             if dim % heads or (dim // heads) % 4:
-                raise ConfigError(f"{name}_embed_dim={dim} / {name}_num_heads={heads} must give a head size divisible by 4 (2D RoPE)")
+                raise ConfigError(f"{name}_embed_dim={dim} / {name}_num_heads={heads} "
+                                  "must give a head size divisible by 4 (2D RoPE)")
         if self.add_dg_pred_head and self.enc_embed_dim != 1024:
             raise ConfigError("the Doppelgangers++ heads require enc_embed_dim=1024")
         for mode in (self.depth_mode, self.conf_mode) + ((self.desc_conf_mode,) if self.desc_conf_mode else ()):

@@ -48,6 +48,6 @@ def quantized_copy(model: MASt3R, parts: tuple[str, ...] = QUANTIZED_PARTS) -> M
     spec = {name: quant.per_channel_dynamic_qconfig for name in parts if name in present}
     with warnings.catch_warnings():  # the eager quantisation API is deprecated in favour of torchao
         warnings.simplefilter("ignore")
-        quant.quantize_dynamic(clone.eval(), spec, dtype=torch.qint8, mapping={nn.Linear: torch.ao.nn.quantized.dynamic.Linear},
-                               inplace=True)
+        quant.quantize_dynamic(clone.eval(), spec, dtype=torch.qint8,
+                               mapping={nn.Linear: torch.ao.nn.quantized.dynamic.Linear}, inplace=True)
     return clone

@@ -9,7 +9,8 @@ Noise (per decoder pass, i.e. per ordered pair): a global scale ``exp(N(0, scale
 maps of the pass, a rigid error on the partner map ``X_ji`` (rotation ``N(0, rot_deg)`` about a random axis,
 translation ``N(0, trans_frac) x`` median depth), a multiplicative depth error (a unit-std bicubic
 upsampling of a 6 x 8 Gaussian grid times ``depth_smooth``, plus white noise) on both maps; confidences are
-``1 + exp(0.5 x`` a smooth field``)``, match confidences ``1 + exp(N(0, 0.5))``; matches are the stride-``s`` grids of each image projected into the other
+``1 + exp(0.5 x`` a smooth field``)``, match confidences ``1 + exp(N(0, 0.5))``; matches are the stride-``s`` grids
+of each image projected into the other
 (both directions), perturbed by Gaussian pixel noise and rounded, then a fraction is replaced by uniformly
 random pixels with the same confidence distribution. Pairs with fewer than ``min_matches`` overlapping grid
 points are not produced.

@@ -155,7 +155,8 @@ def test_checker_catches_an_upward_import_and_a_cycle():
              "mast3r_sfm_dpp.sfm.export.writer": {"mast3r_sfm_dpp.integrations.viewer.demo"},
              "mast3r_sfm_dpp.integrations.viewer.demo": {"mast3r_sfm_dpp.sfm.export.writer"}}
     assert upward_imports(graph) == ["backbone.model (0) -> mast3r_sfm_dpp.core.errors (1)",
-                                     "mast3r_sfm_dpp.sfm.export.writer (8) -> mast3r_sfm_dpp.integrations.viewer.demo (11)"]
+                                     "mast3r_sfm_dpp.sfm.export.writer (8) -> "
+                                     "mast3r_sfm_dpp.integrations.viewer.demo (11)"]
     assert import_cycles(graph) == [["mast3r_sfm_dpp.integrations.viewer.demo", "mast3r_sfm_dpp.sfm.export.writer"]]
 
 
@@ -165,7 +166,8 @@ def test_relative_imports_are_resolved(tmp_path):
     (pkg / "__init__.py").write_text("from .stage import x\n")
     (pkg / "stage.py").write_text("from ..align import y\nx = 1\n")
     (tmp_path / "mast3r_sfm_dpp" / "sfm" / "align.py").write_text("y = 2\n")
-    modules = {"mast3r_sfm_dpp.sfm.pairwise": pkg / "__init__.py", "mast3r_sfm_dpp.sfm.pairwise.stage": pkg / "stage.py",
+    modules = {"mast3r_sfm_dpp.sfm.pairwise": pkg / "__init__.py",
+               "mast3r_sfm_dpp.sfm.pairwise.stage": pkg / "stage.py",
                "mast3r_sfm_dpp.sfm.align": tmp_path / "mast3r_sfm_dpp" / "sfm" / "align.py"}
     graph = import_graph(modules)
     assert graph["mast3r_sfm_dpp.sfm.pairwise"] == {"mast3r_sfm_dpp.sfm.pairwise.stage"}

@@ -144,14 +144,17 @@ def alignment(device: torch.device, quick: bool) -> list[str]:
     for name, dev in (("cpu", "cpu"), (device.type, str(device))):
         if name in results:
             continue
-        t, comp = timed(lambda: align_component(scene.artefacts, scene.images, AlignConfig(device=dev, **iters)),
+        t, comp = timed(lambda dev=dev: align_component(scene.artefacts, scene.images,
+                                                        AlignConfig(device=dev, **iters)),
                         sync_of(torch.device(dev)))
         results[name] = (t, comp, scene.evaluate(comp))
     lines = [f"alignment on {name}: {t}, {len(comp.names)} images, "
              + ", ".join(f"{k} {v:.3g}" for k, v in sorted(m.items())) for name, (t, comp, m) in results.items()]
     if len(results) == 2:
         (_, a, _), (_, b, _) = results.values()
-        centre = lambda comp: np.stack([im.cam2world[:3, 3] for im in comp.images])
+        def centre(comp):
+            return np.stack([im.cam2world[:3, 3] for im in comp.images])
+
         lines.append(f"alignment {device.type} vs cpu: largest camera-centre difference "
                      f"{np.abs(centre(a) - centre(b)).max():.2e} (scene units)")
     return lines
@@ -236,9 +239,9 @@ def run_checks(device: torch.device, quick: bool, budget_s: float) -> None:
         return [f"pairwise stage {name}: {len(pairs) / t.wall:.2f} pairs/s ({t}), {matches} matches, {mem}"]
 
     for name, autocast in PRECISIONS.items():
-        section(f"score {name}", lambda: score_lines(name, autocast), deadline)
+        section(f"score {name}", lambda name=name, autocast=autocast: score_lines(name, autocast), deadline)
     for name, autocast in PRECISIONS.items():
-        section(f"pairwise {name}", lambda: pairwise_lines(name, autocast), deadline)
+        section(f"pairwise {name}", lambda name=name, autocast=autocast: pairwise_lines(name, autocast), deadline)
     section("bf16 deviation", lambda: ([deviation("benchmark pairs", scores["bf16"], scores["float32"])]
                                        if len(scores) == 2 else ["needs both score runs"])
             + (reference_deviation(device) or ["reference pair: ../shared/reference not found, skipped"]), deadline)

@@ -51,8 +51,12 @@ def synthetic_pair(height: int = 384, width: int = 512, dim: int = 24, seed: int
     desc2 = torch.nn.functional.grid_sample(big[None, :, :height, :width], grid, align_corners=False)[0]
     desc2 = desc2 + 0.2 * torch.randn(desc2.shape, generator=g)
     desc2[:, :, : width // 4] = smooth_field(height, width // 4, dim, g)  # a region image 1 does not see
-    norm = lambda d: torch.nn.functional.normalize(d.permute(1, 2, 0).contiguous(), dim=-1)
-    conf = lambda: 1 + torch.rand(height, width, generator=g) * 4
+    def norm(d):
+        return torch.nn.functional.normalize(d.permute(1, 2, 0).contiguous(), dim=-1)
+
+    def conf():
+        return 1 + torch.rand(height, width, generator=g) * 4
+
     return norm(desc1), norm(desc2), conf(), conf()
 
 
@@ -60,7 +64,9 @@ def naive_reciprocal_nn(desc1: torch.Tensor, desc2: torch.Tensor, subsample: int
                         rows: int = 512) -> tuple[torch.Tensor, torch.Tensor]:
     """Baseline: same algorithm, NN by full (rows x HW) similarity rows and ``torch.max``; no memo, no dedup."""
     f1, f2 = desc1.reshape(-1, desc1.shape[-1]), desc2.reshape(-1, desc2.shape[-1])
-    nn = lambda q, db: torch.cat([(q[i:i + rows] @ db.T).max(dim=1).indices for i in range(0, len(q), rows)])
+    def nn(q, db):
+        return torch.cat([(q[i:i + rows] @ db.T).max(dim=1).indices for i in range(0, len(q), rows)])
+
     cur = subsample_grid(desc1.shape[0], desc1.shape[1], subsample)
     partner = torch.full_like(cur, -1)
     active = torch.arange(cur.numel())

@@ -35,7 +35,8 @@ def main() -> None:
     rng = np.random.default_rng(0)
     n = args.points
     cloud = PointCloud(rng.normal(size=(n, 3)).astype(np.float32), rng.integers(0, 256, (n, 3), dtype=np.uint8),
-                       confidence=rng.uniform(1, 10, n).astype(np.float32), image_id=rng.integers(0, 50, n).astype(np.int32))
+                       confidence=rng.uniform(1, 10, n).astype(np.float32),
+                       image_id=rng.integers(0, 50, n).astype(np.int32))
 
     ours_s, ours_cpu, ours = timed(lambda: ply_bytes(cloud), args.repeats)
 
@@ -45,7 +46,8 @@ def main() -> None:
 
     tm_s, tm_cpu, tm = timed(with_trimesh, args.repeats)
     print(f"{n} points: ours {ours_s:.3f} s ({len(ours) / 1e6:.1f} MB, CPU share {ours_cpu:.2f}); "
-          f"trimesh {tm_s:.3f} s ({len(tm) / 1e6:.1f} MB, CPU share {tm_cpu:.2f}); trimesh / ours = {tm_s / ours_s:.1f}x")
+          f"trimesh {tm_s:.3f} s ({len(tm) / 1e6:.1f} MB, CPU share {tm_cpu:.2f}); "
+          f"trimesh / ours = {tm_s / ours_s:.1f}x")
     header = tm[:tm.index(b"end_header")].decode(errors="replace")
     print("trimesh file keeps confidence / image_id:", "confidence" in header, "/", "image_id" in header)
 

@@ -82,14 +82,14 @@ def naive_forward(model, images, pairs, match: bool) -> tuple[Timing, Timing, np
     forward, matching = Timing(0.0, 0.0, torch.get_num_threads()), Timing(0.0, 0.0, torch.get_num_threads())
     probs, matches = [], 0
     for i, j in pairs:
-        t, (logits, outs) = timed(lambda: _both_orders(model, images[i], images[j]))
+        t, (logits, outs) = timed(lambda i=i, j=j: _both_orders(model, images[i], images[j]))
         forward = forward + t
         probs.append(positive_probs(logits))
         if match:
             (f1, f2), (b1, b2) = outs  # pass i->j: views (i, j); pass j->i: views (j, i)
             passes = [PassDescriptors(f1["desc"][0], f2["desc"][0], f1["desc_conf"][0], f2["desc_conf"][0]),
                       PassDescriptors(b2["desc"][0], b1["desc"][0], b2["desc_conf"][0], b1["desc_conf"][0])]
-            t, (xy, _, _) = timed(lambda: match_pair_symmetric(passes))
+            t, (xy, _, _) = timed(lambda passes=passes: match_pair_symmetric(passes))
             matching, matches = matching + t, matches + len(xy)
     return forward, matching, np.stack(probs), matches
 
@@ -173,9 +173,9 @@ def attention_kernels(model, list1) -> None:
         for backend in (SDPBackend.FLASH_ATTENTION, SDPBackend.MATH):
             with sdpa_kernel(backend):
                 F.scaled_dot_product_attention(q, k, v)
-                t, _ = timed(lambda: F.scaled_dot_product_attention(q, k, v))
+                t, _ = timed(lambda q=q, k=k, v=v: F.scaled_dot_product_attention(q, k, v))
             cells.append(f"{backend.name.lower()} {t.wall:.3f} (share {t.share:.2f})")
-        t, _ = timed(lambda: F.scaled_dot_product_attention(q, k, v))
+        t, _ = timed(lambda q=q, k=k, v=v: F.scaled_dot_product_attention(q, k, v))
         print(f"  {name:32s} default {t.wall:.3f} (share {t.share:.2f}); " + "; ".join(cells))
     head = model.head3
     seq = head.token_sequence(list1)
@@ -290,9 +290,9 @@ def pairwise(model, files, images, pairs, t_base: Timing, skip_fast: bool) -> No
     for label, fast in (("pairwise stage, float32", False), ("pairwise stage, fast CPU mode", True))[:2 - skip_fast]:
         with tempfile.TemporaryDirectory() as tmp:
             config = PairwiseConfig(tau=TAU, geometry="all", fast_cpu=fast)
-            t, (arts, stats) = timed(lambda: run_pairwise(files, pairs, model, "random", ArtefactStore(Path(tmp)),
-                                                         config, PreprocessConfig(size=images[0].shape[1]),
-                                                         progress=False, prepared=images))
+            t, (arts, stats) = timed(lambda tmp=tmp, config=config: run_pairwise(
+                files, pairs, model, "random", ArtefactStore(Path(tmp)), config,
+                PreprocessConfig(size=images[0].shape[1]), progress=False, prepared=images))
         line(label, t, t_base, f"  ({stats.with_geometry} pairs with geometry, "
                                f"{sum(len(a.geometry['xy_i']) for a in arts)} matches)")
 

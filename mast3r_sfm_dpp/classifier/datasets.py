@@ -12,7 +12,8 @@ columns such as the published number of matches are ignored):
 * ``.npy`` -- the Doppelgangers ``pairs_metadata`` files (``train_pairs_flip.npy``,
   ``train_pairs_noflip.npy``, ``train_pairs_megadepth.npy``, ``test_pairs.npy``) and the VisymScenes
   train/test files (same row layout as far as documented; the released files could not be fetched
-  here, so this reader is tested on files written in that layout). The published files are NumPy *object* arrays, which NumPy can only read with
+  here, so this reader is tested on files written in that layout). The published files are NumPy *object*
+  arrays, which NumPy can only read with
   ``allow_pickle=True`` -- a full, code-executing unpickler. We do not do that: the pickle stream
   is read with an unpickler that only resolves the globals NumPy itself needs to rebuild an array
   (``_reconstruct``, ``ndarray``, ``dtype``, ``scalar``); anything else is refused before it is
@@ -148,7 +149,8 @@ def _rows_of(array: np.ndarray, path: Path) -> list[list]:
         rows = []
         for i, r in enumerate(array):
             if not isinstance(r, (list, tuple, np.ndarray)):
-                raise UserError(f"{path}: row {i} is a {type(r).__name__}, expected a sequence (image1, image2, label, ...)")
+                raise UserError(f"{path}: row {i} is a {type(r).__name__}, "
+                                "expected a sequence (image1, image2, label, ...)")
             rows.append(list(r))
     else:
         raise UserError(f"{path}: expected a 2-D array or a 1-D array of rows, got shape {array.shape} "

@@ -207,6 +207,6 @@ def plot_curves(curves: dict[str, tuple[np.ndarray, np.ndarray]], out_dir: Path)
         if ax.get_legend_handles_labels()[0]:
             ax.legend(loc="lower left" if kind == "pr" else "lower right", fontsize=8)
         path = out_dir / f"{kind}_curve.png"
-        atomic_write_bytes(path, lambda f: fig.savefig(f, format="png"))
+        atomic_write_bytes(path, lambda f, fig=fig: fig.savefig(f, format="png"))
         written.append(path)
     return written

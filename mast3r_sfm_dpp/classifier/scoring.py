@@ -56,17 +56,19 @@ class PairScore:
 def score_pairs(images: Sequence[str | os.PathLike | PreprocessedImage], pairs: Sequence[tuple[int, int]],
                 model: MASt3R, names: Sequence[str] | None = None, tau: float = DEFAULT_TAU, vote: str = "four",
                 batch_size: int = 4, device: str | None = None, autocast: str | None = None,
-                preprocess: PreprocessConfig = PreprocessConfig(), progress: bool = True,
+                preprocess: PreprocessConfig | None = None, progress: bool = True,
                 cache: ScoreCache | None = None, fast_cpu: bool = False) -> list[PairScore]:
     """Doppelgangers++ scores of ``pairs`` (index pairs into ``images``), in the given order.
 
-    ``images`` are file paths (prepared with ``preprocess``) or already prepared images. ``vote``:
+    ``images`` are file paths (prepared with ``preprocess``; None: ``PreprocessConfig()``) or already
+    prepared images. ``vote``:
     'four' (both orders, default) or 'two' (order image1->image2 only). ``device``: None picks cuda,
     then mps, then cpu. ``autocast`` ('bf16'/'fp16', CUDA only) runs encoder/decoder in reduced
     precision; the classifier heads always run in float32. ``cache``: pairs found there are not scored
     again and every newly scored pair is appended to it at once (``images`` must then be paths).
     ``fast_cpu``: the opt-in int8 CPU mode behind its accuracy guard (:mod:`mast3r_sfm_dpp.sfm.pairwise.precision`).
     """
+    preprocess = PreprocessConfig() if preprocess is None else preprocess
     if vote not in VOTE_RULES:
         raise UserError(f"vote must be one of {VOTE_RULES}, got {vote!r}")
     check_tau(tau)

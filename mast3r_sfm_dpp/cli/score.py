@@ -63,7 +63,8 @@ def run(args: argparse.Namespace) -> int:
     with distributed_session(args.device) as session:  # one process unless started by torchrun
         model, wid = load_network(args.weights)
         precision = "int8" if args.fast_cpu else config.autocast  # fast-mode scores are cached apart
-        cache = ScoreCache.beside(args.out, ScoreCache.producer_id(wid, config.preprocess, precision), session.info.rank)
+        cache = ScoreCache.beside(args.out, ScoreCache.producer_id(wid, config.preprocess, precision),
+                                  session.info.rank)
         scores = session.map_pairs(pairs, lambda share: score_pairs(
             paths, share, model, names=names, tau=config.tau, vote=config.vote, batch_size=config.batch_size,
             device=str(session.device), autocast=config.autocast, preprocess=config.preprocess,

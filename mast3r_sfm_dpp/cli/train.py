@@ -41,8 +41,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--cache-dtype", choices=("float32", "float16"), default=d["cache_dtype"],
                    help="precision of cached features (default %(default)s)")
     p.add_argument("--device", default=None, help="cuda, mps or cpu (default: the best available)")
-    p.add_argument("--no-amp", action="store_true", help="on CUDA, run the frozen backbone in float32 (default: bf16 autocast, fp16 without bf16)")
-    p.add_argument("--num-workers", type=int, default=d["num_workers"], help="data loader workers (default %(default)s)")
+    p.add_argument("--no-amp", action="store_true",
+                   help="on CUDA, run the frozen backbone in float32 (default: bf16 autocast, fp16 without bf16)")
+    p.add_argument("--num-workers", type=int, default=d["num_workers"],
+                   help="data loader workers (default %(default)s)")
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint-last.pth")
 
 

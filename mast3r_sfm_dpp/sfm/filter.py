@@ -16,7 +16,6 @@ import os
 from collections.abc import Iterable, Sequence
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-from typing import Union
 
 from heads.vote import DEFAULT_TAU, keep
 from mast3r_sfm_dpp.core.files import atomic_write_bytes
@@ -56,7 +55,7 @@ class Edge:
         return cls(str(i), str(j), float(score), int(rest[0]) if rest else None)
 
 
-EdgeLike = Union[Edge, PairArtefact, tuple]
+EdgeLike = Edge | PairArtefact | tuple
 
 
 @dataclass

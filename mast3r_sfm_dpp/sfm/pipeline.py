@@ -218,7 +218,8 @@ def run_pairwise(images: str | os.PathLike, out: str | os.PathLike, config: RunC
     if pw is None:
         return None
     RunManifest(config, images=str(Path(images).resolve()), inputs=[(f.name, f.sha256) for f in pw.images],
-                pairs=[tuple(p) for p in pw.pairs], producer_id=config.pairwise.producer_id(pw.weights_id, config.preprocess),
+                pairs=[tuple(p) for p in pw.pairs],
+                producer_id=config.pairwise.producer_id(pw.weights_id, config.preprocess),
                 skipped=dict(pw.skipped)).write(layout.config)
     record_scene_graph(pw.artefacts, [f.name for f in pw.images], layout, config)
     return pw

@@ -56,7 +56,8 @@ def test_plain_string_falls_back_to_conf_mode_for_descriptor_confidence():
 
 
 def test_double_quotes_and_odd_whitespace():
-    text = ("\n  AsymmetricMASt3R (\n\tpos_embed = \"RoPE100\" ,patch_embed_cls=\"ManyAR_PatchEmbed\",img_size=( 512,512 ),"
+    text = ("\n  AsymmetricMASt3R (\n\tpos_embed = \"RoPE100\" ,patch_embed_cls=\"ManyAR_PatchEmbed\","
+            "img_size=( 512,512 ),"
             "head_type=\"catmlp+dpt\",  head_type_dg=\"transformer\",\toutput_mode=\"pts3d+desc24\",\n"
             "output_mode_dg='dg_score', depth_mode=( 'exp' , - inf , inf ), conf_mode=(\"exp\",1,inf),"
             "enc_embed_dim=1024,enc_depth=24,enc_num_heads=16,dec_embed_dim=768,dec_depth=12,dec_num_heads=12,"

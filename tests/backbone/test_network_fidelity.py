@@ -105,7 +105,8 @@ def _compare(ours: torch.Tensor, ref: np.ndarray, tol: float) -> tuple[bool, str
         return bad == 0, f"{bad} integer entries differ"
     err = float(np.abs(ours.astype(np.float64) - ref).max())
     scale = float(np.abs(ref).max())
-    return err <= tol * scale, f"max|diff| {err:.3g} vs limit {tol * scale:.3g} ({err / max(scale, 1e-30):.2g} of max|ref|)"
+    return err <= tol * scale, (f"max|diff| {err:.3g} vs limit {tol * scale:.3g} "
+                                f"({err / max(scale, 1e-30):.2g} of max|ref|)")
 
 
 # ---------------------------------------------------------------------- running the network

@@ -67,7 +67,8 @@ def test_cuda_only_calls_are_mocked_honestly(monkeypatch):
     monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
     monkeypatch.setattr(torch.cuda, "device_count", lambda: 2)
     monkeypatch.setattr(torch.cuda, "is_bf16_supported", lambda: True)
-    monkeypatch.setattr(torch.cuda, "get_device_properties", lambda d: SimpleNamespace(name="H100", total_memory=80 * 2**30))
+    monkeypatch.setattr(torch.cuda, "get_device_properties",
+                        lambda d: SimpleNamespace(name="H100", total_memory=80 * 2**30))
     assert gpu_check.describe(CUDA).startswith("H100, 80 GiB, 2 GPU(s)")
     assert gpu_check.wants_two_processes(CUDA, quick=False)
     monkeypatch.setattr(torch.cuda, "device_count", lambda: 1)

@@ -141,7 +141,8 @@ def test_vote_rules_on_reference_softmaxes(manifest, reference):
                 _close_abs(res.score, z[f"score_{name}"], tol, f"{case['name']}:score_{name}")
             if name in expected:
                 exp = expected[name]
-                assert (res.branch, res.votes_pos, res.votes_neg) == (exp["branch"], exp["votes_pos"], exp["votes_neg"]), name
+                got = (res.branch, res.votes_pos, res.votes_neg)
+                assert got == (exp["branch"], exp["votes_pos"], exp["votes_neg"]), name
 
 
 def test_network_dg_outputs(manifest, reference, model):
@@ -173,8 +174,10 @@ def test_network_dg_outputs(manifest, reference, model):
             for o, r in rows.items():
                 for name, pooled, logits in (("head3", pooled3, lg3), ("head4", pooled4, lg4)):
                     _close_rel(pooled[r:r + 1], z[f"{o}_{name}_pooled"], tol["dense_rel_to_max"], f"{o}_{name}_pooled")
-                    _close_abs(logits[r:r + 1], z[f"{o}_dg_{name}_logits"], tol["logits_scores_abs"], f"{o}_dg_{name}_logits")
-                    _close_abs(softmax_probs(logits[r:r + 1]), z[f"{o}_dg_{name}_softmax"], tol["logits_scores_abs"], f"{o}_dg_{name}_softmax")
+                    _close_abs(logits[r:r + 1], z[f"{o}_dg_{name}_logits"], tol["logits_scores_abs"],
+                               f"{o}_dg_{name}_logits")
+                    _close_abs(softmax_probs(logits[r:r + 1]), z[f"{o}_dg_{name}_softmax"], tol["logits_scores_abs"],
+                               f"{o}_dg_{name}_softmax")
                     compared += 3
         # batch-1 single-order forwards (what the MASt3R-SfM integration does)
         single = {}
@@ -209,5 +212,6 @@ def test_network_dg_outputs(manifest, reference, model):
                 compared += 1
             if name in expected:
                 exp = expected[name]
-                assert (res.branch, res.votes_pos, res.votes_neg) == (exp["branch"], exp["votes_pos"], exp["votes_neg"]), name
+                got = (res.branch, res.votes_pos, res.votes_neg)
+                assert got == (exp["branch"], exp["votes_pos"], exp["votes_neg"]), name
     print(f"network DG tensors compared: {compared}")

@@ -37,4 +37,5 @@ def test_importing_the_package_is_cheap():
     import subprocess
     import sys
     code = "import sys, mast3r_sfm_dpp; print('torch' in sys.modules)"
-    assert subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.strip() == "False"
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert proc.stdout.strip() == "False"

@@ -10,16 +10,17 @@ Modules, in pipeline order: ``source`` (sequences of pairs read lazily, e.g. fro
 (per-image metadata), ``canonical`` (canonical point maps of the kept pairs, relative depths in anchor cells,
 built pair by pair), ``init`` (Weiszfeld focal, maximum spanning tree, pairwise Procrustes poses),
 ``averaging`` (global initialisation: rotation, scale and centre averaging over all edges), ``problem``
-(the streaming setup of one component), ``matches`` (flat match tensors, each unordered pair once), ``model`` (parametrisation
-and forward model), ``losses`` (robust kernels, coarse 3D and fine 2D residuals, priors), ``optimize``
+(the streaming setup of one component), ``matches`` (flat match tensors, each unordered pair once), ``model``
+(parametrisation and forward model), ``losses`` (robust kernels, coarse 3D and fine 2D residuals, priors), ``optimize``
 (Adam + cosine, progress, peak memory), ``dense`` (dense depths, sparse points), ``cache`` (on-disk
 results keyed by content), ``component`` (orchestration), ``metrics``
 (evaluation against ground truth), ``geometry`` (small numpy helpers).
 
 Differences from the official sparse GA (method notes §10), all measured on the §8.2 synthetic scenes:
-poses start from the pairwise Procrustes similarities of every real edge, averaged globally; the scene is normalised to median
-depth 1 (scale-equivariant); residuals are relative to depth and discount the error component that a
+poses start from the pairwise Procrustes similarities of every real edge, averaged globally; the scene is normalised to
+median depth 1 (scale-equivariant); residuals are relative to depth and discount the error component that a
 depth error explains (along the viewing ray in 3D, along the epipolar line in 2D); the coarse kernel is
 robust (Cauchy); the fine stage has focal / principal-point (and depth) priors, keeps its best iterate and
-is dropped if it does not lower its objective (``stats['stage']`` says which stage the result is); gross outliers of the coarse stage are left out of the fine one.
+is dropped if it does not lower its objective (``stats['stage']`` says which stage the result is); gross outliers of
+the coarse stage are left out of the fine one.
 """

@@ -150,7 +150,7 @@ def prepare(artefacts: Sequence[PairArtefact], images: Mapping[str, ImageMeta] |
     strides = {headers[k].partner_stride for _, _, k, _ in pairs}
     builder = CanonicalBuilder(degrees, s, strides,
                                finish=lambda name, v: v.compact(strides, _focal_guess(v, all_metas[name], cfg)))
-    for i, j, k, _ in sorted(pairs, key=lambda p: (p[1], p[0])):
+    for _, _, k, _ in sorted(pairs, key=lambda p: (p[1], p[0])):
         builder.add(artefacts[k])
     canon = builder.result()
     views = [canon[name] for name in names]

@@ -32,7 +32,9 @@ FRUSTUM_EDGES = ((0, 1), (0, 2), (0, 3), (0, 4), (1, 2), (2, 3), (3, 4), (4, 1))
 
 
 def _image_record(index: int, image: RegisteredImage) -> dict:
-    as_list = (lambda a: None if a is None else np.asarray(a, dtype=float).tolist())
+    def as_list(a):
+        return None if a is None else np.asarray(a, dtype=float).tolist()
+
     return {
         "image_id": index, "name": image.name,
         "size": list(map(int, image.size)), "K": as_list(image.K),

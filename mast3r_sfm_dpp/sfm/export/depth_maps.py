@@ -120,9 +120,9 @@ def write_depth_maps(folder: ComponentLayout, images: list[RegisteredImage], kep
             continue
         npz, png = folder.depth_npz(image.name), folder.depth_png(image.name)
         data = depth_map_bytes(image, mask, conf_threshold)
-        atomic_write_bytes(npz, lambda f: f.write(data))
+        atomic_write_bytes(npz, lambda f, data=data: f.write(data))
         picture = preview_png(image, mask)
-        atomic_write_bytes(png, lambda f: f.write(picture))
+        atomic_write_bytes(png, lambda f, picture=picture: f.write(picture))
         written += [npz, png]
     for path in folder.depth_dir.iterdir():
         if path.is_file() and path not in written:

@@ -62,7 +62,9 @@ class PointCloud:
 
     def subset(self, index: np.ndarray) -> PointCloud:
         """The points selected by ``index`` (indices or boolean mask)."""
-        pick = (lambda a: None if a is None else a[index])
+        def pick(a):
+            return None if a is None else a[index]
+
         return PointCloud(self.xyz[index], self.rgb[index], pick(self.confidence), pick(self.image_id))
 
     def random_subset(self, max_points: int, seed: int = 0) -> PointCloud:

@@ -210,7 +210,8 @@ def _both_ways(desc_a: torch.Tensor, desc_b: torch.Tensor, subsample: int, max_i
     return [from_a, (idx_a, idx_b)]
 
 
-def _merge(runs: Sequence[tuple[torch.Tensor, torch.Tensor]], n_b: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def _merge(runs: Sequence[tuple[torch.Tensor, torch.Tensor]], n_b: int
+           ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Union of runs of flat pairs, de-duplicated, sorted by (idx_a, idx_b).
 
     Returns idx_a (M,), idx_b (M,) and (M,) the position in the concatenated runs of each pair's

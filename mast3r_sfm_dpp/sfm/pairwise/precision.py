@@ -100,7 +100,8 @@ def guarded_runner(model: MASt3R, load: Loader, pairs: Sequence[tuple[Hashable, 
                    score: ScoreFn, tau: float, device: str | None = None, batch_size: int = 4,
                    autocast: torch.dtype | None = None, fast_cpu: bool = False, exact: PairInference | None = None
                    ) -> tuple[PairInference, FastModeCheck | None]:
-    """The runner for a run over ``pairs`` (image ids; ``load(id)`` gives the prepared image) and, in fast mode, the guard's outcome.
+    """The runner for a run over ``pairs`` (image ids; ``load(id)`` gives the prepared image) and, in fast mode,
+    the guard's outcome.
 
     Without ``fast_cpu`` this is the plain float32 (or autocast) runner and ``None``. With it, the first
     :data:`PROBE_PAIRS` pairs are probed (:func:`check_fast_mode`) and the int8 runner is returned if they pass,

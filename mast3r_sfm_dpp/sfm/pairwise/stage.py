@@ -123,17 +123,20 @@ class PairwiseStats:
 
 
 def run_pairwise(images: Sequence[ImageFile], pairs: Sequence[tuple[int, int]], model: MASt3R,
-                 weights_id: str, store: ArtefactStore, config: PairwiseConfig = PairwiseConfig(),
-                 preprocess: PreprocessConfig = PreprocessConfig(), progress: bool = True,
+                 weights_id: str, store: ArtefactStore, config: PairwiseConfig | None = None,
+                 preprocess: PreprocessConfig | None = None, progress: bool = True,
                  inference: PairInference | None = None, prepared: Sequence[PreprocessedImage] | None = None
                  ) -> tuple[list[PairArtefact], PairwiseStats]:
     """Artefacts for ``pairs`` (indices into ``images``), computing only what the store lacks.
 
+    ``config`` and ``preprocess`` default (None) to ``PairwiseConfig()`` and ``PreprocessConfig()``.
     ``inference``: a runner that may already hold encodings (keyed by image index) to reuse;
     ``prepared``: the images already preprocessed with ``preprocess`` (same order as ``images``).
 
     Returns the artefacts in the order of ``pairs`` (oriented as given) and run statistics.
     """
+    config = PairwiseConfig() if config is None else config
+    preprocess = PreprocessConfig() if preprocess is None else preprocess
     hashes = [im.sha256 or file_sha256(im.path) for im in images]
     producer = config.producer_id(weights_id, preprocess)
     results: dict[int, PairArtefact] = {}

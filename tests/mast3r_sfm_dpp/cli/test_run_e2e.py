@@ -82,7 +82,8 @@ def test_all_outputs_exist_and_parse(finished, photos):
     manifest = json.loads((finished / "config.json").read_text())
     config = manifest["config"]
     assert config["tau"] == 0.0 and config["preprocess"]["size"] == SIZE
-    assert [name for name, _ in manifest["inputs"]] == names and len(manifest["pairs"]) == N_IMAGES * (N_IMAGES - 1) // 2
+    assert [name for name, _ in manifest["inputs"]] == names
+    assert len(manifest["pairs"]) == N_IMAGES * (N_IMAGES - 1) // 2
     graph = json.loads((finished / "scene_graph.json").read_text())
     assert len(graph["edges"]) == N_IMAGES * (N_IMAGES - 1) // 2
     for e in graph["edges"]:
@@ -148,7 +149,8 @@ def test_align_reruns_the_later_stages_without_the_network(finished, tmp_path):
     (out / "config.json").write_text(json.dumps(manifest))
     scores = sorted(e["score"] for e in json.loads((finished / "scene_graph.json").read_text())["edges"])
     tau = (scores[0] + scores[1]) / 2  # drops exactly the lowest-scoring pair
-    proc = run([sys.executable, "-m", "mast3r_sfm_dpp", "-q", "align", str(out), "--tau", str(tau), "--level", "coarse"])
+    proc = run([sys.executable, "-m", "mast3r_sfm_dpp", "-q", "align", str(out), "--tau", str(tau),
+                "--level", "coarse"])
     assert proc.returncode in (0, 3), proc.stderr
     edges = json.loads((out / "scene_graph.json").read_text())["edges"]
     assert [e["score"] >= tau for e in edges] == [e["kept"] or e["reason"].startswith("too few") for e in edges]

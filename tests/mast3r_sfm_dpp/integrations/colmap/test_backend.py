@@ -70,7 +70,8 @@ def test_colmap_backend_reconstructs_the_synthetic_scene(scene, tmp_path, mapper
     cfg = RunConfig(tau=TAU, viewer=False)
     pinhole = MatchDatabaseConfig(camera_model="SIMPLE_PINHOLE")  # the synthetic cameras' model
     result = reconstruct_from_artefacts(scene.artefacts, scene.images, out, cfg, names=scene.names,
-                                        aligner=ColmapAligner(out, ColmapBackendConfig(mapper=mapper, database=pinhole)))
+                                        aligner=ColmapAligner(out, ColmapBackendConfig(mapper=mapper,
+                                                                                       database=pinhole)))
     recon = result.reconstruction
     assert len(recon.components) == 1 and sorted(recon.components[0].names) == scene.names
     comp = recon.components[0]

@@ -63,8 +63,7 @@ def test_doppelganger_edges_are_dropped_and_do_damage_when_kept():
 def test_outputs_are_consistent_with_the_cameras():
     scene = make_scene(SyntheticConfig(**SMALL, preset="mild"))
     comp = align_component(scene.artefacts, scene.images, FAST)
-    idx = scene.index(comp.names)
-    for im, k in zip(comp.images, idx):
+    for im in comp.images:
         meta = scene.images[im.name]
         assert np.allclose(im.K_orig, meta.to_orig @ im.K) and im.orig_size == (256, 192)
         assert im.depth.shape == (96, 128) and im.depth_conf.min() > 0

@@ -179,7 +179,7 @@ def test_depth_maps_mesh_files_and_their_removal(room, tmp_path):
     assert comp.depth_npz("sub/dir/b.png").name == "sub__dir__b.png.npz" == depth_map_stem("sub/dir/b.png") + ".npz"
     points = read_ply(comp.points_ply)
     lifted = []
-    for k, im in enumerate(images):
+    for im in images:
         dm = read_depth_map(comp.depth_npz(im.name))
         assert dm.name == im.name and dm.depth.shape == dm.confidence.shape == dm.kept.shape == (H, W)
         assert dm.depth.dtype == np.float32 and dm.kept.dtype == bool and dm.conf_threshold == 3.0

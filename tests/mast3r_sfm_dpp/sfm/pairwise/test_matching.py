@@ -115,7 +115,9 @@ def chain_pair():
     d1, d2 = torch.zeros(8, 8, 8), torch.zeros(8, 8, 8)
     d1[..., 2:] = unit((8, 8, 6), 7)
     d2[..., 2:] = unit((8, 8, 6), 8)
-    circle = lambda deg: torch.tensor([math.cos(math.radians(deg)), math.sin(math.radians(deg))] + [0.0] * 6)
+    def circle(deg):
+        return torch.tensor([math.cos(math.radians(deg)), math.sin(math.radians(deg))] + [0.0] * 6)
+
     d1[4, 4], d1[0, 7] = circle(0), circle(18)
     d2[1, 1], d2[2, 6] = circle(10), circle(20)
     d2[4, 4] = d1[0, 0]

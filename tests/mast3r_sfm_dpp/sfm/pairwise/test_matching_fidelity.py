@@ -149,10 +149,12 @@ def test_export_threshold_count_matches_results_json(results, reference, manifes
         expected = counts.get(str(r.size), {}).get(key)
         if expected is None:
             continue
-        assert int((r.ref["nn_corres_conf"] >= EXPORT_CONF_THR).sum()) == expected, f"{r.name}: results.json inconsistent"
+        assert int((r.ref["nn_corres_conf"] >= EXPORT_CONF_THR).sum()) == expected, \
+            f"{r.name}: results.json inconsistent"
         slack = math.ceil((1 - manifest["tolerance"]["match_overlap_min"]) * expected)
         ours = int((r.corres[2] >= EXPORT_CONF_THR).sum())
-        assert abs(ours - expected) <= slack, f"{r.name}: {ours} matches with conf >= {EXPORT_CONF_THR}, expected {expected}"
+        assert abs(ours - expected) <= slack, \
+            f"{r.name}: {ours} matches with conf >= {EXPORT_CONF_THR}, expected {expected}"
         checked += 1
     if not checked:
         pytest.skip(f"results.json lists no '{key}' count for the cases that ran")
