@@ -268,6 +268,60 @@ def test_tau_slider_recounts_kept_edges_and_components_like_filter_graph(demo, t
     assert states[-1]["keptEdges"] == states[0]["keptEdges"] == sum(e.kept for e in record.edges)
 
 
+def _js_function(source: str, name: str) -> str:
+    """The text of ``function NAME(...) { ... }`` in ``source`` (braces matched; none occur in its strings)."""
+    start = source.index(f"function {name}(")
+    depth = 0
+    for k in range(source.index("{", start), len(source)):
+        depth += {"{": 1, "}": -1}.get(source[k], 0)
+        if depth == 0:
+            return source[start:k + 1]
+    raise AssertionError(f"function {name} is not closed")
+
+
+def test_page_keep_rule_js_decides_like_filter_graph_without_a_browser(demo, tmp_path):
+    """The page's own ``dropped``/``components``/``decide`` JS, run in QuickJS on the data embedded in the page.
+
+    This checks the keep rule (score >= tau: an edge scored exactly tau is kept; NaN and too few matches are
+    dropped), the union-find and the counts the slider shows, edge by edge, against filter_graph at taus that
+    include every score itself. It does not check the DOM wiring or the Plotly restyle (the Chromium tests do).
+    """
+    import json
+
+    import quickjs
+
+    from mast3r_sfm_dpp.sfm.export.viewer_tau import SCRIPT
+
+    out, _ = demo
+    folder, record = _varied_scores(out, tmp_path)
+    page = OutputLayout(folder).viewer.read_text()
+    payload = re.search(r'<script type="application/json" id="tau-data">(.*?)</script>', page, re.S).group(1)
+    ctx = quickjs.Context()
+    ctx.eval("var window = {}; var document = {getElementById: function () { return {}; }};"
+             "const fmt = (x) => x.toFixed(2);"
+             f"const D = {payload};"
+             + "".join(_js_function(SCRIPT, name) for name in ("dropped", "components", "decide")))
+    scores = sorted({e.score for e in record.edges if np.isfinite(e.score)})
+    taus = [0.0, *scores, *(s + 1e-9 for s in scores[::3]), 0.5, 1.0, record.tau]
+    kept_counts = set()
+    for tau in taus:
+        got = json.loads(ctx.eval(f"(function (t) {{ const d = decide(t); return JSON.stringify("
+                                  f"{{kept: d.kept.map((e) => [e.i, e.j]), state: window.viewerState}}); }})"
+                                  f"({float(tau)!r})"))
+        truth = filter_graph([_edge(e) for e in record.edges], tau, record.min_matches, images=_names(record))
+        want = [[e.image_i, e.image_j] for e, keep in zip(truth.edges, truth.kept) if keep]
+        assert sorted(got["kept"]) == sorted(want), tau
+        state = got["state"]
+        assert state["keptEdges"] == sum(truth.kept) and state["droppedEdges"] == len(record.edges) - sum(truth.kept)
+        assert state["componentImages"] == truth.components, tau  # same groups, same ranking
+        kept_counts.add(state["keptEdges"])
+    assert len(kept_counts) >= 4  # the sweep really moved edges across tau
+    at = scores[len(scores) // 2]  # an edge scored exactly tau is kept, just above tau it is dropped
+    on = json.loads(ctx.eval(f"JSON.stringify(decide({at!r}).kept.map((e) => e.s))"))
+    above = json.loads(ctx.eval(f"JSON.stringify(decide({at + 1e-9!r}).kept.map((e) => e.s))"))
+    assert at in on and at not in above
+
+
 def test_the_page_embeds_every_edge_for_the_slider(demo):
     from mast3r_sfm_dpp.sfm.export.viewer import _build
     from mast3r_sfm_dpp.sfm.filter import EdgeRecord
