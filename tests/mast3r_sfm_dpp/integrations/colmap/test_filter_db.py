@@ -46,8 +46,10 @@ def database(photo_sets, tmp_path_factory):
             im.resize((640, 480), Image.LANCZOS).save(folder / name, quality=92)
     db = folder.parent / "colmap.db"
     build_database(folder, db, list(NAMES), ColmapConfig(max_image_size=640))
-    if len(table_pairs(db, "two_view_geometries")) < 4:
-        pytest.skip("too few verified pairs in the test database")
+    verified = table_pairs(db, "two_view_geometries")
+    # 4 consecutive, overlapping photos: SIFT + exhaustive matching must verify most of their 6 pairs; fewer is a
+    # regression of the database build (a failure, not a reason to skip)
+    assert len(verified) >= 4, f"only {len(verified)} verified pairs: {sorted(map(sorted, verified))}"
     return folder, db
 
 

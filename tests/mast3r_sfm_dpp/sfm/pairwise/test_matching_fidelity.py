@@ -161,6 +161,8 @@ def test_export_threshold_count_matches_results_json(results, reference, manifes
 
 
 def test_every_case_with_matches_ran(results):
+    """Every case that holds official matches was matched (a case that could not run is a failure, not a skip)."""
+    if not any(r.ref is not None for r in results):
+        pytest.skip("no case of this reference set holds nn_* matches")
     missing = [f"{r.name}: {r.skipped}" for r in results if r.ref is not None and r.frnn is None]
-    if missing:
-        pytest.skip("cases not checked: " + "; ".join(missing))
+    assert not missing, "cases with official matches not checked: " + "; ".join(missing)
