@@ -1,4 +1,10 @@
-"""The int8 fast CPU mode and its accuracy guard, on the reference pair with the tiny checkpoint."""
+"""The int8 fast CPU mode and its accuracy guard, on the reference pairs with the tiny checkpoint.
+
+Every case of the reference manifest that stores the official four-score is used, whatever its size; the inputs
+are the case's own preprocessed images (``img_p``/``img_q``), from which that score was computed. Whether int8
+and float32 scores differ at all depends on the CPU's int8 kernels: only the bound is asserted, and the int8 path
+is shown to have run by its quantized modules (or the guard's log line), not by a changed score.
+"""
 from __future__ import annotations
 
 import logging
@@ -10,7 +16,7 @@ from PIL import Image
 from torch import nn
 
 from backbone.checkpoint import load_model
-from backbone.preprocess import PreprocessConfig
+from backbone.preprocess import PreprocessConfig, PreprocessedImage, to_uint8
 from backbone.quantize import QUANTIZED_PARTS, quantized_copy
 from heads.vote import vote_probs
 from mast3r_sfm_dpp.classifier.scoring import score_pairs
@@ -28,12 +34,24 @@ def model(tiny_checkpoint):
     return load_model(tiny_checkpoint)
 
 
+def _stored_input(z, view: str) -> PreprocessedImage:
+    """The reference's own preprocessed image ``img_{view}`` (network input of the official scores)."""
+    img = torch.from_numpy(z[f"img_{view}"])
+    height, width = img.shape[-2:]
+    return PreprocessedImage(img, z[f"true_shape_{view}"].astype(np.int32), np.eye(3), (width, height),
+                             to_uint8(img))
+
+
 @pytest.fixture(scope="module")
-def case(reference, manifest):
-    case = next(c for c in manifest["cases"] if c["size"] == 224)
-    pre = PreprocessConfig(size=224)
-    images = {0: pre.load(reference / case["p"]), 1: pre.load(reference / case["q"])}
-    return images, np.load(reference / case["npz"])
+def cases(reference, manifest) -> list[tuple[str, dict[int, PreprocessedImage], np.lib.npyio.NpzFile]]:
+    """(name, {0: p, 1: q}, npz) of every manifest case that stores the official four-score."""
+    out = []
+    for case in manifest["cases"]:
+        z = np.load(reference / case["npz"])
+        if "score_four_score" in z.files:
+            out.append((case["name"], {0: _stored_input(z, "p"), 1: _stored_input(z, "q")}, z))
+    assert out, "no case of the reference manifest stores score_four_score"
+    return out
 
 
 def _four(p: np.ndarray) -> np.ndarray:
@@ -54,24 +72,42 @@ def test_quantized_copy_shares_floats_and_leaves_the_original(model):
         model.head3.transformer_encoder.layers[0].self_attn.in_proj_weight
 
 
-def test_int8_scores_of_the_reference_pair_within_the_bound(model, case):
-    """int8 vs the official float32 score of the reference pair: within MAX_SCORE_DEVIATION, yet not identical."""
-    images, z = case
+def test_int8_scores_of_the_reference_pair_within_the_bound(model, cases):
+    """int8 vs the official float32 score of every reference pair: within MAX_SCORE_DEVIATION."""
     fast = precision.pair_runner(model, fast_cpu=True)
-    got = precision.probe_scores(fast, images.__getitem__, [(0, 1)], _four)[0]
-    official = float(z["score_four_score"])
-    assert abs(got - official) <= precision.MAX_SCORE_DEVIATION
-    assert got != official  # the int8 path really ran
+    assert isinstance(fast.model.enc_blocks[0].attn.qkv, QLinear)  # the int8 path is the one that runs
+    for name, images, z in cases:
+        fast.forget(list(fast.encodings))
+        got = precision.probe_scores(fast, images.__getitem__, [(0, 1)], _four)[0]
+        official = float(z["score_four_score"])
+        assert abs(got - official) <= precision.MAX_SCORE_DEVIATION, f"{name}: int8 {got:.6f} vs {official:.6f}"
+        # equal scores are possible (CPU-dependent int8 kernels): logged, not asserted
+        print(f"{name}: int8 score {got:.7f}, official float32 {official:.7f}, deviation {abs(got - official):.2g}")
 
 
-def test_guard_accepts_then_refuses(model, case, monkeypatch, caplog):
-    images, z = case
-    runner, check = precision.guarded_runner(model, images.__getitem__, [(0, 1)], score=_four, tau=0.8,
-                                             fast_cpu=True)
+def test_guard_accepts_then_refuses(model, cases, caplog):
+    refused = []
+    for name, images, z in cases:
+        caplog.clear()
+        with pytest.MonkeyPatch.context() as monkeypatch:
+            if _guard_accepts_then_refuses(model, images, z, monkeypatch, caplog):
+                refused.append(name)
+    if not refused:
+        pytest.skip("int8 and float32 scores are identical on this CPU for every case: no tau lies between them, "
+                    "the refusal could not be provoked (the acceptance was checked)")
+
+
+def _guard_accepts_then_refuses(model, images, z, monkeypatch, caplog) -> bool:
+    """The guard's acceptance, then (if int8 changes the score at all) its two refusals; True if they ran."""
     exact = float(z["score_four_score"])
+    far = 0.0 if exact >= 0.5 else 1.0  # a tau no bounded deviation can cross
+    runner, check = precision.guarded_runner(model, images.__getitem__, [(0, 1)], score=_four, tau=far,
+                                             fast_cpu=True)
     assert check.probed == 1 and check.accepted and check.flipped == 0
-    assert 0 < check.max_deviation <= precision.MAX_SCORE_DEVIATION
+    assert 0 <= check.max_deviation <= precision.MAX_SCORE_DEVIATION
     assert isinstance(runner.model.enc_blocks[0].attn.qkv, QLinear)
+    if check.max_deviation == 0:
+        return False
 
     # tau between the two scores: the pair would change side -> float32, with a warning
     tau = (exact + precision.probe_scores(runner, images.__getitem__, [(0, 1)], _four)[0]) / 2
@@ -83,8 +119,9 @@ def test_guard_accepts_then_refuses(model, case, monkeypatch, caplog):
     assert set(runner2.encodings) == {0, 1}  # the probe's float32 encodings are kept
 
     monkeypatch.setattr(precision, "MAX_SCORE_DEVIATION", check.max_deviation / 2)
-    _, check3 = precision.guarded_runner(model, images.__getitem__, [(0, 1)], score=_four, tau=0.8, fast_cpu=True)
+    _, check3 = precision.guarded_runner(model, images.__getitem__, [(0, 1)], score=_four, tau=far, fast_cpu=True)
     assert not check3.accepted and check3.flipped == 0
+    return True
 
 
 def test_fast_mode_refusals(model):
@@ -96,16 +133,19 @@ def test_fast_mode_refusals(model):
     assert check is None and runner.model is model
 
 
-def test_score_pairs_fast_cpu(model, case):
-    images, z = case
-    prepared = [images[0], images[1]]
-    exact = score_pairs(prepared, [(0, 1)], model, progress=False)[0]
-    fast = score_pairs(prepared, [(0, 1)], model, progress=False, fast_cpu=True)[0]
-    assert abs(exact.score - float(z["score_four_score"])) <= 1e-5
-    assert 0 < abs(fast.score - exact.score) <= precision.MAX_SCORE_DEVIATION
+def test_score_pairs_fast_cpu(model, cases, caplog):
+    for name, images, z in cases:
+        prepared = [images[0], images[1]]
+        exact = score_pairs(prepared, [(0, 1)], model, progress=False)[0]
+        caplog.clear()
+        with caplog.at_level(logging.INFO, logger=precision.__name__):
+            fast = score_pairs(prepared, [(0, 1)], model, progress=False, fast_cpu=True)[0]
+        assert abs(exact.score - float(z["score_four_score"])) <= 1e-5, name
+        assert abs(fast.score - exact.score) <= precision.MAX_SCORE_DEVIATION, name
+        assert "fast CPU mode (int8)" in caplog.text, name  # the guard accepted: the int8 runner scored
 
 
-def test_pairwise_stage_fast_cpu(model, reference, manifest, tmp_path):
+def test_pairwise_stage_fast_cpu(model, reference, manifest, tmp_path, caplog):
     """run_pairwise with ``fast_cpu``: same artefact set, scores within the bound of float32, geometry present."""
     src = Image.open(reference / manifest["cases"][0]["q"]).convert("RGB").resize((160, 120))
     for k in range(3):
@@ -115,9 +155,12 @@ def test_pairwise_stage_fast_cpu(model, reference, manifest, tmp_path):
     out = {}
     for fast in (False, True):
         store = ArtefactStore(tmp_path / f"store{fast}")
-        arts, stats = run_pairwise(images, pairs, model, "w", store, PairwiseConfig(geometry="all", fast_cpu=fast),
-                                   pre, progress=False)
+        caplog.clear()
+        with caplog.at_level(logging.INFO, logger=precision.__name__):
+            arts, stats = run_pairwise(images, pairs, model, "w", store,
+                                       PairwiseConfig(geometry="all", fast_cpu=fast), pre, progress=False)
+        assert ("fast CPU mode (int8)" in caplog.text) == fast  # the int8 runner ran exactly when asked
         assert stats.computed == 3 and stats.with_geometry == 3
         out[fast] = np.array([a.score for a in arts])
     assert np.abs(out[True] - out[False]).max() <= precision.MAX_SCORE_DEVIATION
-    assert not np.array_equal(out[True], out[False])
+    # whether int8 changes the scores at all depends on the CPU's kernels: not asserted
