@@ -152,7 +152,8 @@ def test_exporter_projects_points_onto_keypoints_at_original_resolution(tmp_path
     component, expected = synthetic_component()
     write_reconstruction(component, tmp_path, binary=True)
     model = read_model(tmp_path)
-    assert len(model.images) == 3 and len(model.points3D) == 39 and 6 not in model.points3D
+    observed = set().union(*expected)  # every point some image sees (point id = index + 1): all but point 5
+    assert len(model.images) == 3 and sorted(model.points3D) == sorted(p + 1 for p in observed)
     for i, src in enumerate(component.images):
         image = model.images[i + 1]
         camera = model.cameras[image.camera_id]

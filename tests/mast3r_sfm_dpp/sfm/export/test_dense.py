@@ -8,7 +8,7 @@ import trimesh
 from PIL import Image
 
 from mast3r_sfm_dpp.core.types import AlignedComponent, Reconstruction, RegisteredImage, SparsePoints
-from mast3r_sfm_dpp.sfm.export.depth_clean import DEFAULT_TOLERANCE, clean_images, inconsistent_masks
+from mast3r_sfm_dpp.sfm.export.depth_clean import clean_images, inconsistent_masks
 from mast3r_sfm_dpp.sfm.export.depth_maps import read_depth_map
 from mast3r_sfm_dpp.sfm.export.marching import CORNER_OFFSETS, marching_tetrahedra
 from mast3r_sfm_dpp.sfm.export.ply import read_ply
@@ -35,14 +35,15 @@ def room():
             for k, name in enumerate(scene.names)]
 
 
-def _with_floaters(room, fraction=0.04, seed=3):
-    """The room with floaters in the even images: random pixels pulled to 30-80 % of their depth, confidence 1.6."""
+def _with_floaters(room, fraction=0.04, seed=3, pull=(0.3, 0.8)):
+    """The room with floaters in the even images: random pixels pulled to ``pull`` (default 30-80 %) of their depth,
+    confidence 1.6."""
     rng = np.random.default_rng(seed)
     images, floaters = [], []
     for k, im in enumerate(room):
         mask = (rng.random((H, W)) < fraction) if k % 2 == 0 else np.zeros((H, W), bool)
         depth, conf = im.depth.copy(), im.depth_conf.copy()
-        depth[mask] *= rng.uniform(0.3, 0.8, mask.sum()).astype(np.float32)
+        depth[mask] *= rng.uniform(*pull, mask.sum()).astype(np.float32)
         conf[mask] = FLOATER_CONF
         images.append(RegisteredImage(im.name, im.cam2world, im.K, im.size, depth=depth, depth_conf=conf,
                                       colors=im.colors))
@@ -100,7 +101,14 @@ def test_clean_up_needs_a_more_confident_witness_and_a_clear_gap(room):
     assert not any(m.any() for m in inconsistent_masks(flat))
     # a larger tolerance asks for a clearer gap: it removes a subset, and fewer
     strict, loose = inconsistent_masks(images), inconsistent_masks(images, tolerance=0.3)
-    assert DEFAULT_TOLERANCE == 0.001
+    # the default margin is fine (official 0.001): floaters only 1 % in front of the surface are mostly caught
+    # (measured 623 of 802), which a 1 % margin does not do (21 of 802); still no surface point is removed
+    shallow, shallow_floaters = _with_floaters(room, pull=(0.99, 0.99))
+    total = sum(int(f.sum()) for f in shallow_floaters)
+    for tolerance, caught in ((None, lambda n: n > 0.6 * total), (0.01, lambda n: n < 0.1 * total)):
+        masks = inconsistent_masks(shallow) if tolerance is None else inconsistent_masks(shallow, tolerance)
+        assert caught(sum(int((m & f).sum()) for m, f in zip(masks, shallow_floaters))), tolerance
+        assert sum(int((m & ~f).sum()) for m, f in zip(masks, shallow_floaters)) == 0
     assert all((b & ~a).sum() == 0 for a, b in zip(strict, loose))
     assert 0 < sum(int(b.sum()) for b in loose) < sum(int(a.sum()) for a in strict)
     # images without depth are skipped, images without confidence drop nothing and are kept whole
