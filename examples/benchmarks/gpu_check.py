@@ -38,7 +38,7 @@ import numpy as np
 import torch
 from forward import random_model  # same folder
 from measure import Timing, matmul_peak, timed
-from scoring import TAU, example_images, reference_scores
+from scoring import REFERENCE, TAU, example_images, reference_scores
 
 from backbone.config import DGPP_VITL_512
 from backbone.preprocess import PreprocessConfig
@@ -130,10 +130,10 @@ def deviation(label: str, bf16: np.ndarray, fp32: np.ndarray) -> str:
 
 
 def reference_deviation(device: torch.device) -> list[str]:
-    """bf16 vs float32 on the reference pair (tiny checkpoint) at 224 and 512; empty without the reference set."""
+    """bf16 vs float32 on every reference pair (tiny checkpoint); empty without the reference set."""
     scores = reference_scores({name: {"device": str(device), "autocast": ac} for name, ac in PRECISIONS.items()})
-    return [deviation(f"reference pair at {size}", np.array([got["bf16"]]), np.array([got["float32"]]))
-            for size, got in scores.items()]
+    return [deviation(f"reference pair {label}", np.array([got["bf16"]]), np.array([got["float32"]]))
+            for label, got in scores.items()]
 
 
 def alignment(device: torch.device, quick: bool) -> list[str]:
@@ -244,7 +244,7 @@ def run_checks(device: torch.device, quick: bool, budget_s: float) -> None:
         section(f"pairwise {name}", lambda name=name, autocast=autocast: pairwise_lines(name, autocast), deadline)
     section("bf16 deviation", lambda: ([deviation("benchmark pairs", scores["bf16"], scores["float32"])]
                                        if len(scores) == 2 else ["needs both score runs"])
-            + (reference_deviation(device) or ["reference pair: ../shared/reference not found, skipped"]), deadline)
+            + (reference_deviation(device) or [f"reference pair: {REFERENCE} not found, skipped"]), deadline)
     section("alignment", lambda: alignment(device, quick), deadline)
     if wants_two_processes(device, quick):
         with tempfile.TemporaryDirectory() as tmp:

@@ -28,7 +28,9 @@ on the model's attention shapes. Every timing prints its CPU share (see ``measur
 from __future__ import annotations
 
 import argparse
+import json
 import logging
+import os
 import tempfile
 from collections.abc import Mapping
 from pathlib import Path
@@ -58,7 +60,8 @@ from mast3r_sfm_dpp.sfm.scene_graph.graphs import make_pairs
 
 REPO = Path(__file__).resolve().parents[2]
 EXAMPLE_IMAGES = REPO / "examples" / "images"
-REFERENCE = REPO.parent / "shared" / "reference"
+REFERENCE = Path(os.environ.get("MAST3R_REFERENCE_DIR", REPO.parent / "shared" / "reference"))
+"""The reference set (its ``manifest.json`` lists the cases), as in the tests."""
 TAU = 0.8
 
 
@@ -188,20 +191,22 @@ def attention_kernels(model, list1) -> None:
 
 
 # ---------------------------------------------------------------------------------------------- deviation
-def reference_scores(variants: Mapping[str, dict]) -> dict[int, dict[str, float]]:
-    """Four-vote score of the reference pair (tiny reference checkpoint) at 224 and 512, per variant (keyword
-    arguments of ``score_pairs``), with the official score under 'official'; empty without the reference set."""
-    ckpt = REFERENCE / "tiny_dpp_checkpoint.pth"
-    if not ckpt.is_file():
+def reference_scores(variants: Mapping[str, dict]) -> dict[str, dict[str, float]]:
+    """Four-vote score of each reference pair (every case of the manifest, tiny reference checkpoint) per variant
+    (keyword arguments of ``score_pairs``), with the official score under 'official', keyed ``'NAME at SIZE'``;
+    empty without the reference set."""
+    if not (REFERENCE / "manifest.json").is_file():
         return {}
-    tiny = load_model(ckpt)
-    paths = [REFERENCE / "images" / "nle_tower_landscape.jpg", REFERENCE / "images" / "cup_0000.jpg"]
+    manifest = json.loads((REFERENCE / "manifest.json").read_text())
+    tiny = load_model(REFERENCE / manifest["checkpoint"])
     out = {}
-    for size, npz in ((224, "tiny_dpp_224.npz"), (512, "tiny_dpp_512.npz")):
-        pre = PreprocessConfig(size=size)
-        out[size] = {"official": float(np.load(REFERENCE / npz)["score_four_score"])}
-        out[size].update({name: score_pairs(paths, [(0, 1)], tiny, preprocess=pre, progress=False, **kwargs)[0].score
-                          for name, kwargs in variants.items()})
+    for case in manifest["cases"]:
+        paths = [REFERENCE / case["p"], REFERENCE / case["q"]]
+        pre = PreprocessConfig(size=case["size"])
+        got = out[f"{case['name']} at {case['size']}"] = {
+            "official": float(np.load(REFERENCE / case["npz"])["score_four_score"])}
+        got.update({name: score_pairs(paths, [(0, 1)], tiny, preprocess=pre, progress=False, **kwargs)[0].score
+                    for name, kwargs in variants.items()})
     return out
 
 
@@ -210,9 +215,9 @@ def reference_deviation() -> None:
     scores = reference_scores({"float32": {}, "int8": {"fast_cpu": True}})
     if not scores:
         print(f"reference pair: {REFERENCE} not found, skipped")
-    for size, got in scores.items():
+    for label, got in scores.items():
         official, exact, fast = got["official"], got["float32"], got["int8"]
-        print(f"reference pair at {size} (tiny checkpoint): official {official:.6f}, float32 {exact:.6f} "
+        print(f"reference pair {label} (tiny checkpoint): official {official:.6f}, float32 {exact:.6f} "
               f"(|diff| {abs(exact - official):.1e}), int8 {fast:.6f} (|diff| {abs(fast - official):.1e}); "
               f"same side of tau={TAU}: {(fast >= TAU) == (official >= TAU)}")
 

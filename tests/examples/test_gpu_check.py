@@ -32,7 +32,7 @@ def dry_run(reference) -> str:
     return done.stdout
 
 
-def test_dry_run_prints_every_section(dry_run):
+def test_dry_run_prints_every_section(dry_run, manifest):
     out = dry_run
     assert "FAILED" not in out, out
     assert "skipped" not in out, out
@@ -43,8 +43,9 @@ def test_dry_run_prints_every_section(dry_run):
     assert out.count("peak GPU memory n/a (not CUDA)") == 4
     bench = re.search(r"benchmark pairs: bf16 vs float32 max \|score diff\| ([0-9.e+-]+) over 3 pair", out)
     assert bench and float(bench.group(1)) < 0.1  # bf16 rounding, not a different computation
-    for size in (224, 512):
-        assert re.search(rf"reference pair at {size}: bf16 vs float32 max \|score diff\| [0-9.e+-]+ over 1 pair", out)
+    for case in manifest["cases"]:  # every case of the reference set, whatever its size
+        label = re.escape(f"{case['name']} at {case['size']}")
+        assert re.search(rf"reference pair {label}: bf16 vs float32 max \|score diff\| [0-9.e+-]+ over 1 pair", out)
     assert re.search(r"\[alignment\] alignment on cpu: .* 4 images", out)
     two = re.search(r"nccl: 2 processes \(cpu, cpu\): 3 pairs .* shares \[(\d+), (\d+)\]; merge pass loaded 3/3, "
                     r"computed 0", out)

@@ -49,9 +49,9 @@ def _rows(out_dir):
 
 
 def test_four_score_cli_matches_the_reference(tmp_path, reference, manifest, tiny_checkpoint):
-    # the first (smallest) case only: the network's fidelity at every size is tested in tests/backbone and
+    # the smallest case only: the network's fidelity at every size is tested in tests/backbone and
     # tests/heads; here it is the evaluation path around it
-    case = manifest["cases"][0]
+    case = min(manifest["cases"], key=lambda c: c["size"])
     tol = manifest.get("tolerance", {}).get("logits_scores_abs", TOL)
     ref = np.load(reference / case["npz"])
     pq, qp = _pair_files(tmp_path, case)
@@ -85,7 +85,7 @@ def test_four_score_cli_matches_the_reference(tmp_path, reference, manifest, tin
 
 
 def test_two_score_vote_matches_the_reference(tmp_path, reference, manifest, tiny_checkpoint):
-    case = manifest["cases"][0]
+    case = min(manifest["cases"], key=lambda c: c["size"])
     tol = manifest.get("tolerance", {}).get("logits_scores_abs", TOL)
     ref = np.load(reference / case["npz"])
     pq, qp = _pair_files(tmp_path, case)

@@ -37,8 +37,7 @@ def tower(photo_sets):
 
 def test_reference_pair_scores(model, reference, manifest):
     """score_pairs on the reference images reproduces the official 4-score and 2-score results."""
-    case = next(c for c in manifest["cases"] if c["size"] == 224) if any(c["size"] == 224 for c in manifest["cases"]) \
-        else manifest["cases"][0]
+    case = min(manifest["cases"], key=lambda c: c["size"])  # the cheapest case (every size: tests/heads)
     z = np.load(reference / case["npz"])
     paths = [reference / case["p"], reference / case["q"]]
     pre = PreprocessConfig(size=case["size"])
