@@ -98,13 +98,27 @@ def connected(names: list[str], edges: set[frozenset]) -> bool:
     return seen == set(names)
 
 
+def kept_groups(names: list[str], edges: set[frozenset]) -> list[set[str]]:
+    """Connected groups of ``names`` through ``edges`` (singletons included)."""
+    groups: list[set[str]] = []
+    for name in names:
+        if not any(name in g for g in groups):
+            groups.append({b for b in names if b == name or connected([name, b], edges)})
+    return groups
+
+
 def test_models_are_mapped_from_the_kept_pairs_only_and_exported(cup_run):
-    _, out = cup_run
+    images, out = cup_run
     report = json.loads((out / "report.json").read_text())
     summary = json.loads((out / "summary.json").read_text())
     folders = sorted(p.name for p in (out / "sparse").iterdir())
     assert folders == [str(k) for k in range(len(report["components"]))]
     kept = sql_pairs(out / "database_filtered.db", "two_view_geometries")
+    # what the input implies: the tiny checkpoint keeps 5 of the 6 verified pairs of these 4 overlapping photos
+    # (scores 0.76-0.81 at tau 0.8), which connect all 4; the filtered run must then map at least one model
+    groups = kept_groups(sorted(p.name for p in images.iterdir()), kept)
+    assert any(len(g) >= 3 for g in groups), f"the kept pairs connect no 3 images ({groups}): nothing to check"
+    assert report["components"], "the kept pairs connect >= 3 images but the filtered run mapped no model"
     sizes = []
     for k, comp in enumerate(report["components"]):
         model = read_model(out / "sparse" / str(k))
