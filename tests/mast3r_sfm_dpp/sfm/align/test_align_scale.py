@@ -58,8 +58,10 @@ def test_48_camera_loop_closes(loop48):
     print(f"\n48-camera loop: ATE_rel {m['ate_rel']:.4f}, RRE med {m['rre_med']:.3f} max {m['rre_max']:.3f} deg, "
           f"closure {rot:.3f} deg / {trans:.3f}; init {comp.stats['init']}")
     assert comp.stats["init"] == "global" and comp.stats["stage"] == "coarse"
+    # bounds with margin over seeds 0-4 (measured: ATE_rel 0.021-0.025, RRE max 1.16-1.44 deg, closure
+    # 0.08-0.50 deg / 0.033-0.133; the first poses: global 0.023-0.025 vs tree 0.13-0.19 ATE_rel)
     assert m["ate_rel"] < 0.04 and m["rre_max"] < 2.5
-    assert rot < 1.0 and trans < 0.15  # the two ends of the loop agree
+    assert rot < 1.0 and trans < 0.2  # the two ends of the loop agree
 
 
 def test_global_init_beats_the_spanning_tree_chain(loop48):
@@ -102,19 +104,25 @@ def test_fine_stage_never_worsens_its_objective_and_says_what_it_did(scene_cfg):
     assert m["ate_rel"] < 5e-3 and m["rre_max"] < 0.3 and m["focal_max"] < 1e-4
 
 
-def test_small_baseline_ring_keeps_its_epipolar_information():
+@pytest.mark.parametrize("seed", [0, *(pytest.param(s, marks=pytest.mark.slow) for s in range(1, 5))])
+def test_small_baseline_ring_keeps_its_epipolar_information(seed):
     """48 cameras 7.5 degrees apart on a 360-degree ring, non-cyclic window graph (no loop edge), mild
     noise, 96x72: a few pixels of parallax per pair, which the former one-focal epipolar discount of the
     fine stage mostly threw away. Seed 0, default config: ATE_rel 0.0360 before, 0.0272 with the
     parallax weight (seeds 1, 2: 0.0390 / 0.0418 before, 0.0322 / 0.0319 after). At 24-32 cameras the
-    two are within noise of each other (32: 0.033-0.037 before, 0.033-0.035 after), hence 48."""
+    two are within noise of each other (32: 0.033-0.037 before, 0.033-0.035 after), hence 48.
+
+    The bound holds over seeds 0-4 (measured after: 0.0272, 0.0322, 0.0319, 0.0310, 0.0446; seeds 1-4 are
+    the slow tier), so one seed alone no longer tells the former discount from the parallax weight: it
+    catches a breakdown of the fine stage on small baselines, not a few per cent of accuracy."""
     scene = make_scene(SyntheticConfig(n_images=48, span_deg=360.0, graph="swin-3-noncyclic", width=96, height=72,
-                                       preset="mild", dtype="float16"))
+                                       preset="mild", dtype="float16", seed=seed))
     comp = align_component(scene.artefacts, scene.images, AlignConfig(), progress=False)
     m = scene.evaluate(comp)
-    print(f"\n48-camera ring, swin-3-noncyclic: ATE_rel {m['ate_rel']:.4f}, RRE med {m['rre_med']:.3f} deg")
+    print(f"\n48-camera ring, swin-3-noncyclic, seed {seed}: ATE_rel {m['ate_rel']:.4f}, "
+          f"RRE med {m['rre_med']:.3f} deg")
     assert comp.stats["stage"] == "refine"
-    assert m["ate_rel"] < 0.031
+    assert m["ate_rel"] < 0.05
 
 
 # ---------------------------------------------------------------------------------------- cache

@@ -146,7 +146,8 @@ def test_export_threshold_count_matches_results_json(results, reference, manifes
     key = f"corres_conf_ge_{EXPORT_CONF_THR}"
     checked = 0
     for r in _ran(results):
-        expected = counts.get(str(r.size), {}).get(key)
+        # keyed by case name, else by size (results.json of the default set), as the score keys in tests/heads
+        expected = counts.get(r.name, counts.get(str(r.size), {})).get(key)
         if expected is None:
             continue
         assert int((r.ref["nn_corres_conf"] >= EXPORT_CONF_THR).sum()) == expected, \

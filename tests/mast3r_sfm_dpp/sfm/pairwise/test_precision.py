@@ -137,9 +137,10 @@ def test_score_pairs_fast_cpu(model, cases, caplog):
     for name, images, z in cases:
         prepared = [images[0], images[1]]
         exact = score_pairs(prepared, [(0, 1)], model, progress=False)[0]
+        far = 0.0 if exact.score >= 0.5 else 1.0  # a tau no bounded deviation can cross: the guard accepts
         caplog.clear()
         with caplog.at_level(logging.INFO, logger=precision.__name__):
-            fast = score_pairs(prepared, [(0, 1)], model, progress=False, fast_cpu=True)[0]
+            fast = score_pairs(prepared, [(0, 1)], model, progress=False, fast_cpu=True, tau=far)[0]
         assert abs(exact.score - float(z["score_four_score"])) <= 1e-5, name
         assert abs(fast.score - exact.score) <= precision.MAX_SCORE_DEVIATION, name
         assert "fast CPU mode (int8)" in caplog.text, name  # the guard accepted: the int8 runner scored
