@@ -101,16 +101,19 @@ def test_clean_up_needs_a_more_confident_witness_and_a_clear_gap(room):
     assert not any(m.any() for m in inconsistent_masks(flat))
     # a larger tolerance asks for a clearer gap: it removes a subset, and fewer
     strict, loose = inconsistent_masks(images), inconsistent_masks(images, tolerance=0.3)
-    # the default margin is fine (official 0.001): floaters only 1 % in front of the surface are mostly caught
-    # (measured 623 of 802), which a 1 % margin does not do (21 of 802); still no surface point is removed
-    shallow, shallow_floaters = _with_floaters(room, pull=(0.99, 0.99))
-    total = sum(int(f.sum()) for f in shallow_floaters)
-    for tolerance, caught in ((None, lambda n: n > 0.6 * total), (0.01, lambda n: n < 0.1 * total)):
-        masks = inconsistent_masks(shallow) if tolerance is None else inconsistent_masks(shallow, tolerance)
-        assert caught(sum(int((m & f).sum()) for m, f in zip(masks, shallow_floaters))), tolerance
-        assert sum(int((m & ~f).sum()) for m, f in zip(masks, shallow_floaters)) == 0
     assert all((b & ~a).sum() == 0 for a, b in zip(strict, loose))
     assert 0 < sum(int(b.sum()) for b in loose) < sum(int(a.sum()) for a in strict)
+    # the default margin is fine (official 0.001): floaters only 1 % in front of the surface are mostly caught
+    # (measured 623 of 802), which a 1 % margin does not do (21 of 802); no surface point is removed either way
+    shallow, shallow_floaters = _with_floaters(room, pull=(0.99, 0.99))
+    total = sum(int(f.sum()) for f in shallow_floaters)
+
+    def caught(masks, floater=True):
+        return sum(int((m & (f if floater else ~f)).sum()) for m, f in zip(masks, shallow_floaters))
+
+    default, coarse = inconsistent_masks(shallow), inconsistent_masks(shallow, tolerance=0.01)
+    assert caught(default) > 0.6 * total and caught(coarse) < 0.1 * total
+    assert caught(default, floater=False) == caught(coarse, floater=False) == 0
     # images without depth are skipped, images without confidence drop nothing and are kept whole
     bare = [RegisteredImage("nodepth", images[0].cam2world, images[0].K, (W, H)), images[0],
             RegisteredImage(images[2].name, images[2].cam2world, images[2].K, (W, H), depth=images[2].depth)]
