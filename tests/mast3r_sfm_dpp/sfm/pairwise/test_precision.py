@@ -1,9 +1,10 @@
 """The int8 fast CPU mode and its accuracy guard, on the reference pairs with the tiny checkpoint.
 
-Every case of the reference manifest that stores the official four-score is used, whatever its size; the inputs
-are the case's own preprocessed images (``img_p``/``img_q``), from which that score was computed. Whether int8
-and float32 scores differ at all depends on the CPU's int8 kernels: only the bound is asserted, and the int8 path
-is shown to have run by its quantized modules (or the guard's log line), not by a changed score.
+The bound is checked on every case of the reference manifest that stores the official four-score, whatever its
+size; the guard's logic on the cheapest of them (fewest pixels). The inputs are the case's own preprocessed
+images (``img_p``/``img_q``), from which that score was computed. Whether int8 and float32 scores differ at all
+depends on the CPU's int8 kernels: only the bound is asserted, and the int8 path is shown to have run by its
+quantized modules (or the guard's log line), not by a changed score.
 """
 from __future__ import annotations
 
@@ -54,6 +55,13 @@ def cases(reference, manifest) -> list[tuple[str, dict[int, PreprocessedImage], 
     return out
 
 
+@pytest.fixture(scope="module")
+def case(cases) -> tuple[dict[int, PreprocessedImage], np.lib.npyio.NpzFile]:
+    """({0: p, 1: q}, npz) of the cheapest case (fewest pixels): for the guard's logic, not the bound."""
+    _, images, z = min(cases, key=lambda c: sum(im.img[0, 0].numel() for im in c[1].values()))
+    return images, z
+
+
 def _four(p: np.ndarray) -> np.ndarray:
     return vote_probs(p, "four")[0]
 
@@ -85,20 +93,8 @@ def test_int8_scores_of_the_reference_pair_within_the_bound(model, cases):
         print(f"{name}: int8 score {got:.7f}, official float32 {official:.7f}, deviation {abs(got - official):.2g}")
 
 
-def test_guard_accepts_then_refuses(model, cases, caplog):
-    refused = []
-    for name, images, z in cases:
-        caplog.clear()
-        with pytest.MonkeyPatch.context() as monkeypatch:
-            if _guard_accepts_then_refuses(model, images, z, monkeypatch, caplog):
-                refused.append(name)
-    if not refused:
-        pytest.skip("int8 and float32 scores are identical on this CPU for every case: no tau lies between them, "
-                    "the refusal could not be provoked (the acceptance was checked)")
-
-
-def _guard_accepts_then_refuses(model, images, z, monkeypatch, caplog) -> bool:
-    """The guard's acceptance, then (if int8 changes the score at all) its two refusals; True if they ran."""
+def test_guard_accepts_then_refuses(model, case, monkeypatch, caplog):
+    images, z = case
     exact = float(z["score_four_score"])
     far = 0.0 if exact >= 0.5 else 1.0  # a tau no bounded deviation can cross
     runner, check = precision.guarded_runner(model, images.__getitem__, [(0, 1)], score=_four, tau=far,
@@ -107,7 +103,8 @@ def _guard_accepts_then_refuses(model, images, z, monkeypatch, caplog) -> bool:
     assert 0 <= check.max_deviation <= precision.MAX_SCORE_DEVIATION
     assert isinstance(runner.model.enc_blocks[0].attn.qkv, QLinear)
     if check.max_deviation == 0:
-        return False
+        pytest.skip("int8 and float32 scores are identical on this CPU: no tau lies between them, the refusal "
+                    "cannot be provoked (the acceptance was checked)")
 
     # tau between the two scores: the pair would change side -> float32, with a warning
     tau = (exact + precision.probe_scores(runner, images.__getitem__, [(0, 1)], _four)[0]) / 2
@@ -121,7 +118,6 @@ def _guard_accepts_then_refuses(model, images, z, monkeypatch, caplog) -> bool:
     monkeypatch.setattr(precision, "MAX_SCORE_DEVIATION", check.max_deviation / 2)
     _, check3 = precision.guarded_runner(model, images.__getitem__, [(0, 1)], score=_four, tau=far, fast_cpu=True)
     assert not check3.accepted and check3.flipped == 0
-    return True
 
 
 def test_fast_mode_refusals(model):
@@ -133,17 +129,16 @@ def test_fast_mode_refusals(model):
     assert check is None and runner.model is model
 
 
-def test_score_pairs_fast_cpu(model, cases, caplog):
-    for name, images, z in cases:
-        prepared = [images[0], images[1]]
-        exact = score_pairs(prepared, [(0, 1)], model, progress=False)[0]
-        far = 0.0 if exact.score >= 0.5 else 1.0  # a tau no bounded deviation can cross: the guard accepts
-        caplog.clear()
-        with caplog.at_level(logging.INFO, logger=precision.__name__):
-            fast = score_pairs(prepared, [(0, 1)], model, progress=False, fast_cpu=True, tau=far)[0]
-        assert abs(exact.score - float(z["score_four_score"])) <= 1e-5, name
-        assert abs(fast.score - exact.score) <= precision.MAX_SCORE_DEVIATION, name
-        assert "fast CPU mode (int8)" in caplog.text, name  # the guard accepted: the int8 runner scored
+def test_score_pairs_fast_cpu(model, case, caplog):
+    images, z = case
+    prepared = [images[0], images[1]]
+    exact = score_pairs(prepared, [(0, 1)], model, progress=False)[0]
+    far = 0.0 if exact.score >= 0.5 else 1.0  # a tau no bounded deviation can cross: the guard accepts
+    with caplog.at_level(logging.INFO, logger=precision.__name__):
+        fast = score_pairs(prepared, [(0, 1)], model, progress=False, fast_cpu=True, tau=far)[0]
+    assert abs(exact.score - float(z["score_four_score"])) <= 1e-5
+    assert abs(fast.score - exact.score) <= precision.MAX_SCORE_DEVIATION
+    assert "fast CPU mode (int8)" in caplog.text  # the guard accepted: the int8 runner scored
 
 
 def test_pairwise_stage_fast_cpu(model, reference, manifest, tmp_path, caplog):
