@@ -66,7 +66,8 @@ def score_pairs(images: Sequence[str | os.PathLike | PreprocessedImage], pairs: 
                 cache: ScoreCache | None = None, fast_cpu: bool = False) -> list[PairScore]:
     """Doppelgangers++ scores of ``pairs`` (index pairs into ``images``), in the given order.
 
-    ``images`` are file paths (prepared with ``preprocess``) or already prepared images. ``vote``:
+    ``images`` are file paths (prepared with ``preprocess``; None: ``PreprocessConfig()``) or already
+    prepared images. ``vote``:
     'four' (both orders, default) or 'two' (order image1->image2 only). ``device``: None picks cuda,
     then mps, then cpu. ``autocast`` ('bf16'/'fp16', CUDA only) runs encoder/decoder in reduced
     precision; the classifier heads always run in float32. ``cache``: pairs found there are not scored

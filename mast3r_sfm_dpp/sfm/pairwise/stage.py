@@ -133,6 +133,7 @@ def run_pairwise(images: Sequence[ImageFile], pairs: Sequence[tuple[int, int]], 
                  ) -> tuple[list[PairArtefact], PairwiseStats]:
     """Artefacts for ``pairs`` (indices into ``images``), computing only what the store lacks.
 
+    ``config`` and ``preprocess`` default (None) to ``PairwiseConfig()`` and ``PreprocessConfig()``.
     ``inference``: a runner that may already hold encodings (keyed by image index) to reuse;
     ``prepared``: the images already preprocessed with ``preprocess`` (same order as ``images``).
 

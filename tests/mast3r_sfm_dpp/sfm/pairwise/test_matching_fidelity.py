@@ -146,19 +146,24 @@ def test_export_threshold_count_matches_results_json(results, reference, manifes
     key = f"corres_conf_ge_{EXPORT_CONF_THR}"
     checked = 0
     for r in _ran(results):
-        expected = counts.get(str(r.size), {}).get(key)
+        # keyed by case name, else by size (results.json of the default set), as the score keys in tests/heads
+        expected = counts.get(r.name, counts.get(str(r.size), {})).get(key)
         if expected is None:
             continue
-        assert int((r.ref["nn_corres_conf"] >= EXPORT_CONF_THR).sum()) == expected, f"{r.name}: results.json inconsistent"
+        assert int((r.ref["nn_corres_conf"] >= EXPORT_CONF_THR).sum()) == expected, \
+            f"{r.name}: results.json inconsistent"
         slack = math.ceil((1 - manifest["tolerance"]["match_overlap_min"]) * expected)
         ours = int((r.corres[2] >= EXPORT_CONF_THR).sum())
-        assert abs(ours - expected) <= slack, f"{r.name}: {ours} matches with conf >= {EXPORT_CONF_THR}, expected {expected}"
+        assert abs(ours - expected) <= slack, \
+            f"{r.name}: {ours} matches with conf >= {EXPORT_CONF_THR}, expected {expected}"
         checked += 1
     if not checked:
         pytest.skip(f"results.json lists no '{key}' count for the cases that ran")
 
 
 def test_every_case_with_matches_ran(results):
+    """Every case that holds official matches was matched (a case that could not run is a failure, not a skip)."""
+    if not any(r.ref is not None for r in results):
+        pytest.skip("no case of this reference set holds nn_* matches")
     missing = [f"{r.name}: {r.skipped}" for r in results if r.ref is not None and r.frnn is None]
-    if missing:
-        pytest.skip("cases not checked: " + "; ".join(missing))
+    assert not missing, "cases with official matches not checked: " + "; ".join(missing)
