@@ -38,7 +38,8 @@ SCENES: dict[str, dict] = {
     "street1000-mild": dict(n_images=1000, trajectory="street", graph="retrieval-20-10", preset="mild"),
 }
 DEFAULT = ["ring16-closed-clean", "ring16-open-mild", "ring48-open-mild"]
-METHODS = ("ours", "ours-coarse", "colmap-incremental", "colmap-global")
+METHODS = ("ours", "ours-coarse", "ours-adam", "colmap-incremental", "colmap-global")
+"""'ours': global init, coarse stage, bundle adjustment; 'ours-adam': the earlier Adam fine stage instead."""
 
 
 def _scene(name: str, width: int):
@@ -64,7 +65,8 @@ def one(name: str, method: str, width: int) -> dict:
             aligner = ColmapAligner(out, ColmapBackendConfig(mapper=method.split("-")[1], num_threads=1))
             recon = aligner(scene.artefacts, graph, scene.images, AlignConfig())
     else:
-        cfg = AlignConfig(level="coarse" if method == "ours-coarse" else "refine")
+        cfg = AlignConfig(level="coarse" if method == "ours-coarse" else "refine",
+                          fine_solver="adam" if method == "ours-adam" else "ba")
         recon = align_scene(scene.artefacts, graph, scene.images, cfg, progress=False)
     wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
     comps = sorted(recon.components, key=lambda c: -len(c.images))

@@ -27,7 +27,7 @@ PAIRWISE_OPTIONS = [*WEIGHTS_OPTIONS, *GRAPH_OPTIONS, "on_bad_image", *PREPROCES
                     "pairwise.geometry", "pairwise.precision", *DEVICE_OPTIONS, *FAST_CPU_OPTIONS, "timeout_s"]
 FILTER_OPTIONS = [*TAU_OPTIONS, "filter_enabled", "min_matches"]
 ALIGN_OPTIONS = ["align.level", "align.init", "align.shared_intrinsics", "align.known_intrinsics", "align.niter1",
-                 "align.niter2", "align.device", "align.num_threads"]
+                 "align.niter2", "align.fine_solver", "align.ba_depth_sigma", "align.device", "align.num_threads"]
 MASK_OPTIONS = ["masks"]
 VIDEO_OPTIONS = ["video.fps", "video.every", "video.blur_ratio", "video.duplicate_diff", "video.frames"]
 EXPORT_OPTIONS = ["conf_threshold", "sparse_only", "glb", "viewer", "clean_depth", "tsdf_voxel", "depth_maps",

@@ -13,6 +13,8 @@ from types import SimpleNamespace
 import pytest
 import torch
 
+pytestmark = pytest.mark.slow  # minutes of CPU: the slow tier (pytest -m slow)
+
 BENCH = Path(__file__).resolve().parents[2] / "examples" / "benchmarks"
 sys.path.insert(0, str(BENCH))
 gpu_check = pytest.importorskip("gpu_check")

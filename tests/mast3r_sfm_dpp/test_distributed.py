@@ -38,6 +38,8 @@ from mast3r_sfm_dpp.distributed import (
 from mast3r_sfm_dpp.sfm.pairwise.artefact import ArtefactStore
 from mast3r_sfm_dpp.sfm.scene_graph.graphs import make_pairs
 
+pytestmark = pytest.mark.slow  # minutes of CPU: the slow tier (pytest -m slow)
+
 REPO = Path(__file__).resolve().parents[2]
 LAUNCH_TIMEOUT_S = 300
 

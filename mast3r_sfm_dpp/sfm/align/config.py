@@ -110,10 +110,11 @@ class AlignConfig:
     converged coarse stage here, and 150 reach the accuracy of 300 on the §8.2 scenes at half the cost. Bundle
     adjustment: the most Levenberg-Marquardt iterations per round (it usually stops earlier, on a relative
     cost decrease below 1e-7)."""
-    fine_solver: Literal["ba", "adam"] = "ba"
-    """'ba' (default): bundle adjustment over multi-view tracks with free 3D points, second order
-    (:mod:`mast3r_sfm_dpp.sfm.align.refine`); 'adam': the first-order reprojection stage on frozen canonical
-    depths (the earlier fine stage)."""
+    fine_solver: Literal["ba", "adam"] = "adam"
+    """'ba': bundle adjustment over multi-view tracks with free 3D points, second order
+    (:mod:`mast3r_sfm_dpp.sfm.align.refine`); 'adam' (default for now): the first-order reprojection stage on
+    frozen canonical depths. 'ba' is not yet the default because the accuracy tests written for the Adam stage
+    have not been re-run against it (see the README, "Cameras")."""
     ba_rounds: int = 3
     """Bundle-adjustment rounds; between rounds the observations with a reprojection error above
     :attr:`ba_max_error_px` are dropped (the tracks re-filtered, as COLMAP's mapper does)."""

@@ -7,6 +7,8 @@ from mast3r_sfm_dpp.sfm.align.component import align_component_levels
 from mast3r_sfm_dpp.sfm.align.config import LEVELS, AlignConfig
 from mast3r_sfm_dpp.synthetic import SyntheticConfig, make_scene
 
+pytestmark = pytest.mark.slow  # minutes of CPU: the slow tier (pytest -m slow)
+
 COLUMNS = ("ate_rel", "ate_depth", "rre_med", "rre_max", "rte_med", "focal_med", "focal_max", "depth")
 
 # §8.2, official sparse GA on the same kind of scene (8 cameras / 120 degrees, swin-2-noncyclic), as

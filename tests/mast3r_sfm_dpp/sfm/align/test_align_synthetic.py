@@ -8,6 +8,8 @@ from mast3r_sfm_dpp.sfm.align.geometry import pixel_grid, pixel_rays, transform_
 from mast3r_sfm_dpp.sfm.pairwise.artefact import ArtefactStore
 from mast3r_sfm_dpp.synthetic import SyntheticConfig, make_scene
 
+pytestmark = pytest.mark.slow  # minutes of CPU: the slow tier (pytest -m slow)
+
 SMALL = dict(width=128, height=96, n_images=6)
 
 
