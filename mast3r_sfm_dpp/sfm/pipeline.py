@@ -162,8 +162,6 @@ class RunConfig:
     pixel; none = no masks."""
 
     def __post_init__(self) -> None:
-        if self.masks is not None:  # absolute: `align OUT` may run from another folder
-            self.masks = str(Path(self.masks).resolve())
         check_tau(self.tau)
         check_min_matches(self.min_matches)
         check_timeout_s(self.timeout_s)
@@ -172,6 +170,8 @@ class RunConfig:
         if self.tsdf_voxel is not None:
             check_positive("tsdf_voxel", "TSDF voxel size in world units (--tsdf)", self.tsdf_voxel)
         check_field_types(self)
+        if self.masks is not None:  # absolute: `align OUT` may run from another folder
+            self.masks = str(Path(self.masks).resolve())
         if self.graph is not None:
             parse_graph(self.graph)
         # one tau for the whole run; without the filter every pair needs its geometry
