@@ -55,7 +55,28 @@ class BundleOptions:
     max_iterations: int = 30
     function_tolerance: float = 1e-7
     root: int = 0
-    """Image whose pose is held fixed (the gauge)."""
+    """Image whose pose (and depth scale) is held fixed: the gauge. Ignored when :attr:`fixed` or
+    :attr:`pose_prior` give the frame."""
+    fixed: tuple[int, ...] = ()
+    """Images whose poses are held at their starting values (known poses)."""
+    pose_prior: PosePrior | None = None
+    """Known poses held by a Gaussian prior instead."""
+
+
+@dataclass
+class PosePrior:
+    """A Gaussian prior on the poses of some images: rotation (radians, about the camera axes) and translation."""
+
+    images: np.ndarray
+    """(k,) image indices."""
+    rotation: np.ndarray
+    """(k, 3, 3) world-to-camera rotations."""
+    translation: np.ndarray
+    """(k, 3) world-to-camera translations."""
+    rotation_sigma: float
+    """Std (radians)."""
+    translation_sigma: float
+    """Std (world units)."""
 
 
 @dataclass
@@ -121,6 +142,16 @@ def _exp_so3(w: np.ndarray) -> np.ndarray:
     a = np.where(small, 1.0, np.sin(theta) / np.where(small, 1.0, theta))
     b = np.where(small, 0.5, (1 - np.cos(theta)) / np.where(small, 1.0, theta**2))
     return np.eye(3) + a * k + b * k @ k
+
+
+def _log_so3(R: np.ndarray) -> np.ndarray:
+    """(n, 3) rotation vectors of rotation matrices ``R`` (n, 3, 3) (angles below pi)."""
+    cos = np.clip((np.trace(R, axis1=1, axis2=2) - 1) / 2, -1.0, 1.0)
+    theta = np.arccos(cos)
+    vee = np.stack([R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0], R[:, 1, 0] - R[:, 0, 1]], 1)
+    small = theta < 1e-8
+    factor = np.where(small, 0.5, theta / (2 * np.sin(np.where(small, 1.0, theta))))
+    return vee * factor[:, None]
 
 
 class _Linearisation:
@@ -225,16 +256,26 @@ def _scale_anchor(state: BundleState, root: int) -> tuple[int, int]:
     return far, int(np.argmax(np.abs(state.rotation[far] @ (c[far] - c[root]))))
 
 
+def _gauge(opt: BundleOptions) -> tuple[set[int], int | None]:
+    """Images whose poses are constant, and the image whose depth scale is (``None``: none)."""
+    if opt.fixed:
+        return set(opt.fixed), None
+    if opt.pose_prior is not None and len(opt.pose_prior.images):
+        return set(), None
+    return {opt.root}, opt.root
+
+
 def _reduced_map(n: int, opt: BundleOptions, depth_prior: bool, anchor: tuple[int, int] | None) -> sp.csr_matrix:
     """(10n, P) map from the free (reduced) unknowns to the full per-image ones."""
     rows, cols, p = [], [], 0
+    constant, scale_root = _gauge(opt)
     for img in range(n):
         for k in range(6):
-            if img != opt.root and (img, k - 3) != anchor:
+            if img not in constant and (img, k - 3) != anchor:
                 rows.append(img * BLOCK + k)
                 cols.append(p)
                 p += 1
-        if depth_prior and img != opt.root:
+        if depth_prior and img != scale_root:
             rows.append(img * BLOCK + 6)
             cols.append(p)
             p += 1
@@ -269,6 +310,17 @@ def _prior(state: BundleState, init: BundleState, A: sp.csr_matrix, opt: BundleO
         cost += float((d**2 / sigma**2).sum())
     if opt.intrinsics == "shared":  # one prior, not n
         h, g, cost = h / n, g / n, cost / n
+    pp = opt.pose_prior
+    if pp is not None and len(pp.images):
+        # R = exp(phi) R_prior: phi is the rotation step's coordinate; t directly
+        phi = _log_so3(state.rotation[pp.images] @ pp.rotation.transpose(0, 2, 1))
+        dt = state.translation[pp.images] - pp.translation
+        for k in range(3):
+            h[pp.images * BLOCK + k] += 1.0 / pp.rotation_sigma**2
+            g[pp.images * BLOCK + k] += phi[:, k] / pp.rotation_sigma**2
+            h[pp.images * BLOCK + 3 + k] += 1.0 / pp.translation_sigma**2
+            g[pp.images * BLOCK + 3 + k] += dt[:, k] / pp.translation_sigma**2
+        cost += float((phi**2).sum() / pp.rotation_sigma**2 + (dt**2).sum() / pp.translation_sigma**2)
     return A.T @ h, A.T @ g, cost / 2
 
 
@@ -328,7 +380,10 @@ def adjust(state: BundleState, tracks: Tracks, log_depth: np.ndarray | None, siz
     t0 = time.perf_counter()
     depth = log_depth if opt.depth_sigma > 0 else None
     n = len(state.rotation)
-    A = _reduced_map(n, opt, depth is not None, None if depth is not None or n < 2 else _scale_anchor(state, opt.root))
+    constant, _ = _gauge(opt)
+    needs_anchor = depth is None and n >= 2 and len(constant) < 2 and opt.pose_prior is None
+    anchor = _scale_anchor(state, next(iter(constant), opt.root)) if needs_anchor else None
+    A = _reduced_map(n, opt, depth is not None, anchor)
     pattern = _SchurPattern(tracks, n)
     init = state.copy()
 

@@ -80,6 +80,10 @@ def _meta_digest(meta: ImageMeta | None, name: str) -> str:
         if meta.mask is not None:  # only when set: keys without masks are those of earlier releases
             h.update(b"mask")
             _update_array(h, np.asarray(meta.mask, bool))
+        for label, value in ((b"cam2world", meta.cam2world), (b"focal_prior", meta.focal_prior)):
+            if value is not None:  # likewise
+                h.update(label)
+                _update_array(h, np.asarray(value, np.float64))
     return h.hexdigest()
 
 

@@ -135,7 +135,8 @@ def _outputs(prob: Problem, stats: dict, refined: Refined | None = None) -> Alig
         rot, center, focal, pp = refined.rotation, refined.center, refined.focal, refined.pp
         depths = [d * s for d, s in zip(depths, refined.depth_scale)]
         sparse = sparse_from_tracks(refined, [m.colors for m in prob.metas], prob.unit)
-    center = center * prob.unit
+    unit = prob.unit if refined is None or refined.unit is None else refined.unit
+    center = center * unit
     images = []
     for i, meta in enumerate(prob.metas):
         c2w = np.eye(4)
@@ -144,7 +145,7 @@ def _outputs(prob: Problem, stats: dict, refined: Refined | None = None) -> Alig
         images.append(RegisteredImage(
             name=meta.name, cam2world=c2w, K=K, size=tuple(meta.size),
             K_orig=None if meta.to_orig is None else meta.to_orig @ K, orig_size=meta.orig_size,
-            depth=(depths[i] * prob.unit).astype(np.float32), depth_conf=prob.views[i].conf.astype(np.float32),
+            depth=(depths[i] * unit).astype(np.float32), depth_conf=prob.views[i].conf.astype(np.float32),
             colors=meta.colors))
     return AlignedComponent(images=images, sparse=sparse, edges=prob.edges, stats=stats)
 

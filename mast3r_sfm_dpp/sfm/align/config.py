@@ -123,6 +123,14 @@ class AlignConfig:
     ba_min_angle_deg: float = 1.5
     """Without a depth prior, tracks triangulated under this angle (degrees) are dropped after a round
     (COLMAP's mapper: 1.5); with one, the prior holds them."""
+    known_poses: Literal["none", "fixed", "prior"] = "none"
+    """'fixed': images with a known pose (``ImageMeta.cam2world``) keep it, and the component is expressed in the
+    user's world frame; 'prior': they start there and a Gaussian prior holds them (:attr:`pose_prior_deg`,
+    :attr:`pose_prior_position`); 'none': known poses are ignored. Needs ``fine_solver='ba'``."""
+    pose_prior_deg: float = 1.0
+    """Std (degrees) of the rotation prior of a known pose (``known_poses='prior'``)."""
+    pose_prior_position: float = 0.01
+    """Std of the position prior of a known pose, as a fraction of the RMS spread of the known camera centres."""
     ba_focal_prior: float = 0.001
     """Std of the Gaussian prior on log focal around the point maps' estimate in the bundle adjustment.
     Measured on the synthetic 'mild' rings at 256x192: 0.01 lets the focal drift by 0.6 % and ATE_rel triple
@@ -178,10 +186,16 @@ class AlignConfig:
         if self.level not in LEVELS:
             raise ValueError(f"level must be one of {LEVELS}, got {self.level!r}")
         if self.fine_solver not in ("ba", "adam"):
-            raise ValueError(f"fine_solver must be 'ba' or 'adam', got {self.fine_solver!r}")
+            raise UserError(f"fine_solver must be 'ba' or 'adam', got {self.fine_solver!r}")
         check_int("ba_rounds", "bundle-adjustment rounds", self.ba_rounds, 1, 100)
         check_finite("ba_max_error_px", "a positive reprojection error bound", self.ba_max_error_px, 1e-6, 1e6)
         check_finite("ba_min_angle_deg", "a triangulation angle", self.ba_min_angle_deg, 0.0, 90.0)
+        if self.known_poses not in ("none", "fixed", "prior"):
+            raise UserError(f"known_poses must be 'none', 'fixed' or 'prior', got {self.known_poses!r}")
+        if self.known_poses != "none" and self.fine_solver != "ba":
+            raise UserError("known poses are used by the bundle adjustment: set fine_solver='ba'")
+        check_finite("pose_prior_deg", "a positive angle", self.pose_prior_deg, 1e-9, 180.0)
+        check_finite("pose_prior_position", "a positive fraction", self.pose_prior_position, 1e-12, 1e3)
         for name in ("ba_focal_prior", "ba_pp_prior"):
             check_finite(name, "a positive prior std", getattr(self, name), 1e-9, 10.0)
         check_finite("ba_depth_sigma", "a non-negative relative depth error", self.ba_depth_sigma, 0.0, 10.0)

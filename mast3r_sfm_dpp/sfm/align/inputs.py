@@ -27,6 +27,11 @@ class ImageMeta:
     """(H, W, 3) uint8 network-resolution image, used to colour sparse points."""
     K: np.ndarray | None = None
     """(3, 3) known intrinsics at network resolution (used with ``AlignConfig.known_intrinsics``)."""
+    cam2world: np.ndarray | None = None
+    """(4, 4) known camera-to-world pose in the user's world frame (OpenCV camera axes), or None
+    (used with ``AlignConfig.known_poses``)."""
+    focal_prior: float | None = None
+    """Focal length (px, network resolution) from EXIF, used as a prior; None: none."""
     mask: np.ndarray | None = None
     """(H, W) bool network-resolution mask, True = use the pixel (:mod:`mast3r_sfm_dpp.sfm.masks`); ``None``:
     every pixel."""

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import logging
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import torch
@@ -23,6 +23,7 @@ from mast3r_sfm_dpp.sfm.align import losses
 from mast3r_sfm_dpp.sfm.align.bundle import BundleOptions, BundleState, adjust
 from mast3r_sfm_dpp.sfm.align.config import AlignConfig
 from mast3r_sfm_dpp.sfm.align.dense import GREY
+from mast3r_sfm_dpp.sfm.align.known_poses import given_poses, known_images, pose_prior, to_user_frame
 from mast3r_sfm_dpp.sfm.align.model import Cameras, lift, pixel_depth
 from mast3r_sfm_dpp.sfm.align.problem import Problem
 from mast3r_sfm_dpp.sfm.align.tracks import Tracks, build_tracks, triangulation_angle
@@ -47,6 +48,9 @@ class Refined:
     tracks: Tracks
     points: np.ndarray
     """(T, 3) world points of the tracks."""
+    unit: float | None = None
+    """Length of one unit of this result in the input's units (``None``: the problem's normalised unit); 1 when
+    known poses put it in the user's frame."""
 
 
 def _options(cfg: AlignConfig, root: int) -> BundleOptions:
@@ -93,6 +97,14 @@ def refine(prob: Problem, cfg: AlignConfig) -> tuple[Refined, dict]:
                         log_scale=np.zeros(len(rot)), log_focal=np.log(cams.focal.double().cpu().numpy()),
                         pp=cams.pp.double().cpu().numpy(), points=_mean_by_track(tracks, world[tracks.source]))
     opt = _options(cfg, prob.model.root)
+    known = known_images(prob.metas, cfg)
+    if len(known):
+        state = to_user_frame(state, prob.metas, known, prob.unit)
+        if cfg.known_poses == "fixed":
+            state.rotation[known], state.translation[known] = given_poses(prob.metas, known)
+            opt = replace(opt, fixed=tuple(int(i) for i in known))
+        else:
+            opt = replace(opt, pose_prior=pose_prior(prob.metas, known, cfg))
     iterations, history = 0, []
     for rnd in range(cfg.ba_rounds):
         state, report = adjust(state, tracks, log_depth_sides[tracks.source], prob.sizes, opt)
@@ -125,7 +137,8 @@ def refine(prob: Problem, cfg: AlignConfig) -> tuple[Refined, dict]:
                  reprojection_error_px_mean=float(np.mean(err)) if len(err) else None)
     c2w = state.rotation.transpose(0, 2, 1)
     return Refined(rotation=c2w, center=state.centers, focal=np.exp(state.log_focal), pp=state.pp,
-                   depth_scale=depth_scale, tracks=tracks, points=state.points), stats
+                   depth_scale=depth_scale, tracks=tracks, points=state.points,
+                   unit=1.0 if len(known) else None), stats
 
 
 def sparse_from_tracks(refined: Refined, colors: list[np.ndarray | None], unit: float) -> SparsePoints:
@@ -141,4 +154,5 @@ def sparse_from_tracks(refined: Refined, colors: list[np.ndarray | None], unit: 
     obs = [(int(i), float(x), float(y)) for i, (x, y) in zip(t.image, t.uv)]
     bounds = t.starts
     observations = [obs[bounds[k]:bounds[k + 1]] for k in range(t.num_tracks)]
-    return SparsePoints(xyz=(refined.points * unit).astype(np.float32), rgb=rgb, observations=observations)
+    scale = unit if refined.unit is None else refined.unit
+    return SparsePoints(xyz=(refined.points * scale).astype(np.float32), rgb=rgb, observations=observations)

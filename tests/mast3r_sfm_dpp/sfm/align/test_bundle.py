@@ -116,3 +116,39 @@ def test_depth_prior_fixes_the_scale_and_pulls_towards_the_point_maps():
     centers = -np.einsum("nji,nj->ni", R, t)
     np.testing.assert_allclose(out.centers, centers, atol=0.01 * np.ptp(centers, 0).max())
     assert np.abs(out.log_scale).max() < 0.01
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("mode", ["fixed", "prior"])
+def test_known_poses_put_the_component_in_the_users_frame(mode):
+    """Half the cameras of a synthetic arc given with their true poses in a shifted, rotated, scaled world: the
+    aligned component lands in that world, the given poses are kept (fixed) or nearly (prior), and the other
+    cameras follow them."""
+    from dataclasses import replace as dc_replace
+
+    from mast3r_sfm_dpp.sfm.align.component import align_component
+    from mast3r_sfm_dpp.sfm.align.config import AlignConfig
+    from mast3r_sfm_dpp.synthetic import SyntheticConfig, make_scene
+
+    scene = make_scene(SyntheticConfig(n_images=6, width=128, height=96, preset="mild", graph="swin-2-noncyclic"))
+    world = np.eye(4)
+    world[:3, :3] = rotation_about_axis(np.array([0.3, 1.0, 0.2]), 0.7)
+    world[:3, 3] = [5.0, -2.0, 1.0]
+    truth = {}
+    for k, name in enumerate(scene.names):
+        c2w = world @ scene.cam2world[k]
+        c2w[:3, 3] = world[:3, 3] + 3.0 * (world[:3, :3] @ scene.cam2world[k][:3, 3])
+        truth[name] = c2w
+    known = scene.names[::2]
+    images = {n: dc_replace(m, cam2world=truth[n] if n in known else None) for n, m in scene.images.items()}
+    cfg = AlignConfig(fine_solver="ba", known_poses=mode, niter1=150)
+    comp = align_component(scene.artefacts, images, cfg, progress=False)
+    got = {im.name: im.cam2world for im in comp.images}
+    spread = np.ptp(np.stack([truth[n][:3, 3] for n in scene.names]), 0).max()
+    for name in scene.names:
+        err = np.linalg.norm(got[name][:3, 3] - truth[name][:3, 3]) / spread
+        rot = np.degrees(np.arccos(np.clip((np.trace(got[name][:3, :3].T @ truth[name][:3, :3]) - 1) / 2, -1, 1)))
+        if name in known and mode == "fixed":
+            assert err < 1e-9 and rot < 1e-6
+        else:
+            assert err < 0.05 and rot < 2.0, (name, err, rot)
