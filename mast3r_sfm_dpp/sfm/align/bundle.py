@@ -53,7 +53,7 @@ class BundleOptions:
     """'per_image', 'shared' (one focal and principal point) or 'fixed'."""
     optimize_pp: bool = True
     max_iterations: int = 30
-    function_tolerance: float = 1e-7
+    function_tolerance: float = 1e-6
     root: int = 0
     """Image whose pose (and depth scale) is held fixed: the gauge. Ignored when :attr:`fixed` or
     :attr:`pose_prior` give the frame."""
@@ -61,6 +61,9 @@ class BundleOptions:
     """Images whose poses are held at their starting values (known poses)."""
     pose_prior: PosePrior | None = None
     """Known poses held by a Gaussian prior instead."""
+    focal_prior: tuple[np.ndarray, np.ndarray] | None = None
+    """Per image, the log focal (n,) and its std (n,) of the focal prior (e.g. from EXIF); ``None``: the starting
+    focal with :attr:`focal_sigma`."""
 
 
 @dataclass
@@ -160,7 +163,7 @@ class _Linearisation:
     def __init__(self, state: BundleState, tracks: Tracks, log_depth: np.ndarray | None, opt: BundleOptions):
         i, t = tracks.image, tracks.track
         R = state.rotation[i]
-        rx = np.einsum("oij,oj->oi", R, state.points[t])
+        rx = _apply_rows(R, state.points[t])
         xc = rx + state.translation[i]
         z = np.where(np.abs(xc[:, 2]) > 1e-9, xc[:, 2], 1e-9)
         f = np.exp(state.log_focal)[i]
@@ -201,19 +204,27 @@ class _Linearisation:
         r *= sw
         self.residual, self.Jc, self.Jp = r, Jc, Jp
         # per-track point blocks, per-image diagonal blocks, gradients
-        self.V = _sum_by(t, np.einsum("oki,okj->oij", Jp, Jp), tracks.num_tracks)
-        self.gp = _sum_by(t, np.einsum("oki,ok->oi", Jp, r), tracks.num_tracks)
+        JpT, JcT = Jp.transpose(0, 2, 1), Jc.transpose(0, 2, 1)
+        self.V = _sum_by(t, JpT @ Jp, tracks.num_tracks)
+        self.gp = _sum_by(t, _apply_rows(JpT, r), tracks.num_tracks)
         n = len(state.rotation)
-        self.U = _sum_by(i, np.einsum("oki,okj->oij", Jc, Jc), n)
-        self.gc = _sum_by(i, np.einsum("oki,ok->oi", Jc, r), n)
-        self.W = np.einsum("oki,okj->oij", Jc, Jp)  # (O, 10, 3)
+        self.U = _sum_by(i, JcT @ Jc, n)
+        self.gc = _sum_by(i, _apply_rows(JcT, r), n)
+        self.W = JcT @ Jp  # (O, 10, 3)
 
 
 def _sum_by(index: np.ndarray, values: np.ndarray, size: int) -> np.ndarray:
     """Sum of ``values`` (O, ...) grouped by ``index`` (O,) into (size, ...)."""
     flat = values.reshape(len(values), -1)
-    out = np.stack([np.bincount(index, weights=flat[:, k], minlength=size) for k in range(flat.shape[1])], 1)
+    cols = flat.shape[1]
+    slots = (index[:, None] * cols + np.arange(cols)).ravel()
+    out = np.bincount(slots, weights=flat.ravel(), minlength=size * cols)
     return out.reshape((size,) + values.shape[1:])
+
+
+def _apply_rows(M: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """``M @ v`` row by row: (O, a, b) matrices times (O, b) vectors -> (O, a)."""
+    return (M @ v[:, :, None])[:, :, 0]
 
 
 class _SchurPattern:
@@ -299,10 +310,11 @@ def _prior(state: BundleState, init: BundleState, A: sp.csr_matrix, opt: BundleO
     """Diagonal Hessian, gradient (in reduced unknowns) and cost of the intrinsics priors."""
     n = len(state.rotation)
     h, g = np.zeros(BLOCK * n), np.zeros(BLOCK * n)
-    df = state.log_focal - init.log_focal
-    h[7::BLOCK] = 1.0 / opt.focal_sigma**2
-    g[7::BLOCK] = df / opt.focal_sigma**2
-    cost = float((df**2).sum()) / opt.focal_sigma**2
+    center, sigma = opt.focal_prior or (init.log_focal, np.full(n, opt.focal_sigma))
+    df = state.log_focal - center
+    h[7::BLOCK] = 1.0 / sigma**2
+    g[7::BLOCK] = df / sigma**2
+    cost = float((df**2 / sigma**2).sum())
     for k in range(2):
         sigma = opt.pp_sigma * sizes[:, k]
         d = state.pp[:, k] - init.pp[:, k]
@@ -332,30 +344,31 @@ def _solve(lin: _Linearisation, pattern: _SchurPattern, tracks: Tracks, A: sp.cs
         Vinv = np.linalg.inv(V)
     except np.linalg.LinAlgError:
         return None
-    Y = np.einsum("oij,ojk->oik", lin.W, Vinv[tracks.track])  # (O, 10, 3)
-    data = np.zeros((len(pattern.blocks), BLOCK * BLOCK))
+    Y = lin.W @ Vinv[tracks.track]  # (O, 10, 3)
+    WT = lin.W.transpose(0, 2, 1)
+    data = np.zeros(len(pattern.blocks) * BLOCK * BLOCK)
     for obs, ids in zip(pattern.groups, pattern.block_ids):
         k = obs.shape[1]
         step = max(1, ENTRIES_PER_CHUNK // (k * k * BLOCK * BLOCK))
         for s in range(0, len(obs), step):
             o = obs[s:s + step]
-            prod = np.einsum("taic,tbjc->tabij", Y[o], lin.W[o]).reshape(-1, BLOCK * BLOCK)
-            flat = ids[s:s + step].ravel()
-            for e in range(BLOCK * BLOCK):
-                data[:, e] -= np.bincount(flat, weights=prod[:, e], minlength=len(data))
+            prod = Y[o][:, :, None] @ WT[o][:, None]  # (t, k, k, 10, 10): Y_a W_b^T
+            slots = (ids[s:s + step].reshape(-1, 1) * (BLOCK * BLOCK) + np.arange(BLOCK * BLOCK)).ravel()
+            data -= np.bincount(slots, weights=prod.ravel(), minlength=len(data))
+    data = data.reshape(-1, BLOCK * BLOCK)
     U = lin.U + mu * np.einsum("nii->ni", lin.U)[:, :, None] * np.eye(BLOCK)
     np.add.at(data, pattern.diagonal, U.reshape(len(U), -1))
     S = A.T @ pattern.matrix(data.reshape(-1, BLOCK, BLOCK)).tocsr() @ A
     S = S + sp.diags(prior_h * (1 + mu) + 1e-9)
-    rhs_full = -lin.gc + _sum_by(tracks.image, np.einsum("oij,oj->oi", Y, lin.gp[tracks.track]), len(U))
+    rhs_full = -lin.gc + _sum_by(tracks.image, _apply_rows(Y, lin.gp[tracks.track]), len(U))
     rhs = A.T @ rhs_full.ravel() - prior_g
     try:
         dc = spla.splu(S.tocsc()).solve(rhs)
     except RuntimeError:
         return None
     dfull = (A @ dc).reshape(-1, BLOCK)
-    wdc = np.einsum("oij,oi->oj", lin.W, dfull[tracks.image])
-    dp = np.einsum("tij,tj->ti", Vinv, -lin.gp - _sum_by(tracks.track, wdc, tracks.num_tracks))
+    wdc = _apply_rows(WT, dfull[tracks.image])
+    dp = _apply_rows(Vinv, -lin.gp - _sum_by(tracks.track, wdc, tracks.num_tracks))
     return dfull, dp
 
 

@@ -109,7 +109,7 @@ class AlignConfig:
     """Fine iterations; 0 skips the fine stage. Adam (``fine_solver='adam'``): official 300; it starts from a
     converged coarse stage here, and 150 reach the accuracy of 300 on the §8.2 scenes at half the cost. Bundle
     adjustment: the most Levenberg-Marquardt iterations per round (it usually stops earlier, on a relative
-    cost decrease below 1e-7)."""
+    cost decrease below 1e-6, as Ceres)."""
     fine_solver: Literal["ba", "adam"] = "adam"
     """'ba': bundle adjustment over multi-view tracks with free 3D points, second order
     (:mod:`mast3r_sfm_dpp.sfm.align.refine`); 'adam' (default for now): the first-order reprojection stage on
@@ -135,6 +135,9 @@ class AlignConfig:
     """Std of the Gaussian prior on log focal around the point maps' estimate in the bundle adjustment.
     Measured on the synthetic 'mild' rings at 256x192: 0.01 lets the focal drift by 0.6 % and ATE_rel triple
     (the point-map focal is far better than what the reprojections of a narrow ring constrain)."""
+    exif_focal_sigma: float = 0.05
+    """Std of the log-focal prior around an EXIF focal (``ImageMeta.focal_prior``), which replaces the point-map
+    prior of that image (EXIF focals are typically within a few percent: lens rounding, crops, focus breathing)."""
     ba_pp_prior: float = 0.001
     """Std of the prior on the principal point (fraction of the image size) in the bundle adjustment."""
     ba_depth_sigma: float = 0.2
@@ -196,7 +199,7 @@ class AlignConfig:
             raise UserError("known poses are used by the bundle adjustment: set fine_solver='ba'")
         check_finite("pose_prior_deg", "a positive angle", self.pose_prior_deg, 1e-9, 180.0)
         check_finite("pose_prior_position", "a positive fraction", self.pose_prior_position, 1e-12, 1e3)
-        for name in ("ba_focal_prior", "ba_pp_prior"):
+        for name in ("ba_focal_prior", "ba_pp_prior", "exif_focal_sigma"):
             check_finite(name, "a positive prior std", getattr(self, name), 1e-9, 10.0)
         check_finite("ba_depth_sigma", "a non-negative relative depth error", self.ba_depth_sigma, 0.0, 10.0)
         for name in ("niter1", "niter2"):

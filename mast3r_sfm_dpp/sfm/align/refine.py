@@ -97,6 +97,11 @@ def refine(prob: Problem, cfg: AlignConfig) -> tuple[Refined, dict]:
                         log_scale=np.zeros(len(rot)), log_focal=np.log(cams.focal.double().cpu().numpy()),
                         pp=cams.pp.double().cpu().numpy(), points=_mean_by_track(tracks, world[tracks.source]))
     opt = _options(cfg, prob.model.root)
+    exif = np.array([np.nan if m.focal_prior is None else m.focal_prior for m in prob.metas], np.float64)
+    if np.isfinite(exif).any():
+        opt = replace(opt, focal_prior=(np.where(np.isfinite(exif), np.log(np.where(np.isfinite(exif), exif, 1.0)),
+                                                 state.log_focal),
+                                        np.where(np.isfinite(exif), cfg.exif_focal_sigma, cfg.ba_focal_prior)))
     known = known_images(prob.metas, cfg)
     if len(known):
         state = to_user_frame(state, prob.metas, known, prob.unit)

@@ -152,3 +152,20 @@ def test_known_poses_put_the_component_in_the_users_frame(mode):
             assert err < 1e-9 and rot < 1e-6
         else:
             assert err < 0.05 and rot < 2.0, (name, err, rot)
+
+
+def test_a_focal_prior_pulls_the_focal_to_its_value():
+    """Each image's focal goes to the centre of its (strong) prior: image 1's is the truth (an EXIF-like focal),
+    the others' their 5 % wrong start, against which the exact reprojections pull."""
+    R, t, X, K, tracks, _ = _scene(seed=5)
+    n = len(R)
+    start = np.log(K[:, 0, 0] * 1.05)
+    st = BundleState(R.copy(), t.copy(), np.zeros(n), start, K[:, :2, 2].copy(), X.copy())
+    center = start.copy()
+    center[1] = np.log(K[1, 0, 0])
+    sigma = np.full(n, 1e-6)
+    opt = BundleOptions(intrinsics="per_image", optimize_pp=False, focal_prior=(center, sigma), max_iterations=30)
+    out, _ = adjust(st, tracks, None, np.array([[320, 240]] * n, float), opt)
+    f = np.exp(out.log_focal)
+    assert abs(f[1] / K[1, 0, 0] - 1) < 1e-4
+    np.testing.assert_allclose(f[[0, 2, 3, 4]], K[[0, 2, 3, 4], 0, 0] * 1.05, rtol=1e-4)
