@@ -98,9 +98,12 @@ class BundleState:
     """(n, 2) principal points (px)."""
     points: np.ndarray
     """(T, 3) world points."""
+    group_log_scale: np.ndarray | None = None
+    """(G,) log depth scale of each depth group (one point map of one pass), when the depth prior is per group."""
 
     def copy(self) -> BundleState:
-        return BundleState(*(np.array(getattr(self, k)) for k in self.__dataclass_fields__))
+        return BundleState(*(None if getattr(self, k) is None else np.array(getattr(self, k))
+                             for k in self.__dataclass_fields__))
 
     @property
     def centers(self) -> np.ndarray:
@@ -160,7 +163,8 @@ def _log_so3(R: np.ndarray) -> np.ndarray:
 class _Linearisation:
     """Residuals, IRLS-weighted Jacobians and their normal-equation blocks at one state."""
 
-    def __init__(self, state: BundleState, tracks: Tracks, log_depth: np.ndarray | None, opt: BundleOptions):
+    def __init__(self, state: BundleState, tracks: Tracks, log_depth: np.ndarray | None, opt: BundleOptions,
+                 group: np.ndarray | None = None):
         i, t = tracks.image, tracks.track
         R = state.rotation[i]
         rx = _apply_rows(R, state.points[t])
@@ -187,12 +191,13 @@ class _Linearisation:
         Jc[:, 0, 8] = Jc[:, 1, 9] = 1.0 / sig
         sw = np.sqrt(w)[:, None]
         if log_depth is not None:
-            ed = (np.log(np.abs(z)) - state.log_scale[i] - log_depth) / opt.depth_sigma
+            scale = state.log_scale[i] if group is None else state.group_log_scale[group]
+            ed = (np.log(np.abs(z)) - scale - log_depth) / opt.depth_sigma
             cd2 = 9.0
             self.cost += float((cd2 * np.log1p(ed**2 / cd2)).sum()) / 2
             r[:, 2] = ed
             dxc[:, 2, 2] = 1.0 / z / opt.depth_sigma
-            Jc[:, 2, 6] = -1.0 / opt.depth_sigma
+            Jc[:, 2, 6] = -1.0 / opt.depth_sigma if group is None else 0.0  # group scales: solved in closed form
             sw = np.concatenate([np.repeat(sw, 2, 1), np.sqrt(1.0 / (1.0 + ed**2 / cd2))[:, None]], 1)
         else:
             sw = np.repeat(sw, 2, 1)
@@ -372,6 +377,22 @@ def _solve(lin: _Linearisation, pattern: _SchurPattern, tracks: Tracks, A: sp.cs
     return dfull, dp
 
 
+def group_scales(state: BundleState, tracks: Tracks, log_depth: np.ndarray, group: np.ndarray,
+                 num_groups: int) -> np.ndarray:
+    """(G,) the median of ``log z - log d`` over each group's observations: the depth scale that minimises a
+    group's robust depth residuals (0 for a group without observations)."""
+    ratio = np.log(np.clip(np.abs(state.camera_points(tracks)[:, 2]), 1e-12, None)) - log_depth
+    order = np.lexsort((ratio, group))
+    g, r = group[order], ratio[order]
+    starts = np.searchsorted(g, np.arange(num_groups))
+    counts = np.bincount(g, minlength=num_groups)
+    out = np.zeros(num_groups)
+    has = counts > 0
+    mid = starts[has] + (counts[has] - 1) // 2
+    out[has] = (r[mid] + r[starts[has] + counts[has] // 2]) / 2
+    return out
+
+
 def _apply(state: BundleState, dc: np.ndarray, dp: np.ndarray) -> BundleState:
     new = state.copy()
     new.rotation = _exp_so3(dc[:, 0:3]) @ state.rotation
@@ -384,24 +405,31 @@ def _apply(state: BundleState, dc: np.ndarray, dp: np.ndarray) -> BundleState:
 
 
 def adjust(state: BundleState, tracks: Tracks, log_depth: np.ndarray | None, sizes: np.ndarray,
-           opt: BundleOptions) -> tuple[BundleState, BundleReport]:
+           opt: BundleOptions, depth_group: np.ndarray | None = None) -> tuple[BundleState, BundleReport]:
     """Minimise the robust cost (module docstring) from ``state``; returns the best state and a report.
 
     ``log_depth`` (O,): the log point-map depth of every observation (``None``, or ``opt.depth_sigma == 0``:
-    no depth prior); ``sizes`` (n, 2): image (W, H).
+    no depth prior); ``sizes`` (n, 2): image (W, H). ``depth_group`` (O,): the point map each observation's depth
+    comes from, when the maps of one image have scales of their own (one per pair and pass, as MASt3R's): each
+    group then gets its own depth scale, re-estimated in closed form at every step, instead of one per image.
     """
     t0 = time.perf_counter()
     depth = log_depth if opt.depth_sigma > 0 else None
+    group = depth_group if depth is not None else None
+    num_groups = int(group.max()) + 1 if group is not None and len(group) else 0
     n = len(state.rotation)
     constant, _ = _gauge(opt)
-    needs_anchor = depth is None and n >= 2 and len(constant) < 2 and opt.pose_prior is None
+    per_image_scale = depth is not None and group is None
+    needs_anchor = not per_image_scale and n >= 2 and len(constant) < 2 and opt.pose_prior is None
     anchor = _scale_anchor(state, next(iter(constant), opt.root)) if needs_anchor else None
-    A = _reduced_map(n, opt, depth is not None, anchor)
+    A = _reduced_map(n, opt, per_image_scale, anchor)
     pattern = _SchurPattern(tracks, n)
     init = state.copy()
 
     def total(s: BundleState) -> tuple[_Linearisation, float, np.ndarray, np.ndarray]:
-        lin = _Linearisation(s, tracks, depth, opt)
+        if group is not None:
+            s.group_log_scale = group_scales(s, tracks, depth, group, num_groups)
+        lin = _Linearisation(s, tracks, depth, opt, group)
         h, g, c = _prior(s, init, A, opt, sizes)
         return lin, lin.cost + c, h, g
 

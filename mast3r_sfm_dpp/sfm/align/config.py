@@ -123,6 +123,11 @@ class AlignConfig:
     ba_min_angle_deg: float = 1.5
     """Without a depth prior, tracks triangulated under this angle (degrees) are dropped after a round
     (COLMAP's mapper: 1.5); with one, the prior holds them."""
+    ba_depth_scale: Literal["pass", "image"] = "pass"
+    """What the depth prior compares with: 'pass' (default) each observation's depth in its own pair's self
+    point map, with one free scale per pair and pass (MASt3R predicts every pair at its own scale, and the
+    canonical map of an image mixes them region by region); 'image': the canonical (coarse-stage) depth, one
+    scale per image."""
     known_poses: Literal["none", "fixed", "prior"] = "none"
     """'fixed': images with a known pose (``ImageMeta.cam2world``) keep it, and the component is expressed in the
     user's world frame; 'prior': they start there and a Gaussian prior holds them (:attr:`pose_prior_deg`,
@@ -193,6 +198,8 @@ class AlignConfig:
         check_int("ba_rounds", "bundle-adjustment rounds", self.ba_rounds, 1, 100)
         check_finite("ba_max_error_px", "a positive reprojection error bound", self.ba_max_error_px, 1e-6, 1e6)
         check_finite("ba_min_angle_deg", "a triangulation angle", self.ba_min_angle_deg, 0.0, 90.0)
+        if self.ba_depth_scale not in ("pass", "image"):
+            raise UserError(f"ba_depth_scale must be 'pass' or 'image', got {self.ba_depth_scale!r}")
         if self.known_poses not in ("none", "fixed", "prior"):
             raise UserError(f"known_poses must be 'none', 'fixed' or 'prior', got {self.known_poses!r}")
         if self.known_poses != "none" and self.fine_solver != "ba":

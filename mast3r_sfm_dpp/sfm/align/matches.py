@@ -33,6 +33,10 @@ class MatchSet:
     """(M,) canonical depth relative to the anchor."""
     offset_b: torch.Tensor
     """(M,)."""
+    own_a: torch.Tensor
+    """(M,) depth of ``uv_a`` in the pair's own self point map of image a (one pass: its own scale)."""
+    own_b: torch.Tensor
+    """(M,)."""
     conf: torch.Tensor
     """(M,) match confidence (loss weight)."""
     pair: torch.Tensor
@@ -55,12 +59,13 @@ def anchor_starts(sizes: list[tuple[int, int]], subsample: int) -> np.ndarray:
     return np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
 
 
-COLUMNS = ("img_a", "img_b", "uv_a", "uv_b", "anchor_a", "anchor_b", "offset_a", "offset_b", "conf", "pair")
+COLUMNS = ("img_a", "img_b", "uv_a", "uv_b", "anchor_a", "anchor_b", "offset_a", "offset_b", "own_a", "own_b", "conf",
+           "pair")
 """The per-match columns of a :class:`MatchSet`."""
 _COMPACT = {"img_a": np.int32, "img_b": np.int32, "uv_a": np.int32, "uv_b": np.int32, "anchor_a": np.int64,
-            "anchor_b": np.int64, "offset_a": np.float32, "offset_b": np.float32, "conf": np.float32,
-            "pair": np.int32}
-"""Storage dtypes of the columns while pairs are collected (22 + 16 bytes per match)."""
+            "anchor_b": np.int64, "offset_a": np.float32, "offset_b": np.float32, "own_a": np.float32,
+            "own_b": np.float32, "conf": np.float32, "pair": np.int32}
+"""Storage dtypes of the columns while pairs are collected (22 + 24 bytes per match)."""
 
 
 def pair_columns(k: int, i: int, j: int, art: PairArtefact, views: list[CanonicalView], starts: np.ndarray,
@@ -73,8 +78,9 @@ def pair_columns(k: int, i: int, j: int, art: PairArtefact, views: list[Canonica
         log.warning("%s / %s: %d matches outside the images ignored", art.image_i, art.image_j, (~ok).sum())
     m = int(ok.sum())
     cols = {}
-    for side, img, xy in (("a", i, xy_a[ok]), ("b", j, xy_b[ok])):
+    for side, img, xy, own in (("a", i, xy_a[ok], g["pts_ii"]), ("b", j, xy_b[ok], g["pts_jj"])):
         H, W = views[img].conf.shape
+        cols[f"own_{side}"] = np.asarray(own[xy[:, 1], xy[:, 0], 2], np.float32)
         cols[f"img_{side}"] = np.full(m, img)
         cols[f"uv_{side}"] = xy
         cols[f"anchor_{side}"] = starts[img] + cell_index(xy, W, H, subsample)

@@ -60,9 +60,22 @@ def _options(cfg: AlignConfig, root: int) -> BundleOptions:
                          optimize_pp=cfg.opt_pp, max_iterations=cfg.niter2, root=root)
 
 
-def _observation_data(cams: Cameras, prob: Problem, inliers: torch.Tensor) -> tuple[Tracks, np.ndarray, np.ndarray]:
-    """Tracks of the inlier matches, with the coarse log depth (2M,) and lift (2M, 3) of every match side
-    (indexed by :attr:`Tracks.source`)."""
+@dataclass
+class _Sides:
+    """Per match side (2M, side a of every match then side b; indexed by :attr:`Tracks.source`)."""
+
+    log_depth: np.ndarray
+    """Log coarse-stage depth."""
+    world: np.ndarray
+    """(2M, 3) lift through the coarse cameras."""
+    log_own: np.ndarray
+    """Log depth in the pair's own self point map."""
+    group: np.ndarray
+    """Index of that point map: ``2 pair`` (side a) or ``2 pair + 1``."""
+
+
+def _observation_data(cams: Cameras, prob: Problem, inliers: torch.Tensor) -> tuple[Tracks, _Sides]:
+    """Tracks of the inlier matches and the per-side data."""
     m = prob.matches.select(inliers)
     img = torch.cat([m.img_a, m.img_b])
     anchor, offset, uv = torch.cat([m.anchor_a, m.anchor_b]), torch.cat([m.offset_a, m.offset_b]), \
@@ -71,7 +84,11 @@ def _observation_data(cams: Cameras, prob: Problem, inliers: torch.Tensor) -> tu
     world = lift(cams, img, anchor, offset, uv).double().cpu().numpy()
     tracks = build_tracks(m.img_a.cpu().numpy(), m.uv_a.cpu().numpy(), m.img_b.cpu().numpy(), m.uv_b.cpu().numpy(),
                           m.conf.double().cpu().numpy(), prob.sizes)
-    return tracks, np.log(np.clip(depth, 1e-9, None)), world
+    pair = m.pair.cpu().numpy().astype(np.int64)
+    own = torch.cat([m.own_a, m.own_b]).double().cpu().numpy()
+    sides = _Sides(log_depth=np.log(np.clip(depth, 1e-9, None)), world=world,
+                   log_own=np.log(np.clip(own, 1e-9, None)), group=np.concatenate([2 * pair, 2 * pair + 1]))
+    return tracks, sides
 
 
 def _mean_by_track(tracks: Tracks, values: np.ndarray) -> np.ndarray:
@@ -87,7 +104,7 @@ def refine(prob: Problem, cfg: AlignConfig) -> tuple[Refined, dict]:
         cams = prob.model()
         r = losses.coarse_residuals(cams, prob.matches, cfg.pixel_sigma, cfg.depth_sigma)
     inliers = r <= cfg.fine_outlier_factor * cfg.coarse_scale
-    tracks, log_depth_sides, world = _observation_data(cams, prob, inliers)
+    tracks, sides = _observation_data(cams, prob, inliers)
     stats = {"fine_inliers": int(inliers.sum()), "fine_matches": len(inliers), "tracks": tracks.num_tracks,
              "observations": len(tracks)}
     c2w = cams.rotation.double().cpu().numpy()
@@ -95,7 +112,7 @@ def refine(prob: Problem, cfg: AlignConfig) -> tuple[Refined, dict]:
     rot = c2w.transpose(0, 2, 1)
     state = BundleState(rotation=rot, translation=-np.einsum("nij,nj->ni", rot, centers),
                         log_scale=np.zeros(len(rot)), log_focal=np.log(cams.focal.double().cpu().numpy()),
-                        pp=cams.pp.double().cpu().numpy(), points=_mean_by_track(tracks, world[tracks.source]))
+                        pp=cams.pp.double().cpu().numpy(), points=_mean_by_track(tracks, sides.world[tracks.source]))
     opt = _options(cfg, prob.model.root)
     exif = np.array([np.nan if m.focal_prior is None else m.focal_prior for m in prob.metas], np.float64)
     if np.isfinite(exif).any():
@@ -112,7 +129,11 @@ def refine(prob: Problem, cfg: AlignConfig) -> tuple[Refined, dict]:
             opt = replace(opt, pose_prior=pose_prior(prob.metas, known, cfg))
     iterations, history = 0, []
     for rnd in range(cfg.ba_rounds):
-        state, report = adjust(state, tracks, log_depth_sides[tracks.source], prob.sizes, opt)
+        if cfg.ba_depth_scale == "pass":
+            state, report = adjust(state, tracks, sides.log_own[tracks.source], prob.sizes, opt,
+                                   sides.group[tracks.source])
+        else:
+            state, report = adjust(state, tracks, sides.log_depth[tracks.source], prob.sizes, opt)
         iterations += report.iterations
         history += report.history
         err, z = state.reprojection_errors(tracks)
@@ -129,10 +150,10 @@ def refine(prob: Problem, cfg: AlignConfig) -> tuple[Refined, dict]:
         tracks, survivors = tracks.select(keep)
         state.points = state.points[survivors]
     err, z = state.reprojection_errors(tracks)
-    if cfg.ba_depth_sigma > 0:
+    if cfg.ba_depth_sigma > 0 and cfg.ba_depth_scale == "image":
         depth_scale = np.exp(state.log_scale)
     else:
-        ratio = np.log(np.clip(z, 1e-9, None)) - log_depth_sides[tracks.source]
+        ratio = np.log(np.clip(z, 1e-9, None)) - sides.log_depth[tracks.source]
         depth_scale = np.exp(np.array([np.median(ratio[tracks.image == i]) if np.any(tracks.image == i) else 0.0
                                        for i in range(len(rot))]))
     stats.update(fine_iters=iterations, fine_seconds=time.perf_counter() - t0, fine_cost_history=history,
