@@ -123,11 +123,12 @@ class AlignConfig:
     ba_min_angle_deg: float = 1.5
     """Without a depth prior, tracks triangulated under this angle (degrees) are dropped after a round
     (COLMAP's mapper: 1.5); with one, the prior holds them."""
-    ba_depth_scale: Literal["pass", "image"] = "pass"
-    """What the depth prior compares with: 'pass' (default) each observation's depth in its own pair's self
-    point map, with one free scale per pair and pass (MASt3R predicts every pair at its own scale, and the
-    canonical map of an image mixes them region by region); 'image': the canonical (coarse-stage) depth, one
-    scale per image."""
+    ba_depth_scale: Literal["pass", "image"] = "image"
+    """What the depth prior compares with: 'image' (default) the canonical (coarse-stage) depth, one free scale
+    per image; 'pass': each observation's depth in its own pair's self point map, one scale per pair and pass
+    (MASt3R predicts every pair at its own scale). Measured on the 16-camera open 'mild' ring at 256x192: 'pass'
+    gives ATE_rel 1.00 % at sigma 0.05 and worse when tighter (2.1 % at 0.02), 'image' 0.71 % at 0.2: the
+    smooth depth errors within one map, not the per-pair scales, limit the prior."""
     known_poses: Literal["none", "fixed", "prior"] = "none"
     """'fixed': images with a known pose (``ImageMeta.cam2world``) keep it, and the component is expressed in the
     user's world frame; 'prior': they start there and a Gaussian prior holds them (:attr:`pose_prior_deg`,
