@@ -11,6 +11,7 @@ from mast3r_sfm_dpp.cli.common import (
     ALIGN_OPTIONS,
     EXPORT_OPTIONS,
     FILTER_OPTIONS,
+    KNOWN_CAMERA_OPTIONS,
     MASK_OPTIONS,
     add_option_groups,
     run_config,
@@ -21,7 +22,8 @@ from mast3r_sfm_dpp.sfm.layout import OutputLayout
 from mast3r_sfm_dpp.sfm.pipeline import RunManifest, align_output
 
 HELP = "re-filter, re-align and re-export an output folder from its pair artefacts (no network)"
-OPTIONS = {"doppelganger filter": FILTER_OPTIONS, "masks": MASK_OPTIONS, "alignment": ALIGN_OPTIONS,
+OPTIONS = {"doppelganger filter": FILTER_OPTIONS, "masks": MASK_OPTIONS, "known cameras": KNOWN_CAMERA_OPTIONS,
+           "alignment": ALIGN_OPTIONS,
            "export": EXPORT_OPTIONS}
 
 

@@ -27,7 +27,9 @@ PAIRWISE_OPTIONS = [*WEIGHTS_OPTIONS, *GRAPH_OPTIONS, "on_bad_image", *PREPROCES
                     "pairwise.geometry", "pairwise.precision", *DEVICE_OPTIONS, *FAST_CPU_OPTIONS, "timeout_s"]
 FILTER_OPTIONS = [*TAU_OPTIONS, "filter_enabled", "min_matches"]
 ALIGN_OPTIONS = ["align.level", "align.init", "align.shared_intrinsics", "align.known_intrinsics", "align.niter1",
-                 "align.niter2", "align.fine_solver", "align.ba_depth_sigma", "align.device", "align.num_threads"]
+                 "align.niter2", "align.fine_solver", "align.ba_depth_sigma", "align.known_poses", "align.device",
+                 "align.num_threads"]
+KNOWN_CAMERA_OPTIONS = ["intrinsics", "poses", "exif_focal_prior"]
 MASK_OPTIONS = ["masks"]
 VIDEO_OPTIONS = ["video.fps", "video.every", "video.blur_ratio", "video.duplicate_diff", "video.frames"]
 EXPORT_OPTIONS = ["conf_threshold", "sparse_only", "glb", "viewer", "clean_depth", "tsdf_voxel", "depth_maps",
@@ -54,7 +56,19 @@ def run_config(args: argparse.Namespace, paths: Sequence[str], base: RunConfig |
     config = apply_options(base, args, paths)
     if "weights" in paths and given(args, "weights"):  # other weights asked for: the recorded id no longer applies
         config = replace(config, weights_id=None)
-    return config
+    return known_camera_defaults(config, args, paths)
+
+
+def known_camera_defaults(config: RunConfig, args: argparse.Namespace, paths: Sequence[str]) -> RunConfig:
+    """``--poses FILE`` without ``--known-poses`` holds them fixed (``--poses none``: ignored);
+    ``--intrinsics none`` without ``--known-intrinsics`` estimates the intrinsics again."""
+    align = config.align
+    if "poses" in paths and given(args, "poses") and not given(args, "align.known_poses"):
+        align = replace(align, known_poses="none" if config.poses is None else "fixed")
+    if "intrinsics" in paths and given(args, "intrinsics") and config.intrinsics is None \
+            and not given(args, "align.known_intrinsics"):
+        align = replace(align, known_intrinsics=False)
+    return config if align == config.align else replace(config, align=align)
 
 
 # ---------------------------------------------------------------------- single groups, for the other commands

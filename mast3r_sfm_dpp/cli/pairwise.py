@@ -11,6 +11,7 @@ import logging
 
 from mast3r_sfm_dpp.cli.common import (
     FILTER_OPTIONS,
+    KNOWN_CAMERA_OPTIONS,
     MASK_OPTIONS,
     PAIRWISE_OPTIONS,
     VIDEO_OPTIONS,
@@ -24,7 +25,8 @@ from mast3r_sfm_dpp.sfm.pipeline import run_pairwise
 
 HELP = "scene graph + one network pass per pair: artefacts (scores, point maps, matches) and the scene-graph record"
 OPTIONS = {"pairwise stage": PAIRWISE_OPTIONS, "doppelganger filter (for the record)": FILTER_OPTIONS,
-           "masks": MASK_OPTIONS, "video input": VIDEO_OPTIONS}
+           "masks": MASK_OPTIONS, "known cameras (for a later align)": KNOWN_CAMERA_OPTIONS,
+           "video input": VIDEO_OPTIONS}
 
 log = logging.getLogger(__name__)
 

@@ -8,6 +8,7 @@ from mast3r_sfm_dpp.cli.common import (
     ALIGN_OPTIONS,
     EXPORT_OPTIONS,
     FILTER_OPTIONS,
+    KNOWN_CAMERA_OPTIONS,
     MASK_OPTIONS,
     PAIRWISE_OPTIONS,
     VIDEO_OPTIONS,
@@ -26,7 +27,8 @@ from mast3r_sfm_dpp.sfm.pipeline import RunResult
 
 HELP = "reconstruct a folder of images with the doppelganger filter (keep a pair iff score >= tau)"
 OPTIONS = {"video input": VIDEO_OPTIONS, "pairwise stage": PAIRWISE_OPTIONS, "doppelganger filter": FILTER_OPTIONS,
-           "masks": MASK_OPTIONS, "alignment": ALIGN_OPTIONS, "export": EXPORT_OPTIONS}
+           "masks": MASK_OPTIONS, "known cameras": KNOWN_CAMERA_OPTIONS, "alignment": ALIGN_OPTIONS,
+           "export": EXPORT_OPTIONS}
 COLMAP_OPTIONS = ["mapper", "database.two_view", "database.camera_model"]
 """Options of the COLMAP back end (:class:`ColmapBackendConfig` fields), prefixed ``--colmap-``."""
 

@@ -64,6 +64,7 @@ from mast3r_sfm_dpp.sfm.filter import (
     write_scene_graph,
 )
 from mast3r_sfm_dpp.sfm.images import ImageFile, scan_folder
+from mast3r_sfm_dpp.sfm.known_cameras import KnownCameras, load_known_cameras, with_known_cameras
 from mast3r_sfm_dpp.sfm.layout import CONFIG, RESULTS, OutputLayout
 from mast3r_sfm_dpp.sfm.masks import (
     MaskFile,
@@ -160,6 +161,19 @@ class RunConfig:
     accepted too), black = ignore. Masked pixels give no matches, no influence on the poses, no dense points
     and no mesh; the doppelganger scores are computed on the whole images. An image without a mask keeps every
     pixel; none = no masks."""
+    intrinsics: str | None = None
+    """Known intrinsics of every image at the ORIGINAL resolution, kept unchanged by the alignment (sets
+    align.known_intrinsics): a COLMAP cameras.txt (each image's camera from the images.txt beside it or the
+    --poses file; one camera applies to all images; SIMPLE_PINHOLE, PINHOLE, SIMPLE_RADIAL, RADIAL, OPENCV,
+    distortion ignored) or a JSON {"NAME": [[fx, 0, cx], [0, fy, cy], [0, 0, 1]]} (pixel-centre convention);
+    none = estimated."""
+    poses: str | None = None
+    """Known camera poses: a COLMAP images.txt (world-to-camera, as COLMAP writes it) or a JSON
+    {"NAME": 4x4 cam-to-world} (OpenCV axes); images without one are free. What the alignment does with them:
+    --known-poses (fixed when not given); none = no known poses."""
+    exif_focal_prior: bool = False
+    """Read each photo's focal length from its EXIF (FocalLengthIn35mmFilm, else FocalLength with the focal
+    plane resolution) and use it as a prior of the alignment; photos without one get none."""
 
     def __post_init__(self) -> None:
         check_tau(self.tau)
@@ -170,8 +184,11 @@ class RunConfig:
         if self.tsdf_voxel is not None:
             check_positive("tsdf_voxel", "TSDF voxel size in world units (--tsdf)", self.tsdf_voxel)
         check_field_types(self)
-        if self.masks is not None:  # absolute: `align OUT` may run from another folder
-            self.masks = str(Path(self.masks).resolve())
+        for name in ("masks", "intrinsics", "poses"):  # absolute: `align OUT` may run from another folder
+            if getattr(self, name) is not None:
+                setattr(self, name, str(Path(getattr(self, name)).resolve()))
+        if self.intrinsics is not None and not self.align.known_intrinsics:
+            self.align = replace(self.align, known_intrinsics=True)
         if self.graph is not None:
             parse_graph(self.graph)
         # one tau for the whole run; without the filter every pair needs its geometry
@@ -203,6 +220,9 @@ class RunManifest:
     video: dict = field(default_factory=dict)
     """Video input: the source and every sampled frame, used or skipped and why
     (:meth:`~mast3r_sfm_dpp.sfm.video.FrameSelection.to_dict`); empty for a folder of photos."""
+    known_cameras: dict = field(default_factory=dict)
+    """``'intrinsics'`` / ``'poses'`` -> ``{"path": absolute path, "sha256": hex}`` of the known-camera files
+    used (:attr:`RunConfig.intrinsics`, :attr:`RunConfig.poses`); empty without."""
 
     def write(self, path: Path) -> None:
         text = json.dumps({"version": MANIFEST_VERSION, **config_to_dict(self)}, indent=1, default=str)
@@ -260,7 +280,7 @@ def reconstruct(images: str | os.PathLike, out: str | os.PathLike, config: RunCo
         t0 = time.perf_counter()
         pw = run_pairwise(images, out, cfg, progress)
         timings = {"pairwise": time.perf_counter() - t0}
-        metas = image_metas(pw, run_masks(cfg, pw.images))
+        metas = image_metas(pw, run_masks(cfg, pw.images), pw.known_cameras)
         extra = {"changes": pw.changes, **({"video": pw.video} if pw.video else {})}
         return reconstruct_from_artefacts(pw.artefacts, metas, out, cfg, names=[f.name for f in pw.images],
                                           skipped=pw.skipped, timings=timings, aligner=aligner,
@@ -280,7 +300,9 @@ def run_pairwise(images: str | os.PathLike, out: str | os.PathLike, config: RunC
     if is_video(images) or config.video.frames:
         video = video_frames(images, layout, config, progress)
         images = layout.frames
-    masks = run_masks(config, scan_folder(images).images) if config.masks else {}  # before anything is written
+    scanned = scan_folder(images).images if config.masks or _wants_known_cameras(config) else []
+    masks = run_masks(config, scanned) if config.masks else {}  # before anything is written
+    known = run_known_cameras(config, scanned)
     images_root = _check_images_folder(images)
     weights, _ = check_weights(config)
     graph = config.graph
@@ -304,10 +326,12 @@ def run_pairwise(images: str | os.PathLike, out: str | os.PathLike, config: RunC
         manifest = RunManifest(saved, images=str(images_root), inputs=[(f.name, f.sha256) for f in pw.images],
                                pairs=[tuple(p) for p in pw.pairs],
                                producer_id=config.pairwise.producer_id(pw.weights_id, config.preprocess),
-                               skipped=dict(pw.skipped), masks=_mask_hashes(masks, pw.images), video=record)
+                               skipped=dict(pw.skipped), masks=_mask_hashes(masks, pw.images), video=record,
+                               known_cameras=known.files)
         manifest.write(stage.path(CONFIG))
         pw.changes = input_changes(previous, manifest)
         pw.video = record
+        pw.known_cameras = known
         record_scene_graph(pw.artefacts, [f.name for f in pw.images], stage.root, saved)
     return pw
 
@@ -483,14 +507,20 @@ def align_output(out: str | os.PathLike, config: RunConfig | None = None) -> Run
             raise UserError(f"{layout.config}: masks need the input images (to bring them to network resolution), "
                             f"but the input folder {folder} is gone")
         inputs = [ImageFile(folder, name) for name, _ in manifest.inputs] if folder is not None else []
+        if _wants_known_cameras(cfg) and (folder is None or not folder.is_dir()):
+            raise UserError(f"{layout.config}: known cameras need the input images (to bring them to network "
+                            f"resolution), but the input folder {folder} is gone")
         masks = run_masks(cfg, inputs)  # before anything is written
+        known = run_known_cameras(cfg, inputs, manifest.known_cameras)
         artefacts = load_run_artefacts(manifest, ArtefactStore(layout.artefacts))
         metas = _metas_from_folder(manifest, cfg.preprocess)
-        if masks and metas is None:
-            raise UserError(f"{folder}: the input images cannot be re-read, so the masks cannot be applied")
-        metas = with_masks(metas, masks) if metas is not None else None
+        if (masks or known) and metas is None:
+            raise UserError(f"{folder}: the input images cannot be re-read, so the masks or known cameras cannot "
+                            "be applied")
+        metas = with_known_cameras(with_masks(metas, masks), known) if metas is not None else None
         RunManifest(cfg, manifest.images, manifest.inputs, manifest.pairs, manifest.producer_id,
-                    manifest.skipped, _mask_hashes(masks, inputs), manifest.video).write(stage.path(CONFIG))
+                    manifest.skipped, _mask_hashes(masks, inputs), manifest.video,
+                    known.files).write(stage.path(CONFIG))
         record_scene_graph(artefacts, [name for name, _ in manifest.inputs], stage.root, cfg)
         return reconstruct_from_artefacts(artefacts, metas, layout.root, cfg,
                                           names=[name for name, _ in manifest.inputs], skipped=manifest.skipped,
@@ -583,14 +613,38 @@ def record_scene_graph(artefacts: list[PairArtefact], names: list[str], folder: 
     return graph
 
 
-def image_metas(pw: PairwiseOutput, masks: dict[str, MaskFile] | None = None) -> dict[str, ImageMeta]:
-    """Network size, original-resolution mapping, colours and masks of every image (for the alignment)."""
+def image_metas(pw: PairwiseOutput, masks: dict[str, MaskFile] | None = None,
+                known: KnownCameras | None = None) -> dict[str, ImageMeta]:
+    """Network size, original-resolution mapping, colours, masks and known cameras of every image (for the
+    alignment)."""
     metas = {}
     for f, im in zip(pw.images, pw.prepared):
         h, w = im.shape
         metas[f.name] = ImageMeta(name=f.name, size=(w, h), orig_size=tuple(im.orig_size), to_orig=im.to_orig,
                                   colors=im.rgb)
-    return with_masks(metas, masks or {})
+    return with_known_cameras(with_masks(metas, masks or {}), known or KnownCameras())
+
+
+def _wants_known_cameras(config: RunConfig) -> bool:
+    return config.intrinsics is not None or config.poses is not None or config.exif_focal_prior
+
+
+def run_known_cameras(config: RunConfig, images: list[ImageFile], recorded: dict | None = None) -> KnownCameras:
+    """The checked known cameras of ``images`` (:attr:`RunConfig.intrinsics`, :attr:`RunConfig.poses`,
+    :attr:`RunConfig.exif_focal_prior`; empty without). ``recorded``: the files of an earlier run
+    (:attr:`RunManifest.known_cameras`); a file whose content changed since is used, with a warning."""
+    if not _wants_known_cameras(config):
+        return KnownCameras()
+    known = load_known_cameras(images, config.intrinsics, config.poses, exif=config.preprocess.use_exif,
+                               exif_focal=config.exif_focal_prior)
+    for kind, now in known.files.items():
+        before = (recorded or {}).get(kind)
+        if before and before.get("path") == now["path"] and before.get("sha256") != now["sha256"]:
+            log.warning("%s: %s file changed since the run recorded it (SHA-256 %s, now %s): using it as it is now",
+                        now["path"], kind, str(before.get("sha256"))[:12], now["sha256"][:12])
+    if config.poses is not None and config.align.known_poses == "none":
+        log.warning("%s: known poses given but align.known_poses is 'none': they are ignored", config.poses)
+    return known
 
 
 def run_masks(config: RunConfig, images: list[ImageFile]) -> dict[str, MaskFile]:

@@ -110,6 +110,9 @@ class PairwiseOutput:
     """Photos and pairs new since the previous run into the same folder (set by the pipeline)."""
     video: dict = field(default_factory=dict)
     """The frames chosen from a video input, with the reasons for the skipped ones (set by the pipeline)."""
+    known_cameras: object | None = None
+    """The checked known cameras of the images (a :class:`~mast3r_sfm_dpp.sfm.known_cameras.KnownCameras`, set
+    by the pipeline); None: none given."""
 
 
 class PreparedImages(Sequence):
