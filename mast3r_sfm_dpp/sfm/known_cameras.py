@@ -198,6 +198,7 @@ def parse_colmap_images(path: str | os.PathLike) -> dict[str, ColmapImage]:
     while k < len(lines):
         line = lines[k].strip()
         k += 1
+        at = k  # the image line's number
         if not line or line.startswith("#"):
             continue
         parts = line.split(maxsplit=9)
@@ -218,10 +219,10 @@ def parse_colmap_images(path: str | os.PathLike) -> dict[str, ColmapImage]:
                                 f"{lines[k].strip()!r:.80}")
             k += 1
         if name in images:
-            raise UserError(f"{path}:{k}: image {name} listed twice (first at {images[name].where})")
+            raise UserError(f"{path}:{at}: image {name} listed twice (first at {images[name].where})")
         w2c = np.eye(4)
         w2c[:3, :3], w2c[:3, 3] = qvec_to_rotmat(q), t
-        images[name] = ColmapImage(name, camera_id, pose_inverse(w2c), f"{path}:{k}")
+        images[name] = ColmapImage(name, camera_id, pose_inverse(w2c), f"{path}:{at}")
     return images
 
 
