@@ -276,9 +276,10 @@ def reconstruct(images: str | os.PathLike, out: str | os.PathLike, config: RunCo
     layout = OutputLayout(Path(out))
     if not _is_main_rank():
         return run_pairwise(images, out, cfg, progress)
+    known = check_image_inputs(images, cfg)  # before the output folder is locked (created)
     with _staged(layout, "run"):
         t0 = time.perf_counter()
-        pw = run_pairwise(images, out, cfg, progress)
+        pw = run_pairwise(images, out, cfg, progress, known=known)
         timings = {"pairwise": time.perf_counter() - t0}
         metas = image_metas(pw, run_masks(cfg, pw.images), pw.known_cameras)
         extra = {"changes": pw.changes, **({"video": pw.video} if pw.video else {})}
@@ -288,11 +289,12 @@ def reconstruct(images: str | os.PathLike, out: str | os.PathLike, config: RunCo
 
 
 def run_pairwise(images: str | os.PathLike, out: str | os.PathLike, config: RunConfig,
-                 progress: bool = True) -> PairwiseOutput | None:
+                 progress: bool = True, known: KnownCameras | None = None) -> PairwiseOutput | None:
     """The pairwise stage of a run into ``out/artefacts``, its scene-graph record and the run manifest.
 
     The inputs, the pairs file and the weights (against ``config.weights_id``) are checked before anything
-    is written. Returns ``None`` on torchrun ranks other than 0.
+    is written. ``known``: the known cameras already checked (:func:`check_image_inputs`), else read here.
+    Returns ``None`` on torchrun ranks other than 0.
     """
     config = _check_config(config)
     layout = OutputLayout(Path(out))
@@ -300,9 +302,9 @@ def run_pairwise(images: str | os.PathLike, out: str | os.PathLike, config: RunC
     if is_video(images) or config.video.frames:
         video = video_frames(images, layout, config, progress)
         images = layout.frames
-    scanned = scan_folder(images).images if config.masks or _wants_known_cameras(config) else []
+    scanned = scan_folder(images).images if config.masks or (known is None and _wants_known_cameras(config)) else []
     masks = run_masks(config, scanned) if config.masks else {}  # before anything is written
-    known = run_known_cameras(config, scanned)
+    known = known if known is not None else run_known_cameras(config, scanned)
     images_root = _check_images_folder(images)
     weights, _ = check_weights(config)
     graph = config.graph
@@ -334,6 +336,17 @@ def run_pairwise(images: str | os.PathLike, out: str | os.PathLike, config: RunC
         pw.known_cameras = known
         record_scene_graph(pw.artefacts, [f.name for f in pw.images], stage.root, saved)
     return pw
+
+
+def check_image_inputs(images: str | os.PathLike, config: RunConfig) -> KnownCameras | None:
+    """Check the masks and known-camera files of a folder of photos (:class:`UserError` naming the file) before
+    any work; returns the known cameras, or None when a video's frames are checked once extracted
+    (:func:`run_pairwise`)."""
+    if not (config.masks or _wants_known_cameras(config)) or is_video(images) or config.video.frames:
+        return None
+    scanned = scan_folder(images).images
+    run_masks(config, scanned)
+    return run_known_cameras(config, scanned)
 
 
 def check_weights(config: RunConfig) -> tuple[str, str | None]:
