@@ -60,11 +60,14 @@ def run_config(args: argparse.Namespace, paths: Sequence[str], base: RunConfig |
 
 
 def known_camera_defaults(config: RunConfig, args: argparse.Namespace, paths: Sequence[str]) -> RunConfig:
-    """``--poses FILE`` without ``--known-poses`` holds them fixed (``--poses none``: ignored);
-    ``--intrinsics none`` without ``--known-intrinsics`` estimates the intrinsics again."""
+    """``--poses FILE`` without ``--known-poses`` holds them fixed (``--poses none``: ignored), and known poses
+    without ``--fine-solver`` select the bundle adjustment (which uses them); ``--intrinsics none`` without
+    ``--known-intrinsics`` estimates the intrinsics again."""
     align = config.align
     if "poses" in paths and given(args, "poses") and not given(args, "align.known_poses"):
-        align = replace(align, known_poses="none" if config.poses is None else "fixed")
+        known_poses = "none" if config.poses is None else "fixed"
+        solver = "ba" if known_poses != "none" and not given(args, "align.fine_solver") else align.fine_solver
+        align = replace(align, known_poses=known_poses, fine_solver=solver)  # one replace: checked together
     if "intrinsics" in paths and given(args, "intrinsics") and config.intrinsics is None \
             and not given(args, "align.known_intrinsics"):
         align = replace(align, known_intrinsics=False)

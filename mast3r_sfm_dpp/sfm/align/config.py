@@ -219,9 +219,6 @@ class AlignConfig:
         if self.fine_step_px is not None:
             check_finite("fine_step_px", "initial fine step in pixels", self.fine_step_px, 1e-12, 1e6)
         check_int("weiszfeld_iters", "focal initialisation iterations", self.weiszfeld_iters, 0, 10**6)
-        if self.known_poses not in KNOWN_POSES:  # before the type check: the message says what the field does
-            raise UserError(f"known_poses (what the alignment does with known camera poses) must be one of "
-                            f"{', '.join(KNOWN_POSES)}, got {self.known_poses!r}")
         check_field_types(self)
         check_kernel("coarse_loss", self.coarse_loss)
         check_kernel("fine_loss", self.fine_loss)

@@ -66,15 +66,18 @@ def test_run_with_known_intrinsics_records_them_and_keeps_them(scene, tmp_path, 
     # align OUT reuses the recorded file; --poses adds known poses, held 'fixed' by default
     poses = tmp_path / "poses.txt"
     _images_txt(scene, poses)
-    assert main(["align", str(prep.out), "-q", "--poses", str(poses), "--no-viewer", "--no-depth-maps"]) == 0
+    assert main(["align", str(prep.out), "-q", "--poses", str(poses), "--level", "refine", "--no-viewer",
+                 "--no-depth-maps"]) == 0  # refine: the bundle adjustment holds the poses
     saved = json.loads(layout.config.read_text())
     assert saved["config"]["intrinsics"] == str(cams.resolve())
     assert saved["config"]["poses"] == str(poses.resolve()) and saved["config"]["align"]["known_poses"] == "fixed"
+    assert saved["config"]["align"]["fine_solver"] == "ba"  # the solver that uses known poses
     assert saved["known_cameras"]["poses"]["sha256"] == file_sha256(poses)
     (comp,) = layout.components()
     reported = {c["name"]: c for c in json.loads(comp.cameras_json.read_text())["images"]}
     for i, name in enumerate(scene.names):
         np.testing.assert_allclose(reported[name]["K"], scene.K[i], atol=1e-9)
+        np.testing.assert_allclose(reported[name]["cam2world"], scene.cam2world[i], atol=1e-6)  # fixed: as given
 
     # --intrinsics none: estimated again
     assert main(["align", str(prep.out), "-q", "--intrinsics", "none", "--poses", "none", "--no-viewer",

@@ -249,7 +249,7 @@ def test_exif_focal_lengths_in_network_pixels(scene, tmp_path):
 
 # ----------------------------------------------------------------------------------------------- configs
 def test_config_fields(tmp_path, monkeypatch):
-    with pytest.raises(UserError, match="known_poses .* must be one of none, fixed, prior, got 'free'"):
+    with pytest.raises(UserError, match="known_poses must be 'none', 'fixed' or 'prior', got 'free'"):
         AlignConfig(known_poses="free")
     monkeypatch.chdir(tmp_path)
     cfg = RunConfig(intrinsics="cams/cameras.txt", poses="p.txt")
