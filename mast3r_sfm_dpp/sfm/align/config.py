@@ -146,12 +146,13 @@ class AlignConfig:
     prior of that image (EXIF focals are typically within a few percent: lens rounding, crops, focus breathing)."""
     ba_pp_prior: float = 0.001
     """Std of the prior on the principal point (fraction of the image size) in the bundle adjustment."""
-    ba_depth_sigma: float = 0.2
+    ba_depth_sigma: float = 0.0
     """Relative depth error assumed for the point maps' depth prior in the bundle adjustment (one free scale
-    per image, Cauchy kernel at 3 sigmas); 0 disables it (plain bundle adjustment, as COLMAP). Measured on the
-    16-camera open 'mild' ring at 256x192 (ATE_rel): no prior 0.79 %, 0.05: 0.95 %, 0.1: 0.77 %, 0.2: 0.71 %
-    (COLMAP incremental on the same matches: 1.13 %). The point maps' depth errors are smooth and shared by
-    neighbouring pixels, so a tight prior pulls the cameras towards them."""
+    per image, Cauchy kernel at 3 sigmas); 0 (default) disables it: plain bundle adjustment, as COLMAP, with our
+    tracks, initialisation and focal. Measured on the open 'mild' rings at 256x192 (ATE_rel), 16 cameras: none
+    0.79 %, 0.05: 0.95 %, 0.1: 0.77 %, 0.2: 0.71 %; 48 cameras: none 0.60 %, 0.5: 0.79 %, 0.2: 1.20 % (COLMAP
+    on the same matches: 1.11 % and 0.99 %). The canonical depths carry a bias that a prior pulls the cameras
+    towards; not yet understood."""
     fine_loss: str = "cauchy"
     """Robust kernel of the reprojection errors (px). The official rho_0.5 ('gamma-0.5') is available;
     measured on the §8.2 scenes, a Cauchy kernel (quadratic for inliers) gives better poses."""
