@@ -272,6 +272,7 @@ def reconstruct(images: str | os.PathLike, out: str | os.PathLike, config: RunCo
     exports alone and returns the result, the other ranks return ``None``. ``aligner``: see :data:`Aligner`.
     The previous results of ``out`` are replaced only when the run succeeds (module docstring).
     """
+    check_type("images", images, (str, os.PathLike), "a folder (or video) path")
     cfg = _check_config(config or RunConfig())
     layout = OutputLayout(Path(out))
     if not _is_main_rank():

@@ -60,6 +60,7 @@ def forward_pair(model, images, v1: str, v2: str):
         return model(images[v1], shape(v1), images[v2], shape(v2))
 
 
+@pytest.mark.slow
 def test_encode_once_equals_full_forward(model, images):
     """Logits and the four views of every pair equal two official-style forwards (i->j, j->i)."""
     pairs = [("a", "b"), ("c", "a"), ("a", "portrait"), ("odd", "b")]
@@ -144,6 +145,7 @@ def test_geometry_decided_per_pair_from_logits(model, images):
         close(getattr(got, view).pts3d, getattr(ref, view).pts3d, f"b-c {view}")
 
 
+@pytest.mark.slow
 def test_batching_equals_one_by_one(model, images):
     pairs = [("a", "b"), ("portrait", "a"), ("b", "c"), ("c", "a")]
     streamed = {(r.i, r.j): r for r in engine(model, images, batch_size=3).iter_pairs(pairs, geometry=True)}

@@ -252,33 +252,40 @@ def test_key_classification_rules():
     assert classify_key("pq_view3_conf", 10, 1).startswith("unknown")
 
 
+@pytest.mark.slow
 def test_positions_exact(reports):
     _check(reports, "positions")
 
 
+@pytest.mark.slow
 def test_patch_embedding_and_encoder(reports):
     _check(reports, "encoder")
 
 
+@pytest.mark.slow
 def test_decoder_states(reports):
     """``decoder_embed``, every block output of both branches and the final ``dec_norm``."""
     _check(reports, "decoder")
 
 
+@pytest.mark.slow
 def test_raw_head_tensors(reports):
     _check(reports, "head_raw")
 
 
+@pytest.mark.slow
 def test_dense_outputs_staged_batch(reports):
     """pts3d / conf / desc / desc_conf of both views and orders, both orders in one batch."""
     _check(reports, "dense", STAGED)
 
 
+@pytest.mark.slow
 def test_dense_outputs_batch1_forward(reports):
     """The same from :meth:`MASt3R.forward`, one ordered pair per call."""
     _check(reports, "dense", BATCH1)
 
 
+@pytest.mark.slow
 def test_every_owned_key_was_compared(reports, record_property):
     """Coverage: every key this suite owns was compared on each of its paths; counts are recorded."""
     for name, report in reports.items():

@@ -184,6 +184,7 @@ def test_download_on_first_use_then_cache_hit(serve, payload, cache, monkeypatch
     assert server.requests == [None]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("ranges", [True, False])
 def test_truncated_transfer_is_detected_and_resumed(serve, payload, cache, monkeypatch, ranges):
     server = serve(payload, truncate="first", ranges=ranges)

@@ -34,6 +34,7 @@ def dry_run(reference) -> str:
     return done.stdout
 
 
+@pytest.mark.slow
 def test_dry_run_prints_every_section(dry_run, manifest):
     out = dry_run
     assert "FAILED" not in out, out

@@ -81,6 +81,7 @@ def test_every_dg_key_is_compared(manifest, reference):
         assert not unknown, f"{case['name']}: DG keys this suite does not understand: {unknown}"
 
 
+@pytest.mark.slow
 def test_head_alone_on_stored_decoder_tokens(manifest, reference, state_dict, config):
     """head3/head4 fed the official per-block decoder tokens reproduce sequences, pooled vectors, logits."""
     tol = manifest["tolerance"]
@@ -145,6 +146,7 @@ def test_vote_rules_on_reference_softmaxes(manifest, reference):
                 assert got == (exp["branch"], exp["votes_pos"], exp["votes_neg"]), name
 
 
+@pytest.mark.slow
 def test_network_dg_outputs(manifest, reference, model):
     """Full network: pooled vectors, logits, softmaxes (both orders, batch of 2), batch-1 logits,
     SfM front-end logits, and every stored score with its branch."""

@@ -226,6 +226,7 @@ def assert_same_outputs(out: Path, single: Path) -> None:
             assert len(mx & my) >= 0.98 * max(len(mx), len(my))
 
 
+@pytest.mark.slow
 def test_two_ranks_equal_one_process_and_compute_each_pair_once(job_inputs, single, tmp_path):
     res = torchrun(job_inputs, tmp_path / "out", tmp_path / "saves")
     assert res.returncode == 0, res.stdout[-4000:]
@@ -236,6 +237,7 @@ def test_two_ranks_equal_one_process_and_compute_each_pair_once(job_inputs, sing
     assert_same_outputs(tmp_path / "out", single)
 
 
+@pytest.mark.slow
 def test_killed_rank_loses_only_its_unfinished_pairs(job_inputs, single, tmp_path):
     out = tmp_path / "out"
     crashed = torchrun(job_inputs, out, tmp_path / "first", crash_rank=1)

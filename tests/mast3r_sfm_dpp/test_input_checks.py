@@ -105,8 +105,10 @@ def test_unpreparable_images_are_skipped_with_the_reason(tmp_path):
         validate_images(discover_images(tmp_path), on_error="fail")
 
 
-@pytest.mark.parametrize("name", ["with space.png", "tab\there.png", "new\nline.png"])
+@pytest.mark.parametrize("name", ["tab\there.png", "new\nline.png", " leading.png"])
 def test_names_that_cannot_go_into_a_pairs_file(name, tmp_path):
+    """Spaces inside a name are fine (pairs files then use a tab); tabs, line breaks and white space at either end
+    are not."""
     write(tmp_path, "good0.png")
     write(tmp_path, "good1.png")
     write(tmp_path, name)
@@ -117,11 +119,11 @@ def test_names_that_cannot_go_into_a_pairs_file(name, tmp_path):
 
 def test_bad_name_refused_before_the_network_loads(tmp_path):
     """With --on-bad-image fail the name is the error, although the weights do not even exist."""
-    write(tmp_path / "images", "a b.png")
+    write(tmp_path / "images", "a\tb.png")
     write(tmp_path / "images", "c.png")
     job = PairwiseJob(images=tmp_path / "images", out=tmp_path / "out", weights=str(tmp_path / "missing.pth"),
                       on_bad_image="fail", pairwise=PairwiseConfig(device="cpu"), progress=False)
-    with pytest.raises(UserError, match="'a b.png'.*pairs file"):
+    with pytest.raises(UserError, match="'a.tb.png'.*pairs file"):  # the name as repr() writes it
         run_pairwise_job(job)
 
 

@@ -48,6 +48,7 @@ def _rows(out_dir):
         return list(csv.DictReader(f))
 
 
+@pytest.mark.slow
 def test_four_score_cli_matches_the_reference(tmp_path, reference, manifest, tiny_checkpoint):
     # the smallest case only: the network's fidelity at every size is tested in tests/backbone and
     # tests/heads; here it is the evaluation path around it
@@ -84,6 +85,7 @@ def test_four_score_cli_matches_the_reference(tmp_path, reference, manifest, tin
             assert im.format == "PNG"
 
 
+@pytest.mark.slow
 def test_two_score_vote_matches_the_reference(tmp_path, reference, manifest, tiny_checkpoint):
     case = min(manifest["cases"], key=lambda c: c["size"])
     tol = manifest.get("tolerance", {}).get("logits_scores_abs", TOL)

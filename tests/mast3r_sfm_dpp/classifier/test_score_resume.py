@@ -89,6 +89,7 @@ def _score(folder, out, checkpoint, *extra) -> int:
                  "--out", str(out), "-q", *extra])
 
 
+@pytest.mark.slow
 def test_interrupted_score_resumes_with_the_same_csv(four_photos, tiny_checkpoint, tmp_path, monkeypatch):
     reference = tmp_path / "ref" / "scores.csv"
     assert _score(four_photos, reference, tiny_checkpoint) == 0

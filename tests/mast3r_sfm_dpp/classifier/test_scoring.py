@@ -35,6 +35,7 @@ def tower(photo_sets):
     return folder
 
 
+@pytest.mark.slow
 def test_reference_pair_scores(model, reference, manifest):
     """score_pairs on the reference images reproduces the official 4-score and 2-score results."""
     case = min(manifest["cases"], key=lambda c: c["size"])  # the cheapest case (every size: tests/heads)
@@ -52,6 +53,7 @@ def test_reference_pair_scores(model, reference, manifest):
     assert two.branch == two_score_vote(*sm[:2]).branch
 
 
+@pytest.mark.slow
 def test_scores_are_bit_identical_across_runs(model, tower):
     paths = sorted(tower.iterdir())[:3]
     pairs = [(0, 1), (1, 2), (0, 2)]
@@ -69,6 +71,7 @@ def _cli(*args, **kw):
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kw)
 
 
+@pytest.mark.slow
 def test_score_cli_writes_complete_csv(tiny_checkpoint, tower, tmp_path):
     out = tmp_path / "scores.csv"
     proc = _cli("score", tower, "--weights", tiny_checkpoint, "--size", 224, "--out", out, "-q")
@@ -86,6 +89,7 @@ def test_score_cli_writes_complete_csv(tiny_checkpoint, tower, tmp_path):
     assert len(read_scores_csv(out)) == len(rows)
 
 
+@pytest.mark.slow
 def test_interrupted_score_leaves_no_csv(tiny_checkpoint, tower, tmp_path):
     out = tmp_path / "scores.csv"
     proc = _cli("score", tower, "--weights", tiny_checkpoint, "--size", 224, "--out", out)
@@ -99,6 +103,7 @@ def test_interrupted_score_leaves_no_csv(tiny_checkpoint, tower, tmp_path):
     assert not out.exists()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("content,message", [("", "empty"), ("nope.jpg other.jpg\n", "nope.jpg")])
 def test_score_cli_errors(tiny_checkpoint, tower, tmp_path, content, message):
     pairs = tmp_path / "pairs.txt"
@@ -108,6 +113,7 @@ def test_score_cli_errors(tiny_checkpoint, tower, tmp_path, content, message):
     assert proc.returncode == 2 and message in err and "Traceback" not in err
 
 
+@pytest.mark.slow
 def test_score_cli_unreadable_image(tiny_checkpoint, tower, tmp_path):
     folder = tmp_path / "imgs"
     folder.mkdir()

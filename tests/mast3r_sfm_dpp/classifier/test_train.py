@@ -101,6 +101,7 @@ def runs(tmp_path_factory, tiny_checkpoint, one_thread):
                 common=common)
 
 
+@pytest.mark.slow
 def test_training_reduces_the_loss_and_learns(runs, monkeypatch, record_property):
     history = json.loads((runs["a"].parent / HISTORY_NAME).read_text())
     assert [h["epoch"] for h in history] == list(range(EPOCHS))
@@ -126,6 +127,7 @@ def test_training_reduces_the_loss_and_learns(runs, monkeypatch, record_property
     assert test["ap"] >= 0.9, test
 
 
+@pytest.mark.slow
 def test_checkpoint_loads_back_with_only_the_heads_changed(runs, tiny_checkpoint):
     state, config, info = read_checkpoint(runs["a"])
     ref, ref_config, _ = read_checkpoint(tiny_checkpoint)

@@ -54,6 +54,7 @@ def _edges(layout):
     return json.loads(layout.scene_graph_json.read_text())["edges"]
 
 
+@pytest.mark.slow
 def test_align_refilters_realigns_and_reexports(scene, tmp_path, no_network):
     layout = _folder(scene, tmp_path / "out")
     assert main(["-q", "align", str(layout.root)]) == 0

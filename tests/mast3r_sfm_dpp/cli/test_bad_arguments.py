@@ -190,10 +190,12 @@ def cases(p: dict) -> dict[str, list[list[str]]]:
     }
 
 
+@pytest.mark.slow
 def test_every_command_is_swept(paths):
     assert set(cases(paths)) == set(COMMANDS)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("command", sorted(COMMANDS))
 def test_bad_arguments(command, paths, capsys, monkeypatch):
     monkeypatch.setenv("MAST3R_SFM_DPP_CACHE", paths["root"] + "/cache")

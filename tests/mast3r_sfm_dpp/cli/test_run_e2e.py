@@ -56,6 +56,7 @@ def finished(photos, checkpoint, tmp_path_factory):
     return out
 
 
+@pytest.mark.slow
 def test_all_outputs_exist_and_parse(finished, photos):
     names = sorted(p.name for p in photos.glob("*.jpg"))
     manifest = json.loads((finished / "config.json").read_text())
@@ -92,6 +93,7 @@ def test_all_outputs_exist_and_parse(finished, photos):
     assert report["unregistered"]["notes.txt"]
 
 
+@pytest.mark.slow
 def test_interrupted_run_resumes_without_recomputing(photos, checkpoint, finished, tmp_path):
     out = tmp_path / "out"
     env = dict(os.environ, PYTHONPATH=str(REPO))
@@ -119,6 +121,7 @@ def test_interrupted_run_resumes_without_recomputing(photos, checkpoint, finishe
                 np.testing.assert_allclose(a[key], b[key], rtol=1e-2, atol=1e-2)
 
 
+@pytest.mark.slow
 def test_align_reruns_the_later_stages_without_the_network(finished, tmp_path):
     """`align OUT --tau T` on a finished run: re-filtered record, new components, no network (weights renamed away)."""
     out = tmp_path / "out"
@@ -137,6 +140,7 @@ def test_align_reruns_the_later_stages_without_the_network(finished, tmp_path):
     assert json.loads((out / "config.json").read_text())["config"]["tau"] == tau
 
 
+@pytest.mark.slow
 def test_colmap_backend_on_the_same_artefacts(photos, checkpoint, finished, tmp_path):
     """``run --backend colmap`` on real photos, resuming from the finished run's artefacts.
 

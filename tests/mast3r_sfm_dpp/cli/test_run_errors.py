@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 from PIL import Image
 
 REPO = Path(__file__).resolve().parents[3]
@@ -32,23 +33,27 @@ def write_images(folder: Path, n: int, size=(96, 64)) -> list[Path]:
     return paths
 
 
+@pytest.mark.slow
 def test_missing_folder(tmp_path):
     proc = run_cli(tmp_path / "nope", "--out", tmp_path / "out")
     assert proc.returncode == 2 and "nope" in proc.stderr
 
 
+@pytest.mark.slow
 def test_empty_folder(tmp_path):
     (tmp_path / "empty").mkdir()
     proc = run_cli(tmp_path / "empty", "--out", tmp_path / "out")
     assert proc.returncode == 2 and "empty" in proc.stderr and "0 valid image" in proc.stderr
 
 
+@pytest.mark.slow
 def test_single_image(tmp_path):
     write_images(tmp_path / "one", 1)
     proc = run_cli(tmp_path / "one", "--out", tmp_path / "out")
     assert proc.returncode == 2 and "1 valid image" in proc.stderr and "at least 2" in proc.stderr
 
 
+@pytest.mark.slow
 def test_corrupt_jpeg_fails_by_option(tmp_path):
     paths = write_images(tmp_path / "imgs", 2)
     (tmp_path / "imgs" / "broken.jpg").write_bytes(paths[0].read_bytes()[:300])
@@ -56,6 +61,7 @@ def test_corrupt_jpeg_fails_by_option(tmp_path):
     assert proc.returncode == 2 and "broken.jpg" in proc.stderr
 
 
+@pytest.mark.slow
 def test_unwritable_output(tmp_path):
     write_images(tmp_path / "imgs", 2)
     blocker = tmp_path / "file"
@@ -70,6 +76,7 @@ def _closed_port() -> int:
         return s.getsockname()[1]
 
 
+@pytest.mark.slow
 def test_weights_missing_offline(tmp_path):
     write_images(tmp_path / "imgs", 2)
     env = {"MAST3R_SFM_DPP_CACHE": str(tmp_path / "cache"),
@@ -79,6 +86,7 @@ def test_weights_missing_offline(tmp_path):
     assert "127.0.0.1" in proc.stderr and str(tmp_path / "cache" / "checkpoint-dg+visym.pth") in proc.stderr
 
 
+@pytest.mark.slow
 def test_everything_dropped_is_explained(tmp_path, tiny_checkpoint):
     write_images(tmp_path / "imgs", 3, size=(224, 224))
     out = tmp_path / "out"

@@ -26,6 +26,7 @@ def _run(scene, out, filter_enabled):
     return reconstruct_from_artefacts(scene.artefacts, scene.images, out, cfg, names=scene.names)
 
 
+@pytest.mark.slow
 def test_filter_on_gives_true_cameras_and_reports_dropped_edges(scene, tmp_path):
     assert scene.doppelganger_pairs, "the generator planted no doppelganger edge"
     result = _run(scene, tmp_path / "on", filter_enabled=True)
@@ -41,6 +42,7 @@ def test_filter_on_gives_true_cameras_and_reports_dropped_edges(scene, tmp_path)
     assert sum(not e["kept"] for e in graph["edges"]) == len(scene.doppelganger_pairs)
 
 
+@pytest.mark.slow
 def test_filter_off_folds_the_scene(scene, tmp_path):
     good = scene.evaluate(_run(scene, tmp_path / "on", True).reconstruction.components[0])
     bad = scene.evaluate(_run(scene, tmp_path / "off", False).reconstruction.components[0])
@@ -49,6 +51,7 @@ def test_filter_off_folds_the_scene(scene, tmp_path):
     assert bad["ate_rel"] > 100 * max(good["ate_rel"], 1e-4) and bad["ate_rel"] > 0.05
 
 
+@pytest.mark.slow
 def test_a_component_that_cannot_be_aligned_is_reported_not_fatal(tmp_path):
     scene = make_scene(SyntheticConfig(n_images=4, width=128, height=96, components=2, seed=5))
     second = {n for n, g in zip(scene.names, scene.group) if g == 1}

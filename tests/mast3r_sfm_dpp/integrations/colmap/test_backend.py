@@ -64,6 +64,7 @@ def test_database_holds_merged_keypoints_and_matches(scene, tmp_path):
     assert stats.verified_pairs == len(scene.artefacts) and stats.images == len(scene.names)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("mapper", ["incremental", "global"])
 def test_colmap_backend_reconstructs_the_synthetic_scene(scene, tmp_path, mapper):
     out = tmp_path / "out"
@@ -115,6 +116,7 @@ def synthetic_pairwise(scene, monkeypatch):
     monkeypatch.setattr(backend, "reconstruct", from_scene)
 
 
+@pytest.mark.slow
 def test_both_backends_are_compared_in_the_reports(scene, tmp_path, synthetic_pairwise):
     out = tmp_path / "out"
     cfg = RunConfig(tau=TAU, viewer=False, sparse_only=True, align=AlignConfig(level="coarse"))
@@ -132,6 +134,7 @@ def test_both_backends_are_compared_in_the_reports(scene, tmp_path, synthetic_pa
     assert json.loads((out / "colmap" / "report.json").read_text())["backend"]["mapper"] == "incremental"
 
 
+@pytest.mark.slow
 def test_colmap_backend_alone_records_itself(tmp_path, synthetic_pairwise):
     out = tmp_path / "out"
     result = backend.run_with_backend("unused", out, RunConfig(tau=TAU, viewer=False, sparse_only=True), "colmap",

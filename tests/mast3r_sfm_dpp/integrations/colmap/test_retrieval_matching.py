@@ -35,6 +35,7 @@ def cup8(photo_subset):
     return photo_subset("yan2017_cup", N_IMAGES, (640, 480))
 
 
+@pytest.mark.slow
 def test_retrieval_graph_matches_fewer_pairs_and_registers_every_image(cup8, tiny_checkpoint, tmp_path):
     out = tmp_path / "out"
     code = main(["colmap", str(cup8), "--out", str(out), "--weights", str(tiny_checkpoint), "--image-size", "160",

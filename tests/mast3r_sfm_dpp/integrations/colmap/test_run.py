@@ -69,6 +69,7 @@ def cup_run(photo_sets, tiny_checkpoint, tmp_path_factory):
     return images, out
 
 
+@pytest.mark.slow
 def test_filtered_copy_holds_exactly_the_pairs_scored_at_least_tau(cup_run):
     _, out = cup_run
     with open(out / "scores.csv", newline="") as f:

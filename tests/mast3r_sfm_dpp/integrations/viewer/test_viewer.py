@@ -176,6 +176,7 @@ def test_missing_plotly_is_a_clear_error(demo, monkeypatch, tmp_path):
         write_viewer(out.root, tmp_path / "x.html")
 
 
+@pytest.mark.slow
 def test_renders_in_headless_chromium_without_errors_or_requests(demo, tmp_path):
     pytest.importorskip("playwright", reason="browser test needs playwright (pip install playwright)")
     if find_browser() is None:
@@ -220,6 +221,7 @@ def _names(record):
     return [*(n for c in record.components for n in c), *record.isolated]
 
 
+@pytest.mark.slow
 def test_tau_slider_recounts_kept_edges_and_components_like_filter_graph(demo, tmp_path):
     pytest.importorskip("playwright", reason="browser test needs playwright (pip install playwright)")
     if find_browser() is None:

@@ -11,6 +11,7 @@ from mast3r_sfm_dpp.synthetic import SyntheticConfig, make_scene
 ONE_THREAD = dict(num_threads=1)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("n, span, width", [(8, 105.0, 384), (12, 180.0, 384)])
 def test_clean_arcs_are_exact_after_the_coarse_stage(n, span, width):
     # official rows 1 and 3: exact (ATE_rel 2e-4, RRE 0.00, focal 3e-7) after 300 coarse iterations
@@ -23,6 +24,7 @@ def test_clean_arcs_are_exact_after_the_coarse_stage(n, span, width):
     assert m["depth"] < 1e-3
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("graph", ["swin-2", "swin-2-noncyclic"])
 def test_full_ring_converges_in_the_default_budget(graph):
     # official rows 5, 7, 8: the 360 degree ring folds (ATE_rel 0.66-0.86, RRE max > 100 degrees)
@@ -33,6 +35,7 @@ def test_full_ring_converges_in_the_default_budget(graph):
     assert m["ate_rel"] < 1e-2 and m["rre_max"] < 0.5 and m["depth"] < 1e-2
 
 
+@pytest.mark.slow
 def test_scene_scaled_by_20_gives_the_same_result():
     # official row 13: the x20 scene fails (ATE_rel 0.33, RRE 35 degrees)
     cfg = dict(width=128, height=96, preset="mild")
@@ -50,6 +53,7 @@ def test_scene_scaled_by_20_gives_the_same_result():
         assert np.allclose(c_big, 20 * c_small, rtol=1e-3, atol=1e-3 * np.abs(c_big).max())
 
 
+@pytest.mark.slow
 def test_fixed_inputs_give_identical_outputs():
     cfg = SyntheticConfig(width=128, height=96, n_images=5, preset="mild")
     runs = []

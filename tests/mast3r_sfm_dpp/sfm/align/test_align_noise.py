@@ -44,6 +44,7 @@ def noisy_run(request):
     return preset, {level: scene.evaluate(comp) for level, comp in results.items()}, results
 
 
+@pytest.mark.slow
 def test_at_least_as_good_as_the_official_figures(noisy_run):
     preset, metrics, _ = noisy_run
     failures = []
@@ -68,6 +69,7 @@ def test_fine_stage_does_not_degrade_the_coarse_result(noisy_run):
         assert results[level].stats["fine_kept"]
 
 
+@pytest.mark.slow
 def test_outlier_matches_barely_move_the_result():
     cfg = dict(preset="mild", width=192, height=144)
     ref = make_scene(SyntheticConfig(**cfg, outlier_frac=0.0))

@@ -49,6 +49,7 @@ def loop48():
                                       preset="mild", outlier_frac=0.25, dtype="float16"))
 
 
+@pytest.mark.slow
 def test_48_camera_loop_closes(loop48):
     scene = loop48
     assert any({scene.names.index(a.image_i), scene.names.index(a.image_j)} == {0, 47} for a in scene.artefacts)
@@ -64,6 +65,7 @@ def test_48_camera_loop_closes(loop48):
     assert rot < 1.0 and trans < 0.2  # the two ends of the loop agree
 
 
+@pytest.mark.slow
 def test_global_init_beats_the_spanning_tree_chain(loop48):
     scene = loop48
     errors = {}
@@ -75,6 +77,7 @@ def test_global_init_beats_the_spanning_tree_chain(loop48):
     assert errors["global"] < errors["tree"]
 
 
+@pytest.mark.slow
 def test_streamed_from_a_store_equals_in_memory(tmp_path):
     cfg = SyntheticConfig(n_images=6, width=64, height=48, preset="mild", graph="swin-2", span_deg=180)
     memory = make_scene(cfg)
@@ -86,6 +89,7 @@ def test_streamed_from_a_store_equals_in_memory(tmp_path):
         assert np.array_equal(x.cam2world, y.cam2world) and np.array_equal(x.depth, y.depth)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("scene_cfg", [dict(n_images=12, span_deg=360.0, graph="swin-2", width=192, height=144),
                                        dict(n_images=8, span_deg=105.0, width=192, height=144)])
 def test_fine_stage_never_worsens_its_objective_and_says_what_it_did(scene_cfg):
@@ -144,6 +148,7 @@ def _count_optimisations(monkeypatch) -> list:
     return calls
 
 
+@pytest.mark.slow
 def test_rerun_after_a_crash_in_export_does_not_optimise_again(small, tmp_path, monkeypatch):
     from mast3r_sfm_dpp.sfm import pipeline
     from mast3r_sfm_dpp.sfm.pipeline import RunConfig, reconstruct_from_artefacts
@@ -196,6 +201,7 @@ def test_cache_key_follows_artefacts_config_and_images(small):
     assert component_key(arts, images, cfg) != key
 
 
+@pytest.mark.slow
 def test_corrupt_or_foreign_cache_files_are_recomputed(small, tmp_path, monkeypatch, caplog):
     graph = filter_graph(small.artefacts, images=small.names)
     cfg = AlignConfig(**FAST)

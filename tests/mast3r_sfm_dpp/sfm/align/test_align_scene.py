@@ -22,6 +22,7 @@ def _align(artefacts, scene, **filtering):
                        config=FAST, progress=False)
 
 
+@pytest.mark.slow
 def test_two_components_isolated_image_and_zero_match_pair(tmp_path):
     scene = make_scene(SyntheticConfig(**SMALL, components=2, isolated_image=True, zero_match_pair=True,
                                        preset="mild"))
@@ -43,6 +44,7 @@ def test_two_components_isolated_image_and_zero_match_pair(tmp_path):
         assert not any(set(e) == zero for e in comp.edges)  # the pair without matches is not used
 
 
+@pytest.mark.slow
 def test_doppelganger_edges_are_dropped_and_do_damage_when_kept():
     cfg = dict(SMALL, n_images=8, preset="mild")
     clean = make_scene(SyntheticConfig(**cfg))
@@ -60,6 +62,7 @@ def test_doppelganger_edges_are_dropped_and_do_damage_when_kept():
     assert bad["ate_rel"] > 10 * good["ate_rel"] and bad["rre_max"] > 5.0
 
 
+@pytest.mark.slow
 def test_outputs_are_consistent_with_the_cameras():
     scene = make_scene(SyntheticConfig(**SMALL, preset="mild"))
     comp = align_component(scene.artefacts, scene.images, FAST)
@@ -86,6 +89,7 @@ def test_outputs_are_consistent_with_the_cameras():
     assert np.max(errs) < 1e-2  # lifted from the observing pixel
 
 
+@pytest.mark.slow
 def test_intrinsics_options():
     scene = make_scene(SyntheticConfig(**SMALL, preset="mild"))
     K_true = scene.K[0]

@@ -80,6 +80,7 @@ def test_jacobians_match_finite_differences():
             np.testing.assert_allclose(num[:, :2], ana[:, :2], atol=1e-4 * max(1.0, np.abs(ana).max()))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("intrinsics", ["fixed", "shared", "per_image"])
 def test_adjustment_recovers_the_truth_from_perturbed_cameras_and_points(intrinsics):
     R, t, X, K, tracks, depth = _scene(seed=1)

@@ -79,6 +79,7 @@ def test_tampered_artefact_is_recomputed(model, twins, tmp_path, caplog):
     store.load(key)  # rewritten, valid again
 
 
+@pytest.mark.slow
 def test_weights_id_follows_content_not_timestamp(tiny_checkpoint, tmp_path, monkeypatch):
     """A retrained checkpoint copied over the old one, size and mtime kept, gets a new id."""
     monkeypatch.setenv("MAST3R_SFM_DPP_CACHE", str(tmp_path / "cache"))

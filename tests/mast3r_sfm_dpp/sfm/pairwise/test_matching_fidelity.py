@@ -117,6 +117,7 @@ def _overlap(ours: dict, ref: dict) -> float:
     return len(ours.keys() & ref.keys()) / max(len(ours), len(ref), 1)
 
 
+@pytest.mark.slow
 def test_fast_reciprocal_nn_matches_reference(results, manifest):
     need = manifest["tolerance"]["match_overlap_min"]
     for r in _ran(results):

@@ -52,6 +52,7 @@ def subset(photo_sets, tmp_path):
     return folder
 
 
+@pytest.mark.slow
 def test_retrieval_20_10_graph_on_all_64_photos(photo_sets, tiny_checkpoint, tmp_path):
     files, skipped = collect_images(photo_sets / CUP)
     assert len(files) == 64 and not skipped
@@ -100,6 +101,7 @@ def check_outputs(out, names: list[str], tau: float, min_matches: int = 16) -> l
     return edges
 
 
+@pytest.mark.slow
 def test_pairwise_command_on_8_photos(subset, tiny_checkpoint, tmp_path):
     out = tmp_path / "out"
     argv = ["pairwise", str(subset), "--out", str(out), "--graph", "retrieval-20-10", "--weights",

@@ -80,6 +80,7 @@ def test_quantized_copy_shares_floats_and_leaves_the_original(model):
         model.head3.transformer_encoder.layers[0].self_attn.in_proj_weight
 
 
+@pytest.mark.slow
 def test_int8_scores_of_the_reference_pair_within_the_bound(model, cases):
     """int8 vs the official float32 score of every reference pair: within MAX_SCORE_DEVIATION."""
     fast = precision.pair_runner(model, fast_cpu=True)
@@ -93,6 +94,7 @@ def test_int8_scores_of_the_reference_pair_within_the_bound(model, cases):
         print(f"{name}: int8 score {got:.7f}, official float32 {official:.7f}, deviation {abs(got - official):.2g}")
 
 
+@pytest.mark.slow
 def test_guard_accepts_then_refuses(model, case, monkeypatch, caplog):
     images, z = case
     exact = float(z["score_four_score"])
@@ -129,6 +131,7 @@ def test_fast_mode_refusals(model):
     assert check is None and runner.model is model
 
 
+@pytest.mark.slow
 def test_score_pairs_fast_cpu(model, case, caplog):
     images, z = case
     prepared = [images[0], images[1]]
@@ -141,6 +144,7 @@ def test_score_pairs_fast_cpu(model, case, caplog):
     assert "fast CPU mode (int8)" in caplog.text  # the guard accepted: the int8 runner scored
 
 
+@pytest.mark.slow
 def test_pairwise_stage_fast_cpu(model, reference, manifest, tmp_path, caplog):
     """run_pairwise with ``fast_cpu``: same artefact set, scores within the bound of float32, geometry present."""
     src = Image.open(reference / manifest["cases"][0]["q"]).convert("RGB").resize((160, 120))

@@ -124,6 +124,7 @@ class CrashingStore(ArtefactStore):
         return super().save(key, artefact)
 
 
+@pytest.mark.slow
 def test_resume_after_crash_recomputes_only_missing_pairs(model, images, reference_run, tmp_path, monkeypatch):
     _, ref = reference_run
     with pytest.raises(RuntimeError, match="simulated crash"):
@@ -178,6 +179,7 @@ def test_changed_image_bytes_or_producer_recompute(model, images, reference_run,
     assert count.pairs == 1 and arts[0].geometry["pts_ii"].dtype == np.float32  # other producer: recomputed
 
 
+@pytest.mark.slow
 def test_geometry_only_for_kept_pairs_and_upgrade_when_tau_lowered(model, images, reference_run, tmp_path,
                                                                    monkeypatch):
     _, ref = reference_run
@@ -239,6 +241,7 @@ def test_artefact_contents(model, images, reference_run):
     np.testing.assert_array_equal(swapped[0].geometry["xy_i"], g["xy_j"])
 
 
+@pytest.mark.slow
 def test_a_tight_encoding_budget_recomputes_encodings_not_pairs(model, images, reference_run, tmp_path, caplog):
     _, ref = reference_run
     caplog.set_level("INFO", logger="mast3r_sfm_dpp.sfm.pairwise")
