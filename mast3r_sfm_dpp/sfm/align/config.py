@@ -112,9 +112,11 @@ class AlignConfig:
     cost decrease below 1e-6, as Ceres)."""
     fine_solver: Literal["ba", "adam"] = "adam"
     """'ba': bundle adjustment over multi-view tracks with free 3D points, second order
-    (:mod:`mast3r_sfm_dpp.sfm.align.refine`); 'adam' (default for now): the first-order reprojection stage on
-    frozen canonical depths. 'ba' is not yet the default because the accuracy tests written for the Adam stage
-    have not been re-run against it (see the README, "Cameras")."""
+    (:mod:`mast3r_sfm_dpp.sfm.align.refine`); 'adam' (default): the first-order reprojection stage on frozen
+    canonical depths. Measured: at 256x192 'ba' is better on the open 'mild' rings (16 cameras ATE_rel 0.79 % vs
+    1.00 %, 48 cameras 0.60 % vs 0.68 %; COLMAP 1.11 % and 0.99 %), but on small images it is worse (the 48-camera
+    96x72 ring: 0.052-0.081 over seeds 0-4, against 0.027-0.045) and it degrades the coarse result of the 'hard'
+    8-camera arc; so it is not the default yet."""
     ba_rounds: int = 3
     """Bundle-adjustment rounds; between rounds the observations with a reprojection error above
     :attr:`ba_max_error_px` are dropped (the tracks re-filtered, as COLMAP's mapper does)."""
