@@ -170,3 +170,29 @@ def test_a_focal_prior_pulls_the_focal_to_its_value():
     f = np.exp(out.log_focal)
     assert abs(f[1] / K[1, 0, 0] - 1) < 1e-4
     np.testing.assert_allclose(f[[0, 2, 3, 4]], K[[0, 2, 3, 4], 0, 0] * 1.05, rtol=1e-4)
+
+
+@pytest.mark.slow
+def test_open_ring_bundle_adjustment_beats_colmap_on_the_same_matches(tmp_path):
+    """The 16-camera open 'mild' ring at 256x192 (examples/benchmarks/cameras.py): the bundle adjustment's cameras
+    against the truth, and against COLMAP's incremental mapper on the same kept pairs and matches. Measured: ours
+    ATE_rel 0.79 %, COLMAP 1.13 %; the bounds leave a margin for other seeds and BLAS builds."""
+    pytest.importorskip("pycolmap")
+    from mast3r_sfm_dpp.integrations.colmap.backend import ColmapAligner, ColmapBackendConfig
+    from mast3r_sfm_dpp.sfm.align.component import align_scene
+    from mast3r_sfm_dpp.sfm.align.config import AlignConfig
+    from mast3r_sfm_dpp.sfm.filter import filter_graph
+    from mast3r_sfm_dpp.synthetic import SyntheticConfig, make_scene
+
+    scene = make_scene(SyntheticConfig(n_images=16, span_deg=337.5, graph="swin-3-noncyclic", preset="mild",
+                                       width=256, height=192))
+    graph = filter_graph(scene.artefacts, images=scene.names)
+    ours = align_scene(scene.artefacts, graph, scene.images, AlignConfig(fine_solver="ba"), progress=False)
+    colmap = ColmapAligner(tmp_path, ColmapBackendConfig(num_threads=1))(scene.artefacts, graph, scene.images,
+                                                                         AlignConfig())
+    ate = {name: scene.evaluate(max(r.components, key=lambda c: len(c.images)))["ate_rel"]
+           for name, r in (("ours", ours), ("colmap", colmap))}
+    print("\nATE_rel:", ate)
+    assert len(ours.components[0].images) == 16
+    assert ate["ours"] < 0.011
+    assert ate["ours"] < 0.85 * ate["colmap"]
