@@ -1,4 +1,4 @@
-"""Synthetic box-room scenes with exact geometry, delivered as pair artefacts (method notes §8.1-§8.2).
+"""Synthetic box-room scenes with exact geometry, delivered as pair artefacts (docs/method.md §8.1-§8.2).
 
 The inside of a box room (12 x 6 x 12 m, centred at the origin, world y vertical) seen by pinhole
 cameras on an arc or a full ring of radius 2.5 m that look at the room centre. Every pixel's depth is one

@@ -1,4 +1,4 @@
-"""Scene-graph filtering at ``tau`` and connected components (method notes §6.3).
+"""Scene-graph filtering at ``tau`` and connected components (docs/method.md §6.3).
 
 An edge is kept iff (with the filter enabled) its score is ``>= tau`` -- a NaN score (no classifier) is
 dropped unless the filter is disabled -- and it has at least ``min_matches`` matches (when the count is

@@ -144,7 +144,7 @@ class RunConfig:
     """Write viewer.html (needs plotly: pip install .[viz])."""
     clean_depth: bool = True
     """Drop the dense points that another view of the component sees through (in front of its depth map
-    and less confident there; method notes §5.2) before writing points.ply; off exports them all."""
+    and less confident there; docs/method.md §5.2) before writing points.ply; off exports them all."""
     tsdf_voxel: float | None = None
     """Also fuse each component's depth maps into a mesh (mesh.ply, mesh.glb) on a TSDF grid of this voxel
     size, in the component's world units; none = no mesh."""

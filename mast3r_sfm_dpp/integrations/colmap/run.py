@@ -1,7 +1,7 @@
 """COLMAP through pycolmap: SIFT database, Doppelgangers++ scores of the verified pairs, a filtered copy of
 the database, and COLMAP's own mapping of that copy (the library behind ``colmap`` and ``filter-db``).
 
-What the authors' ``colmap_usage.py`` does (method notes 6.2), without its flaws: the database is never
+What the authors' ``colmap_usage.py`` does (docs/method.md §6.2), without its flaws: the database is never
 edited in place -- every write goes to a copy (``database_filtered.db``), and even reading and mapping run
 on scratch copies, because pycolmap's mapper writes into the database it maps. A pair is kept iff its
 score >= tau (:mod:`mast3r_sfm_dpp.core.types`); a dropped pair loses its ``two_view_geometries`` row and its

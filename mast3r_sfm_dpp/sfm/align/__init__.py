@@ -16,7 +16,7 @@ built pair by pair), ``init`` (Weiszfeld focal, maximum spanning tree, pairwise 
 results keyed by content), ``component`` (orchestration), ``metrics``
 (evaluation against ground truth), ``geometry`` (small numpy helpers).
 
-Differences from the official sparse GA (method notes §10), all measured on the §8.2 synthetic scenes:
+Differences from the official sparse GA (docs/method.md §10), all measured on the §8.2 synthetic scenes:
 poses start from the pairwise Procrustes similarities of every real edge, averaged globally; the scene is normalised to
 median depth 1 (scale-equivariant); residuals are relative to depth and discount the error component that a
 depth error explains (along the viewing ray in 3D, along the epipolar line in 2D); the coarse kernel is

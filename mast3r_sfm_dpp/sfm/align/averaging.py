@@ -12,7 +12,7 @@ Each is solved in the least-squares sense over *all* edges at once (sparse norma
 camera fixed), re-weighted a few times with a Cauchy kernel of the edge residuals so that a bad edge
 (a wrong pair that passed the filter, a poor pairwise pose) loses its influence. Unlike composing the
 poses along a spanning tree, every loop of the graph is closed in the least-squares sense, so the
-error does not pile up along long chains (method notes: chordal L2 rotation averaging, Martinec &
+error does not pile up along long chains (docs/method.md §10.2: chordal L2 rotation averaging, Martinec &
 Pajdla 2007; translation averaging with known rotations). Cost: one sparse solve of ``3n`` unknowns per
 re-weighting round, milliseconds for thousands of cameras.
 """

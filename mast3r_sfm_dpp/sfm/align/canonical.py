@@ -1,4 +1,4 @@
-"""Canonical point map of each image from the self point maps of its kept pairs (method notes §3.4).
+"""Canonical point map of each image from the self point maps of its kept pairs (docs/method.md §3.4).
 
 For image i and every kept pair e that contains it, with weights ``w = C_ii^e - 0.999``:
 

@@ -46,7 +46,7 @@ def check_kernel(name: str, value: str) -> None:
 
 @dataclass
 class AlignConfig:
-    """How to align one component. Defaults are the ones validated on the §8.2 synthetic scenes."""
+    """How to align one component. Defaults are the ones validated on the synthetic scenes of docs/method.md §8.2."""
 
     level: Level = "refine"
     """One of :data:`LEVELS`. Default ``refine``: the best level on noisy data in the official code too."""

@@ -1,4 +1,4 @@
-"""Outputs of an optimised component: dense depth maps and sparse points (method notes §4.8)."""
+"""Outputs of an optimised component: dense depth maps and sparse points (docs/method.md §4.8)."""
 from __future__ import annotations
 
 import numpy as np

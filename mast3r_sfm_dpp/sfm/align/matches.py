@@ -1,4 +1,4 @@
-"""All matches of a component as flat index tensors (method notes §3.6, each unordered pair once)."""
+"""All matches of a component as flat index tensors (docs/method.md §3.6, each unordered pair once)."""
 from __future__ import annotations
 
 import logging

@@ -1,4 +1,4 @@
-"""Gauge-free accuracy metrics of an aligned component against ground truth (method notes §8.1).
+"""Gauge-free accuracy metrics of an aligned component against ground truth (docs/method.md §8.1).
 
 All functions take estimated and true values for the same images in the same order.
 """

@@ -1,4 +1,4 @@
-"""Parametrisation and forward model of one component (method notes §4.1-§4.2, with our changes).
+"""Parametrisation and forward model of one component (docs/method.md §4.1-§4.2, with our changes).
 
 Per image ``i`` (``n`` images; lengths in normalised units, median canonical depth ~ 1):
 

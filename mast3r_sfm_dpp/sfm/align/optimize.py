@@ -1,4 +1,4 @@
-"""Adam with a cosine schedule, the optimiser of both stages (method notes §4.7), with progress and
+"""Adam with a cosine schedule, the optimiser of both stages (docs/method.md §4.7), with progress and
 peak-memory reporting."""
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Dense clean-up across views (method notes §5.2; the MASt3R demo's ``clean_depth``, on by default).
+"""Dense clean-up across views (docs/method.md §5.2; the MASt3R demo's ``clean_depth``, on by default).
 
 A dense point of image i that another image j of the same component sees *through* is a floater: j's
 depth map puts a surface behind the point, so the space where the point sits is empty as far as j can

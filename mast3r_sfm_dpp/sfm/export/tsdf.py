@@ -10,7 +10,7 @@ sampled over ``[-truncation, truncation]``), so memory follows the surface area,
 zero level set is meshed by :func:`mast3r_sfm_dpp.sfm.export.marching.marching_tetrahedra` (no
 dependency); vertex colours come from the nearest dense point.
 
-This is not the demo's ``TSDFPostProcess`` (method notes §5.5), which refines each pixel's depth by sampling
+This is not the demo's ``TSDFPostProcess`` (docs/method.md §5.5), which refines each pixel's depth by sampling
 candidate depths; it is the standard fusion that turns the depth maps into one watertight-where-seen surface.
 """
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Reciprocal nearest-neighbour matching of dense local descriptors (method notes §3.3).
+"""Reciprocal nearest-neighbour matching of dense local descriptors (docs/method.md §3.3).
 
 Pure functions on tensors, on whatever device the descriptors live. Conventions:
 
@@ -38,8 +38,8 @@ class MatchingConfig:
     """Parameters of :func:`match_pair_symmetric`.
 
     The defaults reproduce the official MASt3R-SfM pairwise stage (no threshold, no border filter,
-    iteration to a reciprocal fixed point); ``min_conf`` and ``border`` are the filters the method
-    notes (§3.3, §10.3) miss there and are off by default so that the alignment sees the same
+    iteration to a reciprocal fixed point); ``min_conf`` and ``border`` are the filters that docs/method.md
+    (§3.3, §10.3) notes are missing there and are off by default so that the alignment sees the same
     matches as the official pipeline unless asked otherwise.
     """
 
@@ -284,7 +284,7 @@ def extract_correspondences(desc1: torch.Tensor, desc2: torch.Tensor, desc_conf1
 
 def match_pair_symmetric(passes: Sequence[PassDescriptors], config: MatchingConfig = MatchingConfig()
                          ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Matches of an unordered pair (i, j) from the descriptors of its passes (method notes §3.3).
+    """Matches of an unordered pair (i, j) from the descriptors of its passes (docs/method.md §3.3).
 
     For each pass (normally two: i->j and j->i), runs started from the grid of image i and from the
     grid of image j; the union of all runs is de-duplicated on the pixel pair (first occurrence kept,

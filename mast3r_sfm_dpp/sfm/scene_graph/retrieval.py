@@ -5,7 +5,7 @@ Two methods, both on the cached MASt3R encoder tokens of each image ((N, 1024), 
 * :func:`global_descriptor` + :func:`similarity_matrix` (default, no extra weights or packages): the
   ``top_k`` highest-norm tokens, each L2-normalised, averaged with their norms as weights, then
   L2-normalised; similarity = cosine. Deterministic (float64, stable sorting). Its weakness against
-  ASMK (method notes section 2.4): one pooled vector per image is dominated by large uniform regions
+  ASMK (docs/method.md §2.4): one pooled vector per image is dominated by large uniform regions
   (sky, road, walls) and misses pairs with only *partial* overlap, so long-range and loop-closure edges
   go missing and generic scenes give more false positives. There is no whitening either: all
   descriptors share a common component, so the values are high and only their ranking is meaningful.
@@ -13,7 +13,7 @@ Two methods, both on the cached MASt3R encoder tokens of each image ((N, 1024), 
   MASt3R-SfM retrieval. PCA whitening from ``*_retrieval_trainingfree.pth``, the 300 tokens of largest
   whitened norm as local descriptors, ASMK against the ``*_retrieval_codebook.pkl`` centroids (binary
   residuals, no idf, 1 word per database descriptor, 5 per query descriptor, alpha 3, threshold 0, CPU
-  faiss). The whitening key names and the codebook layout are inferred from the method notes and have
+  faiss). The whitening key names and the codebook layout are inferred from the method notes (§2.4) and have
   not been checked against the released files.
 """
 from __future__ import annotations

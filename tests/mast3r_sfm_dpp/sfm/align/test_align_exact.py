@@ -1,4 +1,4 @@
-"""Clean synthetic scenes: exactness, wide rings, scale equivariance, determinism (method notes §8.3)."""
+"""Clean synthetic scenes: exactness, wide rings, scale equivariance, determinism (docs/method.md §8.3)."""
 from __future__ import annotations
 
 import numpy as np

@@ -1,4 +1,4 @@
-"""Noisy synthetic scenes against the official figures of method notes §8.2 (rows 10-12), and outliers."""
+"""Noisy synthetic scenes against the official figures of docs/method.md §8.2 (rows 10-12), and outliers."""
 from __future__ import annotations
 
 import pytest

@@ -120,8 +120,8 @@ def synthetic_component(seed: int = 0):
     """Three cameras seeing random points; original images larger than the network ones, and cropped.
 
     Returns the component and, per image, point index -> the independent expectation of its COLMAP
-    keypoint: ``(u + ox + 0.5) / s`` per axis (resize by ``s`` then crop offset ``(ox, oy)``, method
-    notes §1: that is the original pixel-centre coordinate plus 0.5, COLMAP's corner origin).
+    keypoint: ``(u + ox + 0.5) / s`` per axis (resize by ``s`` then crop offset ``(ox, oy)``, docs/method.md
+    §1: that is the original pixel-centre coordinate plus 0.5, COLMAP's corner origin).
     """
     rng = np.random.default_rng(seed)
     # original (W1, H1) and crop offset after resizing by s: 2048x1600 -> 512x400 -> crop 8 rows top and
