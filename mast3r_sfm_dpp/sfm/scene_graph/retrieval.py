@@ -13,7 +13,7 @@ Two methods, both on the cached MASt3R encoder tokens of each image ((N, 1024), 
   MASt3R-SfM retrieval. PCA whitening from ``*_retrieval_trainingfree.pth``, the 300 tokens of largest
   whitened norm as local descriptors, ASMK against the ``*_retrieval_codebook.pkl`` centroids (binary
   residuals, no idf, 1 word per database descriptor, 5 per query descriptor, alpha 3, threshold 0, CPU
-  faiss). The whitening key names and the codebook layout are inferred from the method notes (§2.4) and have
+  faiss). The whitening key names and the codebook layout are inferred from docs/method.md §2.4 and have
   not been checked against the released files.
 """
 from __future__ import annotations
