@@ -37,6 +37,7 @@ import math
 import time
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
+from typing import Literal
 
 import torch
 import torch.nn.functional as F
@@ -118,8 +119,11 @@ class TrainConfig:
     device: str | None = None
     """Compute device; ``None`` (default) = CUDA, then MPS, then CPU."""
     amp: bool = True
-    """On CUDA, run the frozen backbone under bf16 (fp16 without bf16 support) autocast; the heads always
-    train in float32. Ignored elsewhere. Default True."""
+    """On CUDA, run the frozen backbone under :attr:`autocast`; the heads always train in float32. Ignored
+    elsewhere. Default True."""
+    autocast: Literal["bf16", "fp16"] = "bf16"
+    """Autocast dtype of the frozen backbone when :attr:`amp`: ``bf16`` (``fp16`` on a GPU without bf16) or
+    ``fp16``. Default bf16."""
     num_workers: int = 0
     """DataLoader worker processes (image decoding, cache reads). Default 0."""
     resume: bool = False
@@ -203,6 +207,8 @@ def _collate(items: list) -> list:
 def _autocast_dtype(config: TrainConfig, device: torch.device) -> torch.dtype | None:
     if not config.amp or device.type != "cuda":
         return None
+    if config.autocast == "fp16":
+        return torch.float16
     return torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float16
 
 

@@ -12,6 +12,7 @@ import logging
 import os
 import sys
 
+from mast3r_sfm_dpp.cli.options import add_deprecated_aliases
 from mast3r_sfm_dpp.cli.outputs import check_outputs
 from mast3r_sfm_dpp.core import __version__
 from mast3r_sfm_dpp.core.errors import UserError
@@ -62,6 +63,7 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
     for name, mod in _available_commands(only).items():
         p = sub.add_parser(name, help=mod.HELP, description=mod.HELP, parents=[common], allow_abbrev=False)
         mod.add_arguments(p)
+        add_deprecated_aliases(p)  # the previous release's spellings of the hand-written options too
         p.set_defaults(_run=mod.run)
     return parser
 

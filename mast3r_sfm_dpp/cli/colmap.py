@@ -4,12 +4,13 @@ from __future__ import annotations
 import argparse
 import logging
 
-from backbone.preprocess import PreprocessConfig
 from mast3r_sfm_dpp.cli.common import (
     add_device_options,
+    add_preprocess_options,
     add_tau_option,
     add_vote_option,
     add_weights_option,
+    preprocess_from_args,
 )
 from mast3r_sfm_dpp.core.lock import folder_lock
 from mast3r_sfm_dpp.integrations.colmap.database import require_pycolmap
@@ -29,6 +30,9 @@ from mast3r_sfm_dpp.network import load_network
 HELP = ("COLMAP (pycolmap) features and matching, drop verified pairs scored < tau from a copy of the "
         "database, map it with COLMAP")
 
+SIZE_OPTIONS = ["preprocess.size"]
+"""The network image size is the only preprocessing option here (the frontend stays the default)."""
+
 log = logging.getLogger(__name__)
 
 
@@ -37,13 +41,12 @@ def add_scoring_options(p: argparse.ArgumentParser) -> None:
     add_weights_option(p)
     add_tau_option(p)
     add_vote_option(p)
-    p.add_argument("--image-size", type=int, default=PreprocessConfig.size,
-                   help=f"long side of the network images (default {PreprocessConfig.size})")
+    add_preprocess_options(p, SIZE_OPTIONS)
     add_device_options(p)
 
 
 def scoring_config(args: argparse.Namespace) -> ScoringConfig:
-    return ScoringConfig(tau=args.tau, vote=args.vote, preprocess=PreprocessConfig(size=args.image_size),
+    return ScoringConfig(tau=args.tau, vote=args.vote, preprocess=preprocess_from_args(args, SIZE_OPTIONS),
                          batch_size=args.batch_size, device=args.device, autocast=args.autocast)
 
 
@@ -62,22 +65,25 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     how = m.add_mutually_exclusive_group()
     how.add_argument("--matcher", choices=("exhaustive", "sequential"), default="exhaustive",
                      help="exhaustive: every pair (default); sequential: each image with the next --overlap")
-    how.add_argument("--pairs", help="match only the pairs of this file ('name1 name2' per line)")
-    how.add_argument("--graph", "--scene-graph", dest="scene_graph",
+    how.add_argument("--pairs", metavar="PAIRS", help="match only the pairs of this file ('name1 name2' per line)")
+    how.add_argument("--graph", "--scene-graph", dest="scene_graph", metavar="GRAPH",
                      help="match only the pairs of a scene graph: complete, swin-N, logwin-N, oneref-K, or "
                           "retrieval-Na-k (our retrieval on the encoder features; no O(N^2) matching)")
-    m.add_argument("--overlap", type=int, default=d.overlap, help=f"sequential matching window (default {d.overlap})")
-    m.add_argument("--max-image-size", type=int, default=d.max_image_size,
-                   help=f"SIFT on images downscaled to this long side (default {d.max_image_size})")
-    m.add_argument("--max-features", type=int, default=d.max_num_features,
-                   help=f"SIFT features per image (default {d.max_num_features})")
+    m.add_argument("--overlap", type=int, default=d.overlap, metavar="N",
+                   help=f"sequential matching window (default: {d.overlap})")
+    m.add_argument("--max-image-size", type=int, default=d.max_image_size, metavar="PX",
+                   help=f"SIFT on images downscaled to this long side (default: {d.max_image_size})")
+    m.add_argument("--max-features", type=int, default=d.max_num_features, metavar="N",
+                   help=f"SIFT features per image (default: {d.max_num_features})")
     m.add_argument("--camera-mode", choices=CAMERA_MODES, default=d.camera_mode,
                    help="auto: images of equal size and EXIF share a camera (default)")
-    m.add_argument("--mapper", choices=MAPPERS, default=d.mapper, help="COLMAP mapper (default incremental)")
-    m.add_argument("--min-model-size", type=int, default=d.min_model_size,
-                   help=f"discard models with fewer images (default {d.min_model_size})")
-    m.add_argument("--seed", type=int, default=d.seed, help=f"random seed of COLMAP (default {d.seed})")
-    m.add_argument("--threads", type=int, default=d.num_threads, help="CPU threads (default -1: all)")
+    m.add_argument("--mapper", choices=MAPPERS, default=d.mapper, help="COLMAP mapper (default: incremental)")
+    m.add_argument("--min-model-size", type=int, default=d.min_model_size, metavar="N",
+                   help=f"discard models with fewer images (default: {d.min_model_size})")
+    m.add_argument("--colmap-seed", type=int, default=d.seed, metavar="N",
+                   help=f"random seed of COLMAP (default: {d.seed})")
+    m.add_argument("--threads", type=int, default=d.num_threads, metavar="N",
+                   help="CPU threads of COLMAP (default: -1, all)")
     m.add_argument("--also-unfiltered", action="store_true",
                    help="also map the unfiltered database into OUT/unfiltered, for comparison")
     p.add_argument("--no-viewer", action="store_true", help="do not write viewer.html")
@@ -93,7 +99,7 @@ def run(args: argparse.Namespace) -> int:
     colmap = ColmapConfig(matcher=matcher, overlap=args.overlap, pairs_file=args.pairs, scene_graph=args.scene_graph,
                           max_image_size=args.max_image_size, max_num_features=args.max_features,
                           camera_mode=args.camera_mode, mapper=args.mapper, min_model_size=args.min_model_size,
-                          seed=args.seed, num_threads=args.threads)
+                          seed=args.colmap_seed, num_threads=args.threads)
     scoring = scoring_config(args)
     with folder_lock(args.out, "colmap"):  # a busy folder stops before the network loads
         model, weights_id = load_network(args.weights)

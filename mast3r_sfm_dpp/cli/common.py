@@ -18,13 +18,17 @@ from mast3r_sfm_dpp.sfm.pipeline import RunConfig, RunManifest
 
 WEIGHTS_OPTIONS = ["weights"]
 PREPROCESS_OPTIONS = ["preprocess.size", "preprocess.frontend"]
-DEVICE_OPTIONS = ["pairwise.device", "pairwise.batch_size", "pairwise.autocast", "pairwise.encoding_budget_mb"]
+DEVICE_OPTIONS = ["pairwise.device", "pairwise.batch_size", "pairwise.autocast"]
+ENCODING_OPTIONS = ["pairwise.encoding_budget_mb"]
+"""Only where the pairwise stage's encoding cache runs (``run``, ``pairwise``): not offered by ``score``,
+``evaluate``, ``colmap`` and ``filter-db``, which would ignore it."""
 FAST_CPU_OPTIONS = ["pairwise.fast_cpu"]
 VOTE_OPTIONS = ["pairwise.vote"]
 TAU_OPTIONS = ["tau"]
 GRAPH_OPTIONS = ["graph", "pairs_file", "seed"]
 PAIRWISE_OPTIONS = [*WEIGHTS_OPTIONS, *GRAPH_OPTIONS, "on_bad_image", *PREPROCESS_OPTIONS, *VOTE_OPTIONS,
-                    "pairwise.geometry", "pairwise.precision", *DEVICE_OPTIONS, *FAST_CPU_OPTIONS, "timeout_s"]
+                    "pairwise.geometry", "pairwise.precision", *DEVICE_OPTIONS, *ENCODING_OPTIONS, *FAST_CPU_OPTIONS,
+                    "timeout_s"]
 FILTER_OPTIONS = [*TAU_OPTIONS, "filter_enabled", "min_matches"]
 ALIGN_OPTIONS = ["align.level", "align.init", "align.shared_intrinsics", "align.known_intrinsics", "align.niter1",
                  "align.niter2", "align.fine_solver", "align.ba_depth_sigma", "align.known_poses", "align.device",
@@ -43,7 +47,7 @@ def add_option_groups(p: argparse.ArgumentParser, groups: dict[str, Sequence[str
 
 
 def add_config_file_option(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--config", type=Path, default=None, metavar="CONFIG_JSON",
+    p.add_argument("--config", type=Path, default=None, metavar="FILE",
                    help="start from the configuration of an earlier run (its OUT/config.json); options given "
                         "here override it")
 
@@ -95,8 +99,9 @@ def add_device_options(p: argparse.ArgumentParser) -> None:
     add_config_options(p, RunConfig, DEVICE_OPTIONS)
 
 
-def add_preprocess_options(p: argparse.ArgumentParser) -> None:
-    add_config_options(p, RunConfig, PREPROCESS_OPTIONS)
+def add_preprocess_options(p: argparse.ArgumentParser, paths: Sequence[str] = PREPROCESS_OPTIONS) -> None:
+    """``--size`` and ``--frontend`` (or those of ``paths``)."""
+    add_config_options(p, RunConfig, paths)
 
 
 def add_kept_pairs_option(p: argparse.ArgumentParser) -> None:
@@ -104,5 +109,6 @@ def add_kept_pairs_option(p: argparse.ArgumentParser) -> None:
                                                           "lines, the pairs format of hloc and COLMAP")
 
 
-def preprocess_from_args(args: argparse.Namespace) -> PreprocessConfig:
-    return apply_options(RunConfig(), args, PREPROCESS_OPTIONS, only_given=False).preprocess
+def preprocess_from_args(args: argparse.Namespace, paths: Sequence[str] = PREPROCESS_OPTIONS) -> PreprocessConfig:
+    """The preprocessing of the options of ``paths`` (see :func:`add_preprocess_options`)."""
+    return apply_options(RunConfig(), args, paths, only_given=False).preprocess

@@ -28,7 +28,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_device_options(p)
     add_preprocess_options(p)
     p.add_argument("--chunk-pairs", type=int, default=EvalConfig.chunk_pairs, metavar="N",
-                   help="pairs scored per batch of encodings held in memory (default %(default)s)")
+                   help="pairs scored per batch of encodings held in memory (default: %(default)s)")
 
 
 def run(args: argparse.Namespace) -> int:

@@ -28,7 +28,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "(default: %(default)s)")
     parser.add_argument("--max-iterations", type=int, default=defaults.max_iterations, metavar="N",
                         help="RANSAC hypotheses at most (default: %(default)s)")
-    parser.add_argument("--seed", type=int, default=defaults.seed, help="RANSAC seed (default: %(default)s)")
+    parser.add_argument("--seed", type=int, default=defaults.seed, metavar="N",
+                        help="RANSAC seed (default: %(default)s)")
     parser.add_argument("--out", type=Path, default=None, metavar="DIR",
                         help=f"output folder for {REPORT_JSON} and {REPORT_PNG} "
                              "(default: RECON/geo for a `run` output folder)")

@@ -31,7 +31,7 @@ def _field_docs(cls: type) -> dict[str, str]:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--metadata", type=Path, required=True, metavar="CSV",
                         help="per image: name,lat,lon[,alt],heading[,pitch] and focal_px,width,height or hfov_deg")
-    parser.add_argument("--pairs", type=Path, required=True, metavar="TXT",
+    parser.add_argument("--pairs", type=Path, required=True, metavar="PAIRS",
                         help="matched pairs, one 'name1 name2' per line (hloc/COLMAP pairs file)")
     parser.add_argument("--out", type=Path, required=True, metavar="NPY",
                         help="output .npy (Doppelgangers rows [image1, image2, label]); also writes NPY's .csv "

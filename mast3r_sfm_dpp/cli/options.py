@@ -5,11 +5,16 @@ A command lists the dotted fields of its root config that it exposes (``"tau"``,
 field's type, its ``Literal`` choices, its docstring as help and its default shown. Parsed values are set on
 a base config (the defaults, or a saved ``config.json``) only where the user gave the option, so
 ``run --config OUT/config.json --tau 0.9`` changes tau and nothing else.
+
+One spelling per concept across the commands (``--size``, ``--mapper``, ``--threads``, ``--autocast``, metavar
+``PAIRS``); the spellings of earlier releases in :data:`DEPRECATED` keep working for one release, with a
+warning naming the new one (:func:`add_deprecated_aliases`, applied to every command's parser).
 """
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import logging
 import re
 import types
 from collections.abc import Sequence
@@ -23,10 +28,28 @@ from mast3r_sfm_dpp.core.config import (
 )
 
 T = TypeVar("T")
+log = logging.getLogger(__name__)
 
 OPTION_NAMES = {"pairs_file": "pairs", "filter_enabled": "filter", "timeout_s": "dist-timeout-s",
-                "align.device": "align-device", "align.num_threads": "align-threads", "tsdf_voxel": "tsdf"}
+                "align.device": "align-device", "align.num_threads": "threads", "tsdf_voxel": "tsdf",
+                "seed": "retrieval-seed"}
 """Fields whose option is not named after the field (``--pairs``, ``--filter/--no-filter``, ...)."""
+
+METAVARS = {"pairs_file": "PAIRS", "timeout_s": "SECONDS", "tsdf_voxel": "VOXEL", "ba_depth_sigma": "SIGMA",
+            "encoding_budget_mb": "MIB", "size": "PX", "weights": "NAME", "masks": "DIR", "intrinsics": "FILE",
+            "poses": "FILE", "blur_ratio": "RATIO", "device": "DEVICE", "graph": "GRAPH", "tau": "TAU"}
+"""Field name -> metavar, where the type's (``N`` for integers, ``VALUE`` otherwise) says too little."""
+
+DEPRECATED: dict[str, tuple[str, ...]] = {
+    "--size": ("--image-size",),
+    "--mapper": ("--colmap-mapper",),
+    "--threads": ("--align-threads",),
+    "--no-autocast": ("--no-amp",),
+    "--retrieval-seed": ("--seed",),
+    "--colmap-seed": ("--seed",),
+}
+"""Current option -> its spellings of the previous release, accepted (with a warning) until the next one.
+An old spelling is added only to a command that has the new option and not already an option of that name."""
 
 GIVEN = "_given_options"
 """Namespace attribute: the destinations of the generated options the user gave."""
@@ -87,9 +110,53 @@ def add_config_options(parser: argparse.ArgumentParser | argparse._ArgumentGroup
             else:
                 raise TypeError(f"{owner.__name__}.{name}: no command-line form for {tp}")
             shown = "none" if default is None else f"{default:g}" if isinstance(default, float) else str(default)
-            kwargs["metavar"] = None if "choices" in kwargs else name.upper()
+            kwargs["metavar"] = None if "choices" in kwargs else metavar(name, base)
         kwargs["help"] = f"{doc} (default: {shown})".replace("%", "%%").strip()
-        parser.add_argument(f"--{option_name(path, prefix)}", **kwargs)
+        flag = option_name(path, prefix)
+        parser.add_argument(f"--{flag}", **kwargs)
+        if optional and "choices" in kwargs:  # --autocast bf16 / --no-autocast
+            parser.add_argument(f"--no-{flag}", dest=kwargs["dest"], action=_StoreNoneGiven,
+                                help=f"turn --{flag} off (none)")
+    add_deprecated_aliases(parser)
+
+
+def metavar(name: str, tp: type) -> str:
+    """A human metavar for field ``name`` of type ``tp``: :data:`METAVARS`, else ``N`` (integers) or ``VALUE``."""
+    return METAVARS.get(name, "N" if tp is int else "VALUE")
+
+
+class _StoreNoneGiven(argparse.Action):
+    """``--no-x``: set the option of an optional field to ``None`` (and remember it was given)."""
+
+    def __init__(self, option_strings, dest, **kwargs):
+        super().__init__(option_strings, dest, nargs=0, **kwargs)
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        setattr(namespace, self.dest, None)
+        _mark(namespace, self.dest)
+
+
+class _Deprecated(argparse.Action):
+    """An old spelling of ``target``'s option: warns naming the new one, then does what ``target`` does."""
+
+    def __init__(self, option_strings, dest, target: argparse.Action, new: str, **kwargs):
+        super().__init__(option_strings, dest, nargs=target.nargs, type=target.type, choices=target.choices,
+                         metavar=target.metavar, help=argparse.SUPPRESS)
+        self.target, self.new = target, new
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        log.warning("%s is deprecated and goes in the next release: use %s", option_string, self.new)
+        self.target(parser, namespace, values, self.new)
+
+
+def add_deprecated_aliases(parser: argparse.ArgumentParser | argparse._ArgumentGroup) -> None:
+    """Accept the old spellings (:data:`DEPRECATED`) of the options ``parser`` has (idempotent; hidden in --help)."""
+    taken = parser._option_string_actions
+    for action in list(parser._actions):
+        for new in action.option_strings:
+            for old in DEPRECATED.get(new, ()):
+                if old not in taken:
+                    parser.add_argument(old, dest=action.dest, action=_Deprecated, target=action, new=new)
 
 
 def apply_options(config: T, args: argparse.Namespace, paths: Sequence[str], only_given: bool = True,
@@ -111,7 +178,11 @@ def plain_text(doc: str) -> str:
     (the generated help shows the default)."""
     doc = re.sub(r":\w+:`~?(?:[\w.]+\.)?([^`]+)`", r"\1", doc)
     doc = re.sub(r"``([^`]+)``", r"\1", doc)
-    return re.sub(r"\s*Default:? [^.]*\.", "", doc).strip()
+    doc = re.sub(r"\s*Default:? [^.]*\.", "", doc)
+    doc = re.sub(r"\s*\(default\)", "", doc)                      # "'four' (default): ..." -> "'four': ..."
+    doc = re.sub(r"\(default[,;:]?\s+", "(", doc)                  # "(default, ~3 MB)" -> "(~3 MB)"
+    doc = re.sub(r"[,;]\s*default\)", ")", doc)                     # "(..., default)" -> "(...)"
+    return doc.strip()
 
 
 def _default(owner: type, name: str) -> Any:

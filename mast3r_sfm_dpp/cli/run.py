@@ -29,8 +29,10 @@ HELP = "reconstruct a folder of images with the doppelganger filter (keep a pair
 OPTIONS = {"video input": VIDEO_OPTIONS, "pairwise stage": PAIRWISE_OPTIONS, "doppelganger filter": FILTER_OPTIONS,
            "masks": MASK_OPTIONS, "known cameras": KNOWN_CAMERA_OPTIONS, "alignment": ALIGN_OPTIONS,
            "export": EXPORT_OPTIONS}
-COLMAP_OPTIONS = ["mapper", "database.two_view", "database.camera_model"]
-"""Options of the COLMAP back end (:class:`ColmapBackendConfig` fields), prefixed ``--colmap-``."""
+MAPPER_OPTIONS = ["mapper"]
+"""``--mapper``: the COLMAP mapper, the same option as ``colmap --mapper``."""
+COLMAP_OPTIONS = ["database.two_view", "database.camera_model"]
+"""The other options of the COLMAP back end (:class:`ColmapBackendConfig` fields), prefixed ``--colmap-``."""
 
 log = logging.getLogger(__name__)
 
@@ -45,6 +47,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     group.add_argument("--backend", choices=BACKENDS, default="mast3r",
                        help="mast3r: MASt3R-SfM alignment (default); colmap: COLMAP (pycolmap) maps our matches; "
                             "both: mast3r into OUT, colmap into OUT/colmap, report.json compares them")
+    add_config_options(group, ColmapBackendConfig, MAPPER_OPTIONS)
     add_config_options(group, ColmapBackendConfig, COLMAP_OPTIONS, prefix="colmap-")
 
 
@@ -52,7 +55,8 @@ def run(args: argparse.Namespace) -> int:
     config = run_config(args, [path for paths in OPTIONS.values() for path in paths])
     if args.backend != "mast3r":
         set_colmap_verbosity(args.verbose, args.quiet)
-    colmap = apply_options(ColmapBackendConfig(), args, COLMAP_OPTIONS, prefix="colmap-")
+    colmap = apply_options(ColmapBackendConfig(), args, MAPPER_OPTIONS)
+    colmap = apply_options(colmap, args, COLMAP_OPTIONS, prefix="colmap-")
     result = run_with_backend(args.images, args.out, config, args.backend, colmap, progress=not args.quiet)
     if result is not None:  # None: a torchrun rank other than 0
         print_summary(result)

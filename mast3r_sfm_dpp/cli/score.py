@@ -33,10 +33,10 @@ log = logging.getLogger(__name__)
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("images", help="folder of images")
-    p.add_argument("--pairs", help="pair list (names relative to IMAGES): an hloc/COLMAP pairs file ('name1 name2' "
-                                   "per line), a COLMAP database (.db: every pair with matches or two-view "
-                                   "geometry) or a two-column CSV (image1,image2; header optional); "
-                                   "default: every pair of the folder")
+    p.add_argument("--pairs", metavar="PAIRS",
+                   help="pair list (names relative to IMAGES): an hloc/COLMAP pairs file ('name1 name2' per line), "
+                        "a COLMAP database (.db: every pair with matches or two-view geometry) or a two-column CSV "
+                        "(image1,image2; header optional); default: every pair of the folder")
     add_kept_pairs_option(p)
     p.add_argument("--out", required=True, help="CSV to write (atomically at the end); scored pairs are cached in "
                                                 "OUT.cache as they finish, so a rerun resumes")

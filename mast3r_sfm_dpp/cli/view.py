@@ -22,7 +22,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--open", action="store_true", help="open the page in the default browser")
     parser.add_argument("--max-points", type=int, default=DEFAULT_MAX_POINTS, metavar="N",
                         help="points drawn in total, uniformly subsampled (default: %(default)s)")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the subsampling (default: %(default)s)")
+    parser.add_argument("--seed", type=int, default=0, metavar="N",
+                        help="seed of the subsampling (default: %(default)s)")
     parser.add_argument("--overlap", action="store_true",
                         help="draw components in their own frames (overlapping) instead of side by side")
     parser.add_argument("--demo", action="store_true",

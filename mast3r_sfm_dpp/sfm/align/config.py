@@ -49,7 +49,9 @@ class AlignConfig:
     """How to align one component. Defaults are the ones validated on the §8.2 synthetic scenes."""
 
     level: Level = "refine"
-    """One of :data:`LEVELS`. Default ``refine``: the best level on noisy data in the official code too."""
+    """How far the alignment goes: ``coarse`` matches the point maps in 3D only; ``refine``
+    adds the 2D reprojection of the matches on poses and intrinsics (the best level on noisy data, in the
+    official code too); ``refine+depth`` also refines the anchor depths, held near the canonical ones."""
     subsample: int = 8
     """Anchor cell size (px); anchors sit at ``subsample//2 + k*subsample``."""
     pixel_sigma: float = 1.0
