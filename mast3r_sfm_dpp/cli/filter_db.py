@@ -19,7 +19,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", required=True, help="filtered copy to write (must differ from DATABASE)")
     p.add_argument("--images", help="image folder the database was built from (needed unless --scores)")
     p.add_argument("--scores", metavar="CSV",
-                   help="reuse a scores CSV (columns image1, image2, score; e.g. from 'score' or 'colmap') instead of running the network; pairs missing from it are kept")
+                   help="reuse a scores CSV (columns image1, image2, score; e.g. from 'score' or 'colmap') instead "
+                        "of running the network; pairs missing from it are kept")
     add_kept_pairs_option(p)
     add_scoring_options(p)
 
