@@ -31,16 +31,16 @@ from mast3r_sfm_dpp.core.checks import (
 )
 from mast3r_sfm_dpp.core.errors import UserError
 from mast3r_sfm_dpp.core.files import atomic_write_bytes
+from mast3r_sfm_dpp.core.pair_columns import PAIR_COLUMNS, current_names
 from mast3r_sfm_dpp.sfm.pairwise.precision import guarded_runner
 from mast3r_sfm_dpp.sfm.pairwise.stage import autocast_dtype
 
 log = logging.getLogger(__name__)
 
-CSV_COLUMNS = ("image1", "image2", "p_head3_12", "p_head4_12", "p_head3_21", "p_head4_21",
-               "score", "branch", "votes_pos", "votes_neg", "keep")
-"""Columns of the scores CSV: the two names, the four positive-class probabilities (head3/head4 for
-the order image1->image2, then image2->image1), the voted score, the vote branch and counts, and
-the decision at tau (1 = kept)."""
+CSV_COLUMNS = (*PAIR_COLUMNS, "votes_pos", "votes_neg", "keep")
+"""Columns of the scores CSV: :data:`~mast3r_sfm_dpp.core.pair_columns.PAIR_COLUMNS` (the two names, the four
+positive-class probabilities, head3/head4 for the order image1->image2 then image2->image1, the voted score
+and the vote branch), the vote counts and the decision at tau (1 = kept); ``scene_graph.csv`` shares them."""
 
 
 @dataclass(frozen=True)
@@ -147,7 +147,8 @@ def write_scores_csv(path: str | os.PathLike, scores: Sequence[PairScore]) -> No
 
 
 def read_scores_csv(path: str | os.PathLike) -> dict[frozenset, float]:
-    """Scores by unordered pair of names from a CSV with at least ``image1,image2,score`` columns.
+    """Scores by unordered pair of names from a CSV with at least ``image1,image2,score`` columns (a scores CSV
+    or a ``scene_graph.csv``, also with the column names of earlier releases: ``image_i,image_j``).
 
     Raises:
         UserError: naming the file and line of anything that is not a plain scores table: binary data,
@@ -159,6 +160,8 @@ def read_scores_csv(path: str | os.PathLike) -> dict[frozenset, float]:
     try:
         with open(path, newline="", encoding="utf-8") as f:
             reader = csv.DictReader(f)
+            if reader.fieldnames is not None:
+                reader.fieldnames = current_names(reader.fieldnames)
             if reader.fieldnames is not None and not {"image1", "image2", "score"} <= set(reader.fieldnames):
                 raise UserError(f"{path}:1: a scores CSV needs the columns image1, image2, score "
                                 f"(found {', '.join(reader.fieldnames)})")

@@ -12,6 +12,7 @@ import os
 from pathlib import Path
 
 from mast3r_sfm_dpp.core.errors import UserError
+from mast3r_sfm_dpp.core.pair_columns import current_names
 from mast3r_sfm_dpp.integrations.colmap.database import database_pairs
 from mast3r_sfm_dpp.sfm.scene_graph.graphs import Pair, read_pairs_file
 
@@ -59,7 +60,8 @@ def read_pair_list(path: str | os.PathLike, names: list[str]) -> list[Pair]:
 
 
 def _csv_pairs(path: Path) -> list[tuple[int, str, str]]:
-    """``(line, name1, name2)`` of a two-column CSV (header ``image1,image2`` optional, extra columns ignored)."""
+    """``(line, name1, name2)`` of a two-column CSV (header ``image1,image2`` optional, extra columns ignored:
+    a scores CSV or a ``scene_graph.csv`` is a pair list too)."""
     try:
         text = path.read_text(encoding="utf-8-sig")
     except (OSError, UnicodeDecodeError) as exc:
@@ -70,7 +72,7 @@ def _csv_pairs(path: Path) -> list[tuple[int, str, str]]:
         cells = [c.strip() for c in row]
         if not any(cells) or cells[0].startswith("#"):
             continue
-        if first and tuple(c.lower() for c in cells[:2]) == CSV_HEADER:
+        if first and tuple(current_names([c.lower() for c in cells[:2]])) == CSV_HEADER:  # image_i,image_j too
             first = False
             continue
         first = False

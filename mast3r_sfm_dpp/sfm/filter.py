@@ -21,6 +21,7 @@ from pathlib import Path
 from heads.vote import DEFAULT_TAU, keep
 from mast3r_sfm_dpp.core.checks import check_sequence, check_type
 from mast3r_sfm_dpp.core.files import atomic_write_bytes
+from mast3r_sfm_dpp.core.pair_columns import PAIR_COLUMNS
 from mast3r_sfm_dpp.sfm.layout import OutputLayout
 from mast3r_sfm_dpp.sfm.pairwise.artefact import PairArtefact
 from mast3r_sfm_dpp.sfm.scene_graph.graphs import write_pairs_file
@@ -58,6 +59,10 @@ class Edge:
 
 
 EdgeLike = Edge | PairArtefact | tuple
+
+SCENE_GRAPH_COLUMNS = (*PAIR_COLUMNS, "num_matches", "keep", "reason")
+"""Columns of ``scene_graph.csv``: those of the scores CSV for the pair, its matches, the decision, and why a
+dropped edge was dropped ('' if kept)."""
 
 
 def _edge(k: int, item: object) -> Edge:
@@ -123,11 +128,10 @@ class SceneGraphRecord:
         return cls.from_dict(json.loads(Path(path).read_text()))
 
     def write_csv(self, path: str | Path) -> None:
-        """One row per edge: names, the 4 probabilities, score, branch, matches, kept, reason (atomic)."""
+        """One row per edge (atomic): :data:`SCENE_GRAPH_COLUMNS`, the scores CSV's vocabulary."""
         buf = io.StringIO()
         w = csv.writer(buf, lineterminator="\n")
-        w.writerow(["image_i", "image_j", "prob_0", "prob_1", "prob_2", "prob_3", "score", "branch",
-                    "num_matches", "kept", "reason"])
+        w.writerow(SCENE_GRAPH_COLUMNS)
         for e in self.edges:
             w.writerow([e.image_i, e.image_j, *[f"{p:.6g}" for p in e.probs], f"{e.score:.6g}", e.branch,
                         "" if e.num_matches is None else e.num_matches, int(e.kept), e.reason])

@@ -59,7 +59,7 @@ def test_only_given_options_override_a_base_config():
 
 def test_types_and_choices_come_from_the_annotations(capsys):
     p = _parser(ALL)
-    args = p.parse_args(["--batch-size", "3", "--device", "cpu", "--align-threads", "none", "--autocast", "bf16"])
+    args = p.parse_args(["--batch-size", "3", "--device", "cpu", "--threads", "none", "--autocast", "bf16"])
     cfg = apply_options(RunConfig(), args, ALL)
     assert (cfg.pairwise.batch_size, cfg.pairwise.device, cfg.align.num_threads, cfg.pairwise.autocast) == (
         3, "cpu", None, "bf16")

@@ -94,8 +94,8 @@ def test_names_with_spaces_go_through_every_output(tmp_path):
     assert {frozenset((SPACED[i], SPACED[j])) for i, j in read_pairs_file(layout.pairs, SPACED)} == kept
     with open(layout.scene_graph_csv, newline="") as f:
         rows = list(csv.DictReader(f))
-    assert [(r["image_i"], r["image_j"]) for r in rows] == [(e.image_i, e.image_j) for e in result.graph.record.edges]
-    assert {n for r in rows for n in (r["image_i"], r["image_j"])} == set(SPACED)
+    assert [(r["image1"], r["image2"]) for r in rows] == [(e.image_i, e.image_j) for e in result.graph.record.edges]
+    assert {n for r in rows for n in (r["image1"], r["image2"])} == set(SPACED)
     text = layout.component(0).sparse_text
     assert sorted(im.name for im in read_model(text).images.values()) == sorted(SPACED)
     pycolmap = pytest.importorskip("pycolmap")  # COLMAP's own text reader cuts a name at its first space

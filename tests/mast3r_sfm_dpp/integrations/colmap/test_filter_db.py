@@ -97,7 +97,7 @@ def test_network_scores_are_written_and_applied(database, tiny_checkpoint, tmp_p
     monkeypatch.setenv("MAST3R_SFM_DPP_CACHE", str(tmp_path / "cache"))
     before = digest(db)
     assert main(["filter-db", str(db), "--images", str(images), "--weights", str(tiny_checkpoint),
-                 "--image-size", "160", "--out", str(tmp_path / "filtered.db")]) == 0
+                 "--size", "160", "--out", str(tmp_path / "filtered.db")]) == 0
     with open(tmp_path / "filtered.scores.csv", newline="") as f:
         scores = {frozenset((r["image1"], r["image2"])): float(r["score"]) for r in csv.DictReader(f)}
     assert set(scores) == table_pairs(db, "two_view_geometries")

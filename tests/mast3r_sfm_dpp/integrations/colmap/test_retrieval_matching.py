@@ -38,7 +38,7 @@ def cup8(photo_subset):
 @pytest.mark.slow
 def test_retrieval_graph_matches_fewer_pairs_and_registers_every_image(cup8, tiny_checkpoint, tmp_path):
     out = tmp_path / "out"
-    code = main(["colmap", str(cup8), "--out", str(out), "--weights", str(tiny_checkpoint), "--image-size", "160",
+    code = main(["colmap", str(cup8), "--out", str(out), "--weights", str(tiny_checkpoint), "--size", "160",
                  "--max-image-size", "640", "--graph", "retrieval-2-2", "--tau", "0", "--no-viewer", "-q"])
     assert code == 0
     names = sorted(p.name for p in cup8.iterdir())

@@ -63,7 +63,7 @@ def cup_run(photo_sets, tiny_checkpoint, tmp_path_factory):
     out = tmp_path_factory.mktemp("colmap_out")
     with pytest.MonkeyPatch.context() as mp:
         mp.setenv("MAST3R_SFM_DPP_CACHE", str(tmp_path_factory.mktemp("cache")))
-        code = main(["colmap", str(images), "--out", str(out), "--weights", str(tiny_checkpoint), "--image-size",
+        code = main(["colmap", str(images), "--out", str(out), "--weights", str(tiny_checkpoint), "--size",
                      "160", "--max-image-size", "640", "--also-unfiltered", "--no-viewer"])
     assert code == 0
     return images, out
@@ -188,7 +188,7 @@ def test_rerun_reuses_the_database_only_for_its_recorded_options(cup_run, tiny_c
     assert [n for n, _ in record["images"]] == sorted(p.name for p in images.iterdir())
     assert record["max_image_size"] == 640 and record["matcher"] == "exhaustive"
     monkeypatch.setenv("MAST3R_SFM_DPP_CACHE", str(tmp_path / "cache"))
-    command = ["-q", "colmap", "--out", str(copy), "--weights", str(tiny_checkpoint), "--image-size", "160",
+    command = ["-q", "colmap", "--out", str(copy), "--weights", str(tiny_checkpoint), "--size", "160",
                "--max-image-size", "640", "--no-viewer"]
     before = sha256(copy / "database.db")
     assert main([*command, str(images)]) == 0

@@ -62,7 +62,7 @@ def test_scene_graph_pairs_and_report_say_which_edges_were_cut(exported):
     record = SceneGraphRecord.read_json(out.scene_graph_json)
     assert _pair_set((e.image_i, e.image_j) for e in record.edges if not e.kept) == doppelgangers
     rows = list(csv.DictReader(out.scene_graph_csv.open()))
-    assert len(rows) == len(scene.artefacts) and sum(r["kept"] == "0" for r in rows) == 2
+    assert len(rows) == len(scene.artefacts) and sum(r["keep"] == "0" for r in rows) == 2
     report = json.loads(out.report_json.read_text())
     assert _pair_set((e["image_i"], e["image_j"]) for e in report["edges"]["dropped_edges"]) == doppelgangers
     truth_groups = [sorted(n for n, g in zip(scene.names, scene.group) if g == k) for k in (0, 1)]

@@ -86,7 +86,7 @@ def check_outputs(out, names: list[str], tau: float, min_matches: int = 16) -> l
         assert e["kept"] == (e["score"] >= tau and (e["num_matches"] is None or e["num_matches"] >= min_matches))
     with open(out / "scene_graph.csv", newline="") as f:
         rows = list(csv.DictReader(f))
-    assert [(r["image_i"], r["image_j"], r["kept"]) for r in rows] == \
+    assert [(r["image1"], r["image2"], r["keep"]) for r in rows] == \
         [(e["image_i"], e["image_j"], str(int(e["kept"]))) for e in edges]
     kept = [(e["image_i"], e["image_j"]) for e in edges if e["kept"]]
     assert [tuple(line.split()) for line in (out / "pairs.txt").read_text().splitlines()] == kept
