@@ -46,6 +46,10 @@ class BundleOptions:
     pixel_sigma: float = 1.0
     loss_scale: float = 2.0
     depth_sigma: float = 0.0
+    depth_cells: int = 0
+    """> 0: the depth prior of one image weighs as much as this many independent observations in all (its
+    observations' sigmas grow by ``sqrt(count / depth_cells)``): point-map depth errors are smooth, so the many
+    observations of an image do not average them out. 0: every observation counts."""
     """0 disables the depth prior (and the per-image depth scales)."""
     focal_sigma: float = 0.01
     pp_sigma: float = 0.005
@@ -192,12 +196,16 @@ class _Linearisation:
         sw = np.sqrt(w)[:, None]
         if log_depth is not None:
             scale = state.log_scale[i] if group is None else state.group_log_scale[group]
-            ed = (np.log(np.abs(z)) - scale - log_depth) / opt.depth_sigma
+            sigma = np.full(num_obs, opt.depth_sigma)
+            if opt.depth_cells > 0:
+                count = np.bincount(i, minlength=len(state.rotation))[i]
+                sigma *= np.sqrt(np.maximum(count / opt.depth_cells, 1.0))
+            ed = (np.log(np.abs(z)) - scale - log_depth) / sigma
             cd2 = 9.0
             self.cost += float((cd2 * np.log1p(ed**2 / cd2)).sum()) / 2
             r[:, 2] = ed
-            dxc[:, 2, 2] = 1.0 / z / opt.depth_sigma
-            Jc[:, 2, 6] = -1.0 / opt.depth_sigma if group is None else 0.0  # group scales: solved in closed form
+            dxc[:, 2, 2] = 1.0 / z / sigma
+            Jc[:, 2, 6] = -1.0 / sigma if group is None else 0.0  # group scales: solved in closed form
             sw = np.concatenate([np.repeat(sw, 2, 1), np.sqrt(1.0 / (1.0 + ed**2 / cd2))[:, None]], 1)
         else:
             sw = np.repeat(sw, 2, 1)

@@ -127,6 +127,11 @@ class AlignConfig:
     ba_min_angle_deg: float = 1.5
     """Without a depth prior, tracks triangulated under this angle (degrees) are dropped after a round
     (COLMAP's mapper: 1.5); with one, the prior holds them."""
+    ba_depth_cells: int = 0
+    """> 0: the depth prior of one image weighs as much as this many independent observations in all (see
+    :class:`~mast3r_sfm_dpp.sfm.align.bundle.BundleOptions`); 0: every observation counts fully. Measured on the
+    48-camera 96x72 'mild' ring (seed 0, ATE_rel): no prior 7.1 %; sigma 0.02 with 48 cells 4.3 %, with 200
+    cells 4.2 %; sigma 0.01 with 48 cells 4.2 %; the Adam stage 2.7 %. It helps, not yet enough."""
     ba_depth_scale: Literal["pass", "image"] = "image"
     """What the depth prior compares with: 'image' (default) the canonical (coarse-stage) depth, one free scale
     per image; 'pass': each observation's depth in its own pair's self point map, one scale per pair and pass
@@ -202,6 +207,7 @@ class AlignConfig:
         if self.fine_solver not in ("ba", "adam"):
             raise UserError(f"fine_solver must be 'ba' or 'adam', got {self.fine_solver!r}")
         check_int("ba_rounds", "bundle-adjustment rounds", self.ba_rounds, 1, 100)
+        check_int("ba_depth_cells", "independent depth measurements per image", self.ba_depth_cells, 0, 10**9)
         check_finite("ba_max_error_px", "a positive reprojection error bound", self.ba_max_error_px, 1e-6, 1e6)
         check_finite("ba_min_angle_deg", "a triangulation angle", self.ba_min_angle_deg, 0.0, 90.0)
         if self.ba_depth_scale not in ("pass", "image"):

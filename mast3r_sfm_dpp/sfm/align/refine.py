@@ -56,6 +56,7 @@ class Refined:
 def _options(cfg: AlignConfig, root: int) -> BundleOptions:
     intrinsics = "fixed" if cfg.known_intrinsics else "shared" if cfg.shared_intrinsics else "per_image"
     return BundleOptions(pixel_sigma=cfg.pixel_sigma, loss_scale=cfg.fine_scale, depth_sigma=cfg.ba_depth_sigma,
+                         depth_cells=cfg.ba_depth_cells,
                          focal_sigma=cfg.ba_focal_prior, pp_sigma=cfg.ba_pp_prior, intrinsics=intrinsics,
                          optimize_pp=cfg.opt_pp, max_iterations=cfg.niter2, root=root)
 
