@@ -196,3 +196,14 @@ def test_open_ring_bundle_adjustment_beats_colmap_on_the_same_matches(tmp_path):
     assert len(ours.components[0].images) == 16
     assert ate["ours"] < 0.011
     assert ate["ours"] < 0.85 * ate["colmap"]
+
+
+def test_depth_cells_cap_the_weight_of_an_images_depth_prior():
+    """With ``depth_cells`` c, an image's N depth residuals shrink by sqrt(N / c): together they weigh as c."""
+    R, t, X, K, tracks, depth = _scene(n=3, points=40, seed=6)
+    st = BundleState(R, t, np.zeros(3), np.log(K[:, 0, 0]), K[:, :2, 2].copy(), X)
+    log_depth = np.log(depth) + 0.01
+    full = bundle._Linearisation(st, tracks, log_depth, BundleOptions(depth_sigma=0.05))
+    capped = bundle._Linearisation(st, tracks, log_depth, BundleOptions(depth_sigma=0.05, depth_cells=10))
+    ratio = capped.residual[:, 2] / full.residual[:, 2]
+    np.testing.assert_allclose(ratio, np.sqrt(10 / 40), rtol=0.02)  # (the Cauchy weights differ slightly)
