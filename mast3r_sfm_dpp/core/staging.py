@@ -7,8 +7,9 @@ replaces every result name of the folder by the staged one, or removes it when t
 produce it (an ``unfiltered/`` of an earlier option set, a COLMAP model of another command): one command's
 folder is that command's. A name the command reuses unchanged is marked with :meth:`StagedOutput.keep`.
 Anything that is not a result name (content-keyed caches such as ``artefacts/``, the user's own files) is
-never touched. Any error leaves the previous results byte-identical; :class:`~mast3r_sfm_dpp.core.errors.NothingToDo`
-is a finished result (the record of why nothing was kept) and is committed.
+never touched. Any error leaves the previous results byte-identical; a :class:`~mast3r_sfm_dpp.core.errors.NothingToDo`
+whose manifest is staged is a finished result (the record of why nothing was kept) and is committed, one
+raised before any manifest was written (e.g. COLMAP found no verified pair) is not.
 """
 from __future__ import annotations
 
@@ -111,7 +112,8 @@ def _active_map() -> dict[str, tuple[int, StagedOutput]]:
 @contextmanager
 def staged_output(folder: str | os.PathLike, command: str, results: Sequence[str], manifest: str | None = None,
                   lock: bool = True) -> Iterator[StagedOutput]:
-    """Lock ``folder`` and stage its new results (module docstring); commit on success or NothingToDo.
+    """Lock ``folder`` and stage its new results (module docstring); commit on success, or on a
+    :class:`NothingToDo` whose manifest is staged.
 
     Re-entrant: a nested call for the same folder in the same thread shares the outer staging, and only the
     outermost call commits. ``lock=False``: the caller coordinates writers some other way (not used by the
@@ -130,7 +132,12 @@ def staged_output(folder: str | os.PathLike, command: str, results: Sequence[str
         try:
             yield stage
         except NothingToDo:
-            stage.commit()
+            # a stop that describes itself (its manifest is staged: e.g. a run that kept no pair) is a result;
+            # one that stops before writing any description leaves the previous results as they were
+            if manifest is not None and not stage.path(manifest).exists():
+                stage.discard()
+            else:
+                stage.commit()
             raise
         except BaseException:
             stage.discard()

@@ -214,8 +214,9 @@ class AlignConfig:
             raise UserError(f"ba_depth_scale must be 'pass' or 'image', got {self.ba_depth_scale!r}")
         if self.known_poses not in ("none", "fixed", "prior"):
             raise UserError(f"known_poses must be 'none', 'fixed' or 'prior', got {self.known_poses!r}")
-        if self.known_poses != "none" and self.fine_solver != "ba":
-            raise UserError("known poses are used by the bundle adjustment: set fine_solver='ba'")
+        if self.known_poses != "none" and (self.fine_solver != "ba" or self.level == "coarse" or self.niter2 == 0):
+            raise UserError("known poses are used by the bundle adjustment (the fine stage): set fine_solver='ba' "
+                            "(--fine-solver ba) and a level other than 'coarse', or known_poses='none'")
         check_finite("pose_prior_deg", "a positive angle", self.pose_prior_deg, 1e-9, 180.0)
         check_finite("pose_prior_position", "a positive fraction", self.pose_prior_position, 1e-12, 1e3)
         for name in ("ba_focal_prior", "ba_pp_prior", "exif_focal_sigma"):

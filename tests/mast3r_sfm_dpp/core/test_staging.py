@@ -62,6 +62,16 @@ def test_nothing_to_do_is_a_result_and_is_committed(tmp_path):
     assert not (root / "components").exists() and not (root / "report.json").exists()
 
 
+def test_nothing_to_do_before_any_manifest_leaves_the_folder_byte_identical(tmp_path, tree_digest):
+    """COLMAP finding no verified pair stops before it describes anything: the earlier run stays whole."""
+    root = previous(tmp_path)
+    before = tree_digest(root)
+    with pytest.raises(NothingToDo), staged_output(root, "colmap", RESULTS, manifest="config.json") as stage:
+        stage.path("database.db").write_text("new database")
+        raise NothingToDo("no verified image pair")
+    assert tree_digest(root) == before
+
+
 def test_nested_calls_share_one_staging_and_the_outer_commits(tmp_path):
     root = previous(tmp_path)
     with staged_output(root, "run", RESULTS) as outer:

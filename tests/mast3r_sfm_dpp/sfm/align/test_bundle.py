@@ -207,3 +207,13 @@ def test_depth_cells_cap_the_weight_of_an_images_depth_prior():
     capped = bundle._Linearisation(st, tracks, log_depth, BundleOptions(depth_sigma=0.05, depth_cells=10))
     ratio = capped.residual[:, 2] / full.residual[:, 2]
     np.testing.assert_allclose(ratio, np.sqrt(10 / 40), rtol=0.02)  # (the Cauchy weights differ slightly)
+
+
+@pytest.mark.parametrize("kwargs", [dict(fine_solver="adam"), dict(level="coarse"), dict(niter2=0)])
+def test_known_poses_without_a_bundle_adjustment_are_refused(kwargs):
+    """Known poses are applied by the bundle adjustment: a configuration that would skip it says so up front."""
+    from mast3r_sfm_dpp.core.errors import UserError
+    from mast3r_sfm_dpp.sfm.align.config import AlignConfig
+
+    with pytest.raises(UserError, match="known poses"):
+        AlignConfig(**{"fine_solver": "ba", "known_poses": "fixed", **kwargs})
