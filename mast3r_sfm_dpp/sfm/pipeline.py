@@ -239,9 +239,14 @@ class RunManifest:
             raise UserError(f"{path}: not a readable run manifest ({exc})") from None
         if not isinstance(data, dict) or data.pop("version", None) != MANIFEST_VERSION:
             raise UserError(f"{path}: not a run manifest of version {MANIFEST_VERSION}")
+        missing = [k for k in ("config",) if k not in data]
+        if missing:
+            raise UserError(f"{path}: not a complete run manifest (no {', '.join(missing)!s} entry)")
         manifest = config_from_dict(cls, data, source=str(path))
         n = len(manifest.inputs)
         if any(not (0 <= i < n and 0 <= j < n) or i == j for i, j in manifest.pairs):
+            if n == 0:
+                raise UserError(f"{path}: the manifest lists pairs but no input images")
             raise UserError(f"{path}: a pair refers to an image index outside 0..{n - 1}")
         return manifest
 

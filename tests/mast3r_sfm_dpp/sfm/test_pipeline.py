@@ -102,3 +102,21 @@ def test_names_with_spaces_go_through_every_output(tmp_path):
     # (measured with pycolmap 4.2.1; the export warns), its binary reader keeps it whole
     binary = layout.component(0).sparse_model
     assert sorted(im.name for im in pycolmap.Reconstruction(str(binary)).images.values()) == sorted(SPACED)
+
+
+@pytest.mark.parametrize("data, message", [
+    ({}, "no config entry"),
+    ({"config": {}, "pairs": [[0, 1]]}, "pairs but no input images"),
+    ({"config": {}, "inputs": [["a.png", "x"], ["b.png", "y"]], "pairs": [[0, 2]]}, "outside 0..1"),
+])
+def test_incomplete_manifests_are_refused_naming_the_file(tmp_path, data, message):
+    """A hand-edited config.json missing its parts gets a clear error naming it, not a Python one."""
+    import json
+
+    from mast3r_sfm_dpp.core.errors import UserError
+    from mast3r_sfm_dpp.sfm.pipeline import MANIFEST_VERSION, RunManifest
+
+    path = tmp_path / "config.json"
+    path.write_text(json.dumps({"version": MANIFEST_VERSION, **data}))
+    with pytest.raises(UserError, match=f"config.json: .*{message}"):
+        RunManifest.read(path)
