@@ -12,3 +12,8 @@ class NothingToDo(UserError):
     """The job cannot continue with what it was given (e.g. every edge dropped by the filter)."""
 
     exit_code = 3
+
+
+class NothingFound(NothingToDo):
+    """Like :class:`NothingToDo`, found before the job wrote any record of it (e.g. COLMAP found no verified
+    pair): an output folder keeps its previous results."""

@@ -8,8 +8,9 @@ produce it (an ``unfiltered/`` of an earlier option set, a COLMAP model of anoth
 folder is that command's. A name the command reuses unchanged is marked with :meth:`StagedOutput.keep`.
 Anything that is not a result name (content-keyed caches such as ``artefacts/``, the user's own files) is
 never touched. Any error leaves the previous results byte-identical; a :class:`~mast3r_sfm_dpp.core.errors.NothingToDo`
-whose manifest is staged is a finished result (the record of why nothing was kept) and is committed, one
-raised before any manifest was written (e.g. COLMAP found no verified pair) is not.
+is a finished result (the record of why nothing was kept) and is committed, except a
+:class:`~mast3r_sfm_dpp.core.errors.NothingFound` (raised before any record was written: COLMAP found no
+verified pair).
 """
 from __future__ import annotations
 
@@ -21,7 +22,7 @@ from collections.abc import Iterator, Sequence
 from contextlib import contextmanager, nullcontext
 from pathlib import Path
 
-from mast3r_sfm_dpp.core.errors import NothingToDo
+from mast3r_sfm_dpp.core.errors import NothingFound, NothingToDo
 from mast3r_sfm_dpp.core.lock import folder_lock
 
 log = logging.getLogger(__name__)
@@ -112,8 +113,8 @@ def _active_map() -> dict[str, tuple[int, StagedOutput]]:
 @contextmanager
 def staged_output(folder: str | os.PathLike, command: str, results: Sequence[str], manifest: str | None = None,
                   lock: bool = True) -> Iterator[StagedOutput]:
-    """Lock ``folder`` and stage its new results (module docstring); commit on success, or on a
-    :class:`NothingToDo` whose manifest is staged.
+    """Lock ``folder`` and stage its new results (module docstring); commit on success or on a
+    :class:`NothingToDo` other than :class:`NothingFound`.
 
     Re-entrant: a nested call for the same folder in the same thread shares the outer staging, and only the
     outermost call commits. ``lock=False``: the caller coordinates writers some other way (not used by the
@@ -131,13 +132,11 @@ def staged_output(folder: str | os.PathLike, command: str, results: Sequence[str
         active[key] = (os.getpid(), stage)
         try:
             yield stage
+        except NothingFound:
+            stage.discard()
+            raise
         except NothingToDo:
-            # a stop that describes itself (its manifest is staged: e.g. a run that kept no pair) is a result;
-            # one that stops before writing any description leaves the previous results as they were
-            if manifest is not None and not stage.path(manifest).exists():
-                stage.discard()
-            else:
-                stage.commit()
+            stage.commit()
             raise
         except BaseException:
             stage.discard()

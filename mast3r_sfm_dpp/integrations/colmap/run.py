@@ -53,7 +53,7 @@ from mast3r_sfm_dpp.classifier.scoring import (
     write_scores_csv,
 )
 from mast3r_sfm_dpp.core.checks import check_batch_size, check_tau
-from mast3r_sfm_dpp.core.errors import NothingToDo, UserError
+from mast3r_sfm_dpp.core.errors import NothingFound, UserError
 from mast3r_sfm_dpp.core.files import atomic_write_bytes, file_sha256
 from mast3r_sfm_dpp.core.staging import staged_output
 from mast3r_sfm_dpp.core.types import (
@@ -317,7 +317,7 @@ def _run_colmap(images: str | os.PathLike, layout: OutputLayout, stage, model: M
         raise UserError(f"{database} holds {len(contents.names)} images, not the {len(names)} of {images}: "
                         "delete it (or choose another --out) to extract and match again")
     if not contents.pairs:
-        raise NothingToDo(f"{database}: no verified image pair (the images do not overlap, or are too few)")
+        raise NothingFound(f"{database}: no verified image pair (the images do not overlap, or are too few)")
 
     t0 = time.perf_counter()
     cache = None if not cfg.weights_id else ScoreCache.beside(layout.root / SCORES, ScoreCache.producer_id(

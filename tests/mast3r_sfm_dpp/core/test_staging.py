@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from mast3r_sfm_dpp.core.errors import NothingToDo, UserError
+from mast3r_sfm_dpp.core.errors import NothingFound, NothingToDo, UserError
 from mast3r_sfm_dpp.core.lock import LOCK_NAME
 from mast3r_sfm_dpp.core.staging import REPLACED, STAGING, staged_output
 
@@ -66,9 +66,9 @@ def test_nothing_to_do_before_any_manifest_leaves_the_folder_byte_identical(tmp_
     """COLMAP finding no verified pair stops before it describes anything: the earlier run stays whole."""
     root = previous(tmp_path)
     before = tree_digest(root)
-    with pytest.raises(NothingToDo), staged_output(root, "colmap", RESULTS, manifest="config.json") as stage:
+    with pytest.raises(NothingFound), staged_output(root, "colmap", RESULTS, manifest="config.json") as stage:
         stage.path("database.db").write_text("new database")
-        raise NothingToDo("no verified image pair")
+        raise NothingFound("no verified image pair")
     assert tree_digest(root) == before
 
 

@@ -88,6 +88,6 @@ def test_record_json_and_csv(tmp_path):
     assert [e.kept for e in back.edges] == [True, False, False]
     assert math.isnan(back.edges[1].score) and back.isolated == g.isolated
     rows = list(csv.DictReader((tmp_path / "g.csv").open()))
-    assert [r["kept"] for r in rows] == ["1", "0", "0"]
+    assert [r["keep"] for r in rows] == ["1", "0", "0"]
     assert rows[2]["reason"].startswith("doppelganger filter") and rows[0]["num_matches"] == "30"
     assert not list(tmp_path.glob(".*.tmp"))
