@@ -149,6 +149,7 @@ def test_checkpoint_loads_back_with_only_the_heads_changed(runs, tiny_checkpoint
     assert len(raw["optimizer"]["state"]) == len([k for k in heads if "layer_rn" not in k])
 
 
+@pytest.mark.slow
 def test_resumed_run_equals_the_uninterrupted_one(runs):
     a, _, _ = read_checkpoint(runs["a"])
     b, _, _ = read_checkpoint(runs["b"])
@@ -163,6 +164,7 @@ def test_resumed_run_equals_the_uninterrupted_one(runs):
     assert [h["mean_loss"] for h in history_b] == [h["mean_loss"] for h in history_a]
 
 
+@pytest.mark.slow
 def test_run_folder_and_option_errors(runs, tmp_path):
     common = runs["common"]
     with pytest.raises(UserError, match="exists: pass --resume"):

@@ -108,7 +108,8 @@ def test_fine_stage_never_worsens_its_objective_and_says_what_it_did(scene_cfg):
     assert m["ate_rel"] < 5e-3 and m["rre_max"] < 0.3 and m["focal_max"] < 1e-4
 
 
-@pytest.mark.parametrize("seed", [0, *(pytest.param(s, marks=pytest.mark.slow) for s in range(1, 5))])
+@pytest.mark.slow
+@pytest.mark.parametrize("seed", range(5))
 def test_small_baseline_ring_keeps_its_epipolar_information(seed):
     """48 cameras 7.5 degrees apart on a 360-degree ring, non-cyclic window graph (no loop edge), mild
     noise, 96x72: a few pixels of parallax per pair, which the former one-focal epipolar discount of the
@@ -116,7 +117,7 @@ def test_small_baseline_ring_keeps_its_epipolar_information(seed):
     parallax weight (seeds 1, 2: 0.0390 / 0.0418 before, 0.0322 / 0.0319 after). At 24-32 cameras the
     two are within noise of each other (32: 0.033-0.037 before, 0.033-0.035 after), hence 48.
 
-    The bound holds over seeds 0-4 (measured after: 0.0272, 0.0322, 0.0319, 0.0310, 0.0446; seeds 1-4 are
+    The bound holds over seeds 0-4 (measured after: 0.0272, 0.0322, 0.0319, 0.0310, 0.0446; all five are
     the slow tier), so one seed alone no longer tells the former discount from the parallax weight: it
     catches a breakdown of the fine stage on small baselines, not a few per cent of accuracy."""
     scene = make_scene(SyntheticConfig(n_images=48, span_deg=360.0, graph="swin-3-noncyclic", width=96, height=72,
