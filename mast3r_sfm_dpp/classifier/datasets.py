@@ -33,7 +33,6 @@ from __future__ import annotations
 import csv
 import logging
 import math
-import os
 import pickle
 from dataclasses import dataclass
 from pathlib import Path
@@ -44,7 +43,7 @@ import torch.nn.functional as F
 
 from backbone.preprocess import PreprocessConfig, normalize, open_rgb, sfm_target_shapes
 from mast3r_sfm_dpp.core.errors import UserError
-from mast3r_sfm_dpp.core.npz import read_npy_header
+from mast3r_sfm_dpp.core.npz import read_npy_header, read_plain_npy
 
 log = logging.getLogger(__name__)
 
@@ -120,12 +119,8 @@ def _load_npy(path: Path) -> np.ndarray:
         with open(path, "rb") as f:
             shape, _, dtype = read_npy_header(f)
             if not dtype.hasobject:
-                data = int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
-                if f.tell() + data != os.fstat(f.fileno()).st_size:
-                    raise ValueError(f"the header says {shape} {dtype} ({data} bytes) but the file holds "
-                                     f"{os.fstat(f.fileno()).st_size - f.tell()} bytes of data")
                 f.seek(0)
-                return np.load(f, allow_pickle=False)
+                return read_plain_npy(f, path.name)
             array = _ArrayOnlyUnpickler(f, path).load()
     except (ValueError, EOFError, pickle.UnpicklingError, OSError) as exc:
         raise UserError(f"{path}: not a readable .npy pair file ({type(exc).__name__}: {exc})") from None

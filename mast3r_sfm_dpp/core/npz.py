@@ -79,6 +79,16 @@ def read_npy_header(f) -> tuple[tuple[int, ...], bool, np.dtype]:
     raise ValueError(f"unsupported .npy format version {version}")
 
 
+def read_plain_npy(f, name: str) -> np.ndarray:
+    """The array of an open ``.npy`` file ``f`` of a plain dtype, its header checked against the file's size first
+    (the same rule as for npz members: :class:`NpzError` if they disagree, so nothing larger than the file is
+    allocated)."""
+    start = f.tell()
+    _check_header(f, name, os.fstat(f.fileno()).st_size - start)
+    f.seek(start)
+    return np.load(f, allow_pickle=False)
+
+
 def _check_header(f, name: str, size: int) -> None:
     """The ``.npy`` header of a member: plain dtype, and shape x itemsize equal to the data after it."""
     try:
