@@ -218,15 +218,15 @@ class _Linearisation:
         self.residual, self.Jc, self.Jp = r, Jc, Jp
         # per-track point blocks, per-image diagonal blocks, gradients
         JpT, JcT = Jp.transpose(0, 2, 1), Jc.transpose(0, 2, 1)
-        self.V = _sum_by(t, JpT @ Jp, tracks.num_tracks)
-        self.gp = _sum_by(t, _apply_rows(JpT, r), tracks.num_tracks)
+        self.V = sum_by(t, JpT @ Jp, tracks.num_tracks)
+        self.gp = sum_by(t, _apply_rows(JpT, r), tracks.num_tracks)
         n = len(state.rotation)
-        self.U = _sum_by(i, JcT @ Jc, n)
-        self.gc = _sum_by(i, _apply_rows(JcT, r), n)
+        self.U = sum_by(i, JcT @ Jc, n)
+        self.gc = sum_by(i, _apply_rows(JcT, r), n)
         self.W = JcT @ Jp  # (O, 10, 3)
 
 
-def _sum_by(index: np.ndarray, values: np.ndarray, size: int) -> np.ndarray:
+def sum_by(index: np.ndarray, values: np.ndarray, size: int) -> np.ndarray:
     """Sum of ``values`` (O, ...) grouped by ``index`` (O,) into (size, ...)."""
     flat = values.reshape(len(values), -1)
     cols = flat.shape[1]
@@ -373,7 +373,7 @@ def _solve(lin: _Linearisation, pattern: _SchurPattern, tracks: Tracks, A: sp.cs
     np.add.at(data, pattern.diagonal, U.reshape(len(U), -1))
     S = A.T @ pattern.matrix(data.reshape(-1, BLOCK, BLOCK)).tocsr() @ A
     S = S + sp.diags(prior_h * (1 + mu) + 1e-9)
-    rhs_full = -lin.gc + _sum_by(tracks.image, _apply_rows(Y, lin.gp[tracks.track]), len(U))
+    rhs_full = -lin.gc + sum_by(tracks.image, _apply_rows(Y, lin.gp[tracks.track]), len(U))
     rhs = A.T @ rhs_full.ravel() - prior_g
     try:
         dc = spla.splu(S.tocsc()).solve(rhs)
@@ -381,7 +381,7 @@ def _solve(lin: _Linearisation, pattern: _SchurPattern, tracks: Tracks, A: sp.cs
         return None
     dfull = (A @ dc).reshape(-1, BLOCK)
     wdc = _apply_rows(WT, dfull[tracks.image])
-    dp = _apply_rows(Vinv, -lin.gp - _sum_by(tracks.track, wdc, tracks.num_tracks))
+    dp = _apply_rows(Vinv, -lin.gp - sum_by(tracks.track, wdc, tracks.num_tracks))
     return dfull, dp
 
 

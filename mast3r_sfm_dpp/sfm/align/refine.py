@@ -20,7 +20,7 @@ import torch
 
 from mast3r_sfm_dpp.core.types import SparsePoints
 from mast3r_sfm_dpp.sfm.align import losses
-from mast3r_sfm_dpp.sfm.align.bundle import BundleOptions, BundleState, adjust
+from mast3r_sfm_dpp.sfm.align.bundle import BundleOptions, BundleState, adjust, group_scales, sum_by
 from mast3r_sfm_dpp.sfm.align.config import AlignConfig
 from mast3r_sfm_dpp.sfm.align.dense import GREY
 from mast3r_sfm_dpp.sfm.align.known_poses import given_poses, known_images, pose_prior, to_user_frame
@@ -93,9 +93,7 @@ def _observation_data(cams: Cameras, prob: Problem, inliers: torch.Tensor) -> tu
 
 
 def _mean_by_track(tracks: Tracks, values: np.ndarray) -> np.ndarray:
-    sums = np.stack([np.bincount(tracks.track, weights=values[:, k], minlength=tracks.num_tracks)
-                     for k in range(values.shape[1])], 1)
-    return sums / tracks.lengths[:, None]
+    return sum_by(tracks.track, values, tracks.num_tracks) / tracks.lengths[:, None]
 
 
 def refine(prob: Problem, cfg: AlignConfig) -> tuple[Refined, dict]:
@@ -150,13 +148,12 @@ def refine(prob: Problem, cfg: AlignConfig) -> tuple[Refined, dict]:
             break
         tracks, survivors = tracks.select(keep)
         state.points = state.points[survivors]
-    err, z = state.reprojection_errors(tracks)
+    err, _ = state.reprojection_errors(tracks)
     if cfg.ba_depth_sigma > 0 and cfg.ba_depth_scale == "image":
         depth_scale = np.exp(state.log_scale)
     else:
-        ratio = np.log(np.clip(z, 1e-9, None)) - sides.log_depth[tracks.source]
-        depth_scale = np.exp(np.array([np.median(ratio[tracks.image == i]) if np.any(tracks.image == i) else 0.0
-                                       for i in range(len(rot))]))
+        # per image, the median ratio of refined to coarse depths (one sort, not a pass per image)
+        depth_scale = np.exp(group_scales(state, tracks, sides.log_depth[tracks.source], tracks.image, len(rot)))
     stats.update(fine_iters=iterations, fine_seconds=time.perf_counter() - t0, fine_cost_history=history,
                  tracks_final=tracks.num_tracks, observations_final=len(tracks),
                  mean_track_length=float(len(tracks) / max(tracks.num_tracks, 1)),
