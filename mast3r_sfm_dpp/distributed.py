@@ -28,7 +28,7 @@ from typing import Any, TypeVar
 import torch
 import torch.distributed as dist
 
-from backbone.inference import default_device
+from mast3r_sfm_dpp.core.device import resolve_device
 from mast3r_sfm_dpp.core.errors import UserError
 
 log = logging.getLogger(__name__)
@@ -92,35 +92,6 @@ def rank_info(environ: Mapping[str, str] | None = None) -> RankInfo:
 def is_main_process(environ: Mapping[str, str] | None = None) -> bool:
     """Whether this process continues after a sharded stage (rank 0, or the only process)."""
     return rank_info(environ).is_main
-
-
-def available_devices() -> list[str]:
-    """The compute devices this machine offers, e.g. ``['cuda', 'cuda:0', 'cuda:1', 'cpu']``."""
-    found = []
-    if torch.cuda.is_available():
-        found += ["cuda", *(f"cuda:{k}" for k in range(torch.cuda.device_count()))]
-    mps = getattr(torch.backends, "mps", None)
-    if mps is not None and mps.is_available():
-        found.append("mps")
-    return found + ["cpu"]
-
-
-def resolve_device(device: str | None) -> torch.device:
-    """The device ``device`` names (``None``: the best available); every command resolves devices here.
-
-    Raises:
-        UserError: an unknown device name, or one this machine does not have (the available ones are listed).
-    """
-    if device is None:
-        return default_device()
-    available = available_devices()
-    try:
-        resolved = torch.device(device)
-    except (RuntimeError, TypeError):
-        resolved = None
-    if resolved is None or (str(resolved) not in available and resolved.type != "cpu"):
-        raise UserError(f"device {device!r} is not available on this machine; available: {', '.join(available)}")
-    return resolved
 
 
 def rank_device(device: str | None, info: RankInfo) -> torch.device:

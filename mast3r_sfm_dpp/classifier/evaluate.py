@@ -26,8 +26,8 @@ from mast3r_sfm_dpp.classifier import metrics
 from mast3r_sfm_dpp.classifier.datasets import PairSet, load_pair_sets
 from mast3r_sfm_dpp.classifier.scoring import PairScore, score_pairs
 from mast3r_sfm_dpp.core.checks import check_batch_size, check_int
+from mast3r_sfm_dpp.core.device import resolve_device
 from mast3r_sfm_dpp.core.files import atomic_write_bytes
-from mast3r_sfm_dpp.distributed import resolve_device
 from mast3r_sfm_dpp.network import DEFAULT_WEIGHTS, load_network
 
 log = logging.getLogger(__name__)

@@ -62,9 +62,9 @@ from mast3r_sfm_dpp.classifier.features import (
     head_logits,
 )
 from mast3r_sfm_dpp.core.checks import check_batch_size, check_finite, check_int
+from mast3r_sfm_dpp.core.device import resolve_device
 from mast3r_sfm_dpp.core.errors import UserError
 from mast3r_sfm_dpp.core.files import atomic_write_bytes
-from mast3r_sfm_dpp.distributed import resolve_device
 
 log = logging.getLogger(__name__)
 

@@ -13,9 +13,9 @@ from backbone.preprocess import PreprocessConfig
 from mast3r_sfm_dpp.classifier.evaluate import EvalConfig
 from mast3r_sfm_dpp.classifier.train import TrainConfig
 from mast3r_sfm_dpp.core.config import config_from_dict
+from mast3r_sfm_dpp.core.device import available_devices, resolve_device
 from mast3r_sfm_dpp.core.errors import UserError
 from mast3r_sfm_dpp.core.outputs import check_output_file, check_output_folder
-from mast3r_sfm_dpp.distributed import available_devices, resolve_device
 from mast3r_sfm_dpp.integrations.colmap.run import ScoringConfig
 from mast3r_sfm_dpp.integrations.colmap.stages import ColmapConfig
 from mast3r_sfm_dpp.sfm.images import discover_images, validate_images

@@ -53,13 +53,13 @@ from mast3r_sfm_dpp.classifier.scoring import (
     write_scores_csv,
 )
 from mast3r_sfm_dpp.core.checks import check_batch_size, check_tau
+from mast3r_sfm_dpp.core.device import resolve_device
 from mast3r_sfm_dpp.core.errors import NothingFound, UserError
 from mast3r_sfm_dpp.core.files import atomic_write_bytes, file_sha256
 from mast3r_sfm_dpp.core.staging import staged_output
 from mast3r_sfm_dpp.core.types import (
     Reconstruction,
 )
-from mast3r_sfm_dpp.distributed import resolve_device
 from mast3r_sfm_dpp.integrations.colmap.convert import models_to_reconstruction
 from mast3r_sfm_dpp.integrations.colmap.database import (
     SIDECARS,

@@ -20,8 +20,8 @@ from collections.abc import Iterable, Mapping, Sequence
 import numpy as np
 import torch
 
+from mast3r_sfm_dpp.core.device import resolve_device
 from mast3r_sfm_dpp.core.types import AlignedComponent, Reconstruction, RegisteredImage
-from mast3r_sfm_dpp.distributed import resolve_device
 from mast3r_sfm_dpp.sfm.align import losses
 from mast3r_sfm_dpp.sfm.align.cache import AlignCache, component_key
 from mast3r_sfm_dpp.sfm.align.config import LEVELS, AlignConfig

@@ -12,8 +12,8 @@ from typing import Literal, get_args
 
 from mast3r_sfm_dpp.core.checks import check_finite, check_int
 from mast3r_sfm_dpp.core.config import check_field_types
+from mast3r_sfm_dpp.core.device import resolve_device
 from mast3r_sfm_dpp.core.errors import UserError
-from mast3r_sfm_dpp.distributed import resolve_device
 
 Level = Literal["coarse", "refine", "refine+depth"]
 LEVELS: tuple[str, ...] = get_args(Level)

@@ -32,9 +32,9 @@ from heads.vote import (
 )
 from mast3r_sfm_dpp.core.checks import check_batch_size, check_finite, check_int, check_tau
 from mast3r_sfm_dpp.core.config import check_field_types
+from mast3r_sfm_dpp.core.device import resolve_device
 from mast3r_sfm_dpp.core.errors import UserError
 from mast3r_sfm_dpp.core.files import file_sha256
-from mast3r_sfm_dpp.distributed import resolve_device
 from mast3r_sfm_dpp.sfm.images import ImageFile
 
 from .artefact import FORMAT_VERSION, ArtefactStore, PairArtefact, pair_key
