@@ -44,14 +44,14 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 import torch
 
-from mast3r_sfm_dpp.core.types import AlignedComponent
-from mast3r_sfm_dpp.sfm.align.geometry import (
+from mast3r_sfm_dpp.core.geometry import (
     intrinsics_matrix,
     pixel_grid,
     pixel_rays,
     rotation_about_axis,
     transform_points,
 )
+from mast3r_sfm_dpp.core.types import AlignedComponent
 from mast3r_sfm_dpp.sfm.align.inputs import ImageMeta
 from mast3r_sfm_dpp.sfm.align.metrics import pose_metrics
 from mast3r_sfm_dpp.sfm.pairwise.artefact import ArtefactStore, PairArtefact, pair_key

@@ -16,6 +16,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from mast3r_sfm_dpp.core.geometry import lift, project
+
 
 @dataclass
 class RegisteredImage:
@@ -44,15 +46,19 @@ class RegisteredImage:
     def center(self) -> np.ndarray:
         return self.cam2world[:3, 3]
 
-    def dense_points(self) -> np.ndarray:
-        """(H, W, 3) world points lifted from ``depth`` with ``K`` and ``cam2world``."""
+    def world_points(self) -> np.ndarray:
+        """(H, W, 3) float64 world points lifted from ``depth`` with ``K`` and ``cam2world``."""
         if self.depth is None:
             raise ValueError(f"{self.name}: no dense depth")
-        H, W = self.depth.shape
-        u, v = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64))
-        rays = np.stack([u, v, np.ones_like(u)], -1) @ np.linalg.inv(self.K).T
-        cam = rays * self.depth[..., None]
-        return (cam @ self.cam2world[:3, :3].T + self.cam2world[:3, 3]).astype(np.float32)
+        return lift(self.cam2world, self.K, self.depth)
+
+    def dense_points(self) -> np.ndarray:
+        """:meth:`world_points` in float32."""
+        return self.world_points().astype(np.float32)
+
+    def project(self, world: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Camera depth ``z`` and pixel coordinates ``u``, ``v`` of world points (:func:`~.geometry.project`)."""
+        return project(self.cam2world, self.K, world)
 
 
 @dataclass

@@ -9,7 +9,7 @@ from itertools import combinations
 import numpy as np
 
 from mast3r_sfm_dpp.core.errors import UserError
-from mast3r_sfm_dpp.sfm.align.geometry import umeyama
+from mast3r_sfm_dpp.core.geometry import umeyama
 
 log = logging.getLogger(__name__)
 

@@ -180,8 +180,7 @@ def _attach_depth(image: RegisteredImage, pixels: np.ndarray, xyz: np.ndarray, a
     z = np.asarray(best.geometry["pts_ii"][..., 2], np.float32)
     h, w = z.shape
     px = np.clip(np.rint(pixels).astype(np.int64), 0, [w - 1, h - 1])
-    w2c = np.linalg.inv(image.cam2world)
-    z_model = (xyz @ w2c[:3, :3].T + w2c[:3, 3])[:, 2]
+    z_model = image.project(xyz)[0]
     z_pred = z[px[:, 1], px[:, 0]]
     ok = (z_model > 0) & (z_pred > 0) & np.isfinite(z_pred)
     if ok.sum() < MIN_DEPTH_SAMPLES:

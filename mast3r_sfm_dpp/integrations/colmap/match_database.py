@@ -22,6 +22,7 @@ from typing import Literal
 import numpy as np
 
 from mast3r_sfm_dpp.core.errors import UserError
+from mast3r_sfm_dpp.core.geometry import apply_homography
 from mast3r_sfm_dpp.integrations.colmap.database import (
     _remove_database,
     require_pycolmap,
@@ -63,16 +64,12 @@ class MatchDatabaseStats:
 
 def original_pixels(meta: ImageMeta, xy: np.ndarray) -> np.ndarray:
     """(N, 2) network pixel-centre coordinates -> original-resolution pixel-centre coordinates."""
-    T = np.eye(3) if meta.to_orig is None else np.asarray(meta.to_orig, np.float64)
-    h = np.c_[np.asarray(xy, np.float64).reshape(-1, 2), np.ones(len(xy))] @ T.T
-    return h[:, :2] / h[:, 2:]
+    return apply_homography(np.eye(3) if meta.to_orig is None else meta.to_orig, xy)
 
 
 def network_pixels(meta: ImageMeta, xy: np.ndarray) -> np.ndarray:
     """Inverse of :func:`original_pixels`."""
-    T = np.eye(3) if meta.to_orig is None else np.asarray(meta.to_orig, np.float64)
-    h = np.c_[np.asarray(xy, np.float64).reshape(-1, 2), np.ones(len(xy))] @ np.linalg.inv(T).T
-    return h[:, :2] / h[:, 2:]
+    return apply_homography(np.eye(3) if meta.to_orig is None else np.linalg.inv(meta.to_orig), xy)
 
 
 def original_size(meta: ImageMeta) -> tuple[int, int]:

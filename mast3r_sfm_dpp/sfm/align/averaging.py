@@ -25,7 +25,7 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from mast3r_sfm_dpp.sfm.align.geometry import rotation_angle_deg
+from mast3r_sfm_dpp.core.geometry import rotation_angle_deg
 
 log = logging.getLogger(__name__)
 

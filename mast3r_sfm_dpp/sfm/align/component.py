@@ -21,12 +21,12 @@ import numpy as np
 import torch
 
 from mast3r_sfm_dpp.core.device import resolve_device
+from mast3r_sfm_dpp.core.geometry import intrinsics_matrix
 from mast3r_sfm_dpp.core.types import AlignedComponent, Reconstruction, RegisteredImage
 from mast3r_sfm_dpp.sfm.align import losses
 from mast3r_sfm_dpp.sfm.align.cache import AlignCache, component_key
 from mast3r_sfm_dpp.sfm.align.config import LEVELS, AlignConfig
 from mast3r_sfm_dpp.sfm.align.dense import dense_depths, sparse_points
-from mast3r_sfm_dpp.sfm.align.geometry import intrinsics_matrix
 from mast3r_sfm_dpp.sfm.align.inputs import ImageMeta
 from mast3r_sfm_dpp.sfm.align.model import SceneModel
 from mast3r_sfm_dpp.sfm.align.optimize import minimize, peak_memory, torch_threads

@@ -16,8 +16,8 @@ import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import minimum_spanning_tree
 
+from mast3r_sfm_dpp.core.geometry import pixel_grid, umeyama
 from mast3r_sfm_dpp.sfm.align.canonical import CONF_OFFSET, CanonicalView
-from mast3r_sfm_dpp.sfm.align.geometry import pixel_grid, umeyama
 from mast3r_sfm_dpp.sfm.pairwise.artefact import PairArtefact
 
 FOCAL_CLIP = (0.5, 3.5)

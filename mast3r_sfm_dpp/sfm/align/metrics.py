@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from mast3r_sfm_dpp.sfm.align.geometry import rotation_angle_deg, umeyama
+from mast3r_sfm_dpp.core.geometry import rotation_angle_deg, umeyama
 
 
 def align_centers(est: np.ndarray, gt: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:

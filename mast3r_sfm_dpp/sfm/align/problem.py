@@ -24,10 +24,10 @@ import numpy as np
 import torch
 
 from mast3r_sfm_dpp.core.errors import UserError
+from mast3r_sfm_dpp.core.geometry import pixel_grid
 from mast3r_sfm_dpp.sfm.align.averaging import EdgePoses, average_poses
 from mast3r_sfm_dpp.sfm.align.canonical import CanonicalBuilder, CanonicalView
 from mast3r_sfm_dpp.sfm.align.config import AlignConfig
-from mast3r_sfm_dpp.sfm.align.geometry import pixel_grid
 from mast3r_sfm_dpp.sfm.align.init import (
     PoseInit,
     compose_tree,

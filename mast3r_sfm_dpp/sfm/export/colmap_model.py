@@ -29,10 +29,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
+from mast3r_sfm_dpp.core import geometry
 from mast3r_sfm_dpp.core.errors import UserError
 from mast3r_sfm_dpp.core.files import atomic_write_bytes
+from mast3r_sfm_dpp.core.geometry import pose_inverse, qvec_to_rotmat, rotmat_to_qvec
 from mast3r_sfm_dpp.core.types import AlignedComponent
 
 log = logging.getLogger(__name__)
@@ -97,7 +98,7 @@ class Image:
     @property
     def center(self) -> np.ndarray:
         """(3,) camera centre in world coordinates."""
-        return -qvec_to_rotmat(self.qvec).T @ self.tvec
+        return self.cam2world[:3, 3]
 
 
 @dataclass
@@ -130,32 +131,6 @@ class ColmapModel:
 
 
 # ---------------------------------------------------------------------------------------------- geometry
-def qvec_to_rotmat(qvec: np.ndarray) -> np.ndarray:
-    """(3, 3) rotation of a (w, x, y, z) quaternion (normalised first)."""
-    w, x, y, z = np.asarray(qvec, dtype=np.float64) / np.linalg.norm(qvec)
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-    ])
-
-
-def rotmat_to_qvec(R: np.ndarray) -> np.ndarray:
-    """(4,) unit quaternion (w, x, y, z) with w >= 0 of a (3, 3) rotation matrix."""
-    x, y, z, w = Rotation.from_matrix(np.asarray(R, np.float64)).as_quat()
-    q = np.array([w, x, y, z])
-    return -q if w < 0 else q
-
-
-def pose_inverse(T: np.ndarray) -> np.ndarray:
-    """(4, 4) inverse of a rigid (4, 4) pose."""
-    R, t = T[:3, :3], T[:3, 3]
-    out = np.eye(4)
-    out[:3, :3] = R.T
-    out[:3, 3] = -R.T @ t
-    return out
-
-
 def pinhole_matrix(camera: Camera) -> np.ndarray:
     """(3, 3) K of a SIMPLE_PINHOLE/PINHOLE camera in COLMAP's corner-origin convention."""
     p = camera.params
@@ -171,10 +146,8 @@ def pinhole_matrix(camera: Camera) -> np.ndarray:
 
 def project(model: ColmapModel, image: Image, xyz: np.ndarray) -> np.ndarray:
     """(N, 2) corner-origin pixels of world points ``xyz`` (N, 3) in a pinhole ``image``."""
-    K = pinhole_matrix(model.cameras[image.camera_id])
-    cam = np.asarray(xyz, np.float64) @ qvec_to_rotmat(image.qvec).T + image.tvec
-    uvw = cam @ K.T
-    return uvw[:, :2] / uvw[:, 2:3]
+    _, u, v = geometry.project(image.cam2world, pinhole_matrix(model.cameras[image.camera_id]), xyz)
+    return np.stack([u, v], 1)
 
 
 # ---------------------------------------------------------------------------------------------- reading
@@ -471,8 +444,7 @@ def component_to_model(component: AlignedComponent) -> ColmapModel:
     xyz = np.asarray(sparse.xyz, np.float64).reshape(-1, 3)
     for i, image in enumerate(model.images.values()):
         sel = np.flatnonzero(image_idx == i)
-        mapped = np.c_[obs[sel, 2:], np.ones(len(sel))] @ to_orig[i].T
-        uv[sel] = mapped[:, :2] / mapped[:, 2:] + 0.5
+        uv[sel] = geometry.apply_homography(to_orig[i], obs[sel, 2:]) + 0.5
         kp_index[sel] = np.arange(len(sel))
         image.xys = uv[sel].copy()
         image.point3D_ids = point_idx[sel] + 1

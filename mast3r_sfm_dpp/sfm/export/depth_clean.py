@@ -30,7 +30,6 @@ from dataclasses import replace
 import numpy as np
 
 from mast3r_sfm_dpp.core.types import RegisteredImage
-from mast3r_sfm_dpp.sfm.export.projection import lift, project
 
 log = logging.getLogger(__name__)
 
@@ -82,7 +81,7 @@ def _probe_points(image: RegisteredImage, points: np.ndarray) -> np.ndarray:
 def _sees_any(image: RegisteredImage, world: np.ndarray, shape: tuple[int, int]) -> bool:
     """Whether any of the (N, 3) world points lands inside ``image`` (margin of one stride) at positive depth."""
     H, W = shape
-    z, u, v = project(image, world)
+    z, u, v = image.project(world)
     m = _PROBE_STRIDE
     return bool(((z > 0) & (u >= -m) & (u < W + m) & (v >= -m) & (v < H + m)).any())
 
@@ -97,7 +96,7 @@ def inconsistent_masks(images: list[RegisteredImage], tolerance: float = DEFAULT
         if view_i is None:
             continue
         depth_i, conf_i = view_i
-        points_i = lift(image_i)  # only image i's points are needed: memory O(H W), not O(n H W)
+        points_i = image_i.world_points()  # only image i's points are needed: memory O(H W), not O(n H W)
         valid = np.isfinite(depth_i) & np.isfinite(points_i).all(-1)
         flat = np.flatnonzero(valid)
         if not len(flat):
@@ -111,7 +110,7 @@ def inconsistent_masks(images: list[RegisteredImage], tolerance: float = DEFAULT
             depth_j, conf_j = view_j
             if not _sees_any(image_j, probe, depth_j.shape):
                 continue  # the views do not overlap: nothing of i can be judged by j
-            index, vr, ur = _in_front(*project(image_j, world), depth_j, tolerance)
+            index, vr, ur = _in_front(*image_j.project(world), depth_j, tolerance)
             less = conf_i.reshape(-1)[flat[index]] < conf_j[vr, ur]
             bad[index[less]] = True
         masks[i].reshape(-1)[flat[bad]] = True

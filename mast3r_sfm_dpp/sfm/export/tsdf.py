@@ -27,7 +27,6 @@ from mast3r_sfm_dpp.sfm.export.depth_maps import kept_mask
 from mast3r_sfm_dpp.sfm.export.glb import OPENCV_TO_GLTF
 from mast3r_sfm_dpp.sfm.export.marching import CORNER_OFFSETS, marching_tetrahedra
 from mast3r_sfm_dpp.sfm.export.ply import GREY
-from mast3r_sfm_dpp.sfm.export.projection import lift, project
 
 log = logging.getLogger(__name__)
 
@@ -69,7 +68,7 @@ def _band_keys(images: list[RegisteredImage], kept: list[np.ndarray | None], ori
     for image, mask in zip(images, kept):
         if mask is None or not mask.any():
             continue
-        surface = np.unique(_linear(np.rint((lift(image)[mask] - origin) / voxel).astype(np.int64), dims))
+        surface = np.unique(_linear(np.rint((image.world_points()[mask] - origin) / voxel).astype(np.int64), dims))
         for start in range(0, len(surface), per_chunk):  # pixels sharing a voxel are sampled once
             centres = origin + _unlinear(surface[start:start + per_chunk], dims) * voxel
             rays = centres - image.cam2world[:3, 3]
@@ -114,7 +113,7 @@ def _integrate(images: list[RegisteredImage], kept: list[np.ndarray | None], key
             if mask is None:
                 continue
             H, W = mask.shape
-            z, u, v = project(image, centres)
+            z, u, v = image.project(centres)
             u, v = np.rint(u), np.rint(v)
             index = np.flatnonzero((z > 0) & (u >= 0) & (u < W) & (v >= 0) & (v < H))
             ui, vi = u[index].astype(np.int64), v[index].astype(np.int64)
@@ -157,7 +156,7 @@ def _sample_points(images: list[RegisteredImage], kept: list[np.ndarray | None],
         index = np.flatnonzero(mask)
         if len(index) > total // len(used):
             index = np.sort(rng.choice(index, total // len(used), replace=False))
-        xyz.append(lift(image).reshape(-1, 3)[index])
+        xyz.append(image.world_points().reshape(-1, 3)[index])
         rgb.append(None if image.colors is None else np.asarray(image.colors, np.uint8).reshape(-1, 3)[index])
     if not xyz:
         return np.zeros((0, 3)), None

@@ -33,7 +33,7 @@ def _cameras_txt(scene, path) -> dict[str, np.ndarray]:
 
 
 def _images_txt(scene, path) -> None:
-    from mast3r_sfm_dpp.sfm.export.colmap_model import rotmat_to_qvec
+    from mast3r_sfm_dpp.core.geometry import rotmat_to_qvec
 
     lines = []
     for i, name in enumerate(scene.names):

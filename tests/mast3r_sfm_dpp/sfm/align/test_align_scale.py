@@ -8,6 +8,7 @@ import json
 import numpy as np
 import pytest
 
+from mast3r_sfm_dpp.core.geometry import rotation_angle_deg
 from mast3r_sfm_dpp.sfm.align import component
 from mast3r_sfm_dpp.sfm.align.cache import AlignCache, component_key
 from mast3r_sfm_dpp.sfm.align.component import (
@@ -16,7 +17,6 @@ from mast3r_sfm_dpp.sfm.align.component import (
     align_scene,
 )
 from mast3r_sfm_dpp.sfm.align.config import AlignConfig
-from mast3r_sfm_dpp.sfm.align.geometry import rotation_angle_deg
 from mast3r_sfm_dpp.sfm.align.source import StoredArtefacts
 from mast3r_sfm_dpp.sfm.filter import filter_graph
 from mast3r_sfm_dpp.sfm.pairwise.artefact import ArtefactStore

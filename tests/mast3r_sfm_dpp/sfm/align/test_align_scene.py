@@ -4,9 +4,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from mast3r_sfm_dpp.core.geometry import transform_points
 from mast3r_sfm_dpp.sfm.align.component import align_component, align_scene
 from mast3r_sfm_dpp.sfm.align.config import AlignConfig
-from mast3r_sfm_dpp.sfm.align.geometry import transform_points
 from mast3r_sfm_dpp.sfm.align.source import StoredArtefacts
 from mast3r_sfm_dpp.sfm.filter import filter_graph
 from mast3r_sfm_dpp.sfm.pairwise.artefact import ArtefactStore

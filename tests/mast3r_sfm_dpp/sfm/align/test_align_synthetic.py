@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from mast3r_sfm_dpp.sfm.align.geometry import pixel_grid, pixel_rays, transform_points
+from mast3r_sfm_dpp.core.geometry import pixel_grid, pixel_rays, transform_points
 from mast3r_sfm_dpp.sfm.pairwise.artefact import ArtefactStore
 from mast3r_sfm_dpp.synthetic import SyntheticConfig, make_scene
 

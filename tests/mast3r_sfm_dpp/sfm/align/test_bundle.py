@@ -4,9 +4,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from mast3r_sfm_dpp.core.geometry import rotation_about_axis
 from mast3r_sfm_dpp.sfm.align import bundle
 from mast3r_sfm_dpp.sfm.align.bundle import BundleOptions, BundleState, adjust
-from mast3r_sfm_dpp.sfm.align.geometry import rotation_about_axis
 from mast3r_sfm_dpp.sfm.align.tracks import Tracks, build_tracks, triangulate, triangulation_angle
 
 

@@ -6,6 +6,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from mast3r_sfm_dpp.core.errors import UserError
+from mast3r_sfm_dpp.core.geometry import rotmat_to_qvec
 from mast3r_sfm_dpp.core.types import AlignedComponent, RegisteredImage, SparsePoints
 from mast3r_sfm_dpp.sfm.export.colmap_model import (
     CAMERA_MODELS,
@@ -14,9 +15,7 @@ from mast3r_sfm_dpp.sfm.export.colmap_model import (
     Image,
     Point3D,
     project,
-    qvec_to_rotmat,
     read_model,
-    rotmat_to_qvec,
     write_model,
     write_reconstruction,
 )
@@ -87,17 +86,6 @@ def test_read_model_errors(tmp_path):
     (tmp_path / "points3D.bin").write_bytes((tmp_path / "points3D.bin").read_bytes()[:-3])
     with pytest.raises(UserError, match="points3D.bin"):
         read_model(tmp_path)
-
-
-def test_quaternion_convention():
-    # COLMAP: (w, x, y, z); 90 degrees about z
-    R = qvec_to_rotmat(np.array([np.cos(np.pi / 4), 0, 0, np.sin(np.pi / 4)]))
-    np.testing.assert_allclose(R, [[0, -1, 0], [1, 0, 0], [0, 0, 1]], atol=1e-15)
-    for seed in range(20):
-        Q = Rotation.random(random_state=seed).as_matrix()
-        q = rotmat_to_qvec(Q)
-        assert q[0] >= 0 and abs(np.linalg.norm(q) - 1) < 1e-12
-        np.testing.assert_allclose(qvec_to_rotmat(q), Q, atol=1e-12)
 
 
 # ------------------------------------------------------------------------------------------------ exporter

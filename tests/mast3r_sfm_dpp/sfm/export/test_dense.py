@@ -12,7 +12,6 @@ from mast3r_sfm_dpp.sfm.export.depth_clean import clean_images, inconsistent_mas
 from mast3r_sfm_dpp.sfm.export.depth_maps import read_depth_map
 from mast3r_sfm_dpp.sfm.export.marching import CORNER_OFFSETS, marching_tetrahedra
 from mast3r_sfm_dpp.sfm.export.ply import read_ply
-from mast3r_sfm_dpp.sfm.export.projection import lift, project
 from mast3r_sfm_dpp.sfm.export.tsdf import fuse_tsdf
 from mast3r_sfm_dpp.sfm.export.writer import export_reconstruction
 from mast3r_sfm_dpp.sfm.layout import OutputLayout, depth_map_stem
@@ -63,7 +62,7 @@ def _clearly_seen_through(point: np.ndarray, viewers: list[RegisteredImage], mar
     """Ground truth: which (N, 3) points some viewer sees inside its image with the wall > 10 % farther behind."""
     seen = np.zeros(len(point), bool)
     for view in viewers:
-        z, u, v = project(view, point)
+        z, u, v = view.project(point)
         inside = (z > 0) & (u >= 0) & (u <= W - 1) & (v >= 0) & (v <= H - 1)
         exit_s = _box_exit(view.center, point - view.center)  # 1 = the point itself
         seen |= inside & (exit_s > margin)
@@ -80,7 +79,7 @@ def test_clean_up_removes_the_floaters_another_view_sees_through_and_keeps_the_s
     for im, m, f in zip(images, masks, floaters):
         if not f.any():
             continue
-        truth = _clearly_seen_through(lift(im)[f], [v for v in clean_views if v.name != im.name])
+        truth = _clearly_seen_through(im.world_points()[f], [v for v in clean_views if v.name != im.name])
         assert m[f][truth].all()  # every floater that a clean view clearly sees through is gone
         expected += int(truth.sum())
         removed += int(m[f].sum())
@@ -165,7 +164,7 @@ def test_tsdf_reproduces_the_box_room(room):
     # every wall point some camera saw has the mesh within a voxel
     from scipy.spatial import cKDTree
 
-    seen = np.concatenate([lift(im)[::3, ::3].reshape(-1, 3) for im in room])
+    seen = np.concatenate([im.world_points()[::3, ::3].reshape(-1, 3) for im in room])
     gap, _ = cKDTree(v).query(seen)
     assert np.quantile(gap, 0.99) < voxel
     tm = trimesh.Trimesh(mesh.vertices, mesh.faces, process=False)

@@ -1,14 +1,10 @@
-"""Pure geometry and metrics against analytic expectations."""
+"""Alignment metrics against analytic expectations."""
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from mast3r_sfm_dpp.sfm.align.geometry import (
-    rotation_about_axis,
-    rotation_angle_deg,
-    umeyama,
-)
+from mast3r_sfm_dpp.core.geometry import rotation_about_axis
 from mast3r_sfm_dpp.sfm.align.metrics import (
     ate_rel,
     depth_abs_rel,
@@ -32,26 +28,6 @@ def _similarity(c2w: np.ndarray, s: float, R: np.ndarray, t: np.ndarray) -> np.n
     out[:, :3, :3] = R @ c2w[:, :3, :3]
     out[:, :3, 3] = s * c2w[:, :3, 3] @ R.T + t
     return out
-
-
-def test_umeyama_recovers_similarity_with_weights():
-    rng = np.random.default_rng(0)
-    src = rng.standard_normal((50, 3))
-    R = rotation_about_axis(np.array([1.0, 2, 3]), 0.7)
-    dst = 2.5 * src @ R.T + np.array([1.0, -2, 0.5])
-    dst[:5] += 100.0  # outliers with zero weight
-    w = np.ones(50)
-    w[:5] = 0
-    s, R_est, t = umeyama(src, dst, w)
-    assert s == pytest.approx(2.5, rel=1e-12)
-    assert np.allclose(R_est, R, atol=1e-12) and np.allclose(t, [1, -2, 0.5], atol=1e-12)
-    assert umeyama(src[5:], dst[5:], with_scale=False)[0] == 1.0
-
-
-def test_rotation_angle_is_accurate_near_zero():
-    angles = np.array([1e-5, 0.01, 1.0, 90.0, 179.0])
-    rots = np.stack([rotation_about_axis(np.array([0.3, -1, 0.2]), np.radians(a)) for a in angles])
-    assert np.allclose(rotation_angle_deg(rots), angles, rtol=1e-6, atol=1e-9)
 
 
 def test_metrics_are_gauge_free_and_detect_errors():

@@ -1,0 +1,99 @@
+"""The geometry module against analytic expectations: rotations, quaternions, poses, projection and lifting."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from mast3r_sfm_dpp.core.geometry import (
+    apply_homography,
+    intrinsics_matrix,
+    lift,
+    pixel_grid,
+    pixel_rays,
+    pose_inverse,
+    project,
+    qvec_to_rotmat,
+    rotation_about_axis,
+    rotation_angle_deg,
+    rotmat_to_qvec,
+    transform,
+    transform_points,
+    umeyama,
+)
+
+
+def _pose(seed: int) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    T = np.eye(4)
+    T[:3, :3] = Rotation.random(random_state=seed).as_matrix()
+    T[:3, 3] = rng.standard_normal(3)
+    return T
+
+
+def test_umeyama_recovers_similarity_with_weights():
+    rng = np.random.default_rng(0)
+    src = rng.standard_normal((50, 3))
+    R = rotation_about_axis(np.array([1.0, 2, 3]), 0.7)
+    dst = 2.5 * src @ R.T + np.array([1.0, -2, 0.5])
+    dst[:5] += 100.0  # outliers with zero weight
+    w = np.ones(50)
+    w[:5] = 0
+    s, R_est, t = umeyama(src, dst, w)
+    assert s == pytest.approx(2.5, rel=1e-12)
+    assert np.allclose(R_est, R, atol=1e-12) and np.allclose(t, [1, -2, 0.5], atol=1e-12)
+    assert umeyama(src[5:], dst[5:], with_scale=False)[0] == 1.0
+
+def test_rotation_angle_is_accurate_near_zero():
+    angles = np.array([1e-5, 0.01, 1.0, 90.0, 179.0])
+    rots = np.stack([rotation_about_axis(np.array([0.3, -1, 0.2]), np.radians(a)) for a in angles])
+    assert np.allclose(rotation_angle_deg(rots), angles, rtol=1e-6, atol=1e-9)
+
+def test_quaternion_convention():
+    # COLMAP: (w, x, y, z); 90 degrees about z
+    R = qvec_to_rotmat(np.array([np.cos(np.pi / 4), 0, 0, np.sin(np.pi / 4)]))
+    np.testing.assert_allclose(R, [[0, -1, 0], [1, 0, 0], [0, 0, 1]], atol=1e-15)
+    for seed in range(20):
+        Q = Rotation.random(random_state=seed).as_matrix()
+        q = rotmat_to_qvec(Q)
+        assert q[0] >= 0 and abs(np.linalg.norm(q) - 1) < 1e-12
+        np.testing.assert_allclose(qvec_to_rotmat(q), Q, atol=1e-12)
+
+
+def test_pose_inverse_and_transforms_agree_with_the_matrix_inverse():
+    T = _pose(3)
+    np.testing.assert_allclose(pose_inverse(T), np.linalg.inv(T), atol=1e-12)
+    pts = np.random.default_rng(0).standard_normal((4, 5, 3)).astype(np.float32)
+    moved = transform_points(T, pts)
+    assert moved.shape == pts.shape and moved.dtype == np.float64
+    np.testing.assert_allclose(moved, pts @ T[:3, :3].T + T[:3, 3], atol=1e-6)
+    np.testing.assert_allclose(transform_points(pose_inverse(T), moved), pts, atol=1e-6)
+    np.testing.assert_allclose(transform(pts, T[:3, :3]), pts.reshape(-1, 3) @ T[:3, :3].T, atol=1e-6)
+
+
+def test_homography_maps_pixels_and_its_inverse_maps_them_back():
+    H = np.array([[2.0, 0, 0.5], [0, 2.0, 0.5], [0, 0, 1]])  # network -> original at twice the size
+    xy = np.array([[0, 0], [10, 3]])
+    np.testing.assert_allclose(apply_homography(H, xy), [[0.5, 0.5], [20.5, 6.5]])
+    np.testing.assert_allclose(apply_homography(np.linalg.inv(H), apply_homography(H, xy)), xy, atol=1e-12)
+
+
+def test_lift_then_project_gives_back_every_pixel_and_its_depth():
+    H, W = 6, 8
+    K = intrinsics_matrix(10.0, 3.5, 2.5)
+    c2w = _pose(4)
+    depth = 1.0 + np.random.default_rng(1).random((H, W))
+    world = lift(c2w, K, depth)
+    assert world.shape == (H, W, 3)
+    z, u, v = project(c2w, K, world)
+    grid = pixel_grid(H, W).reshape(-1, 2)
+    np.testing.assert_allclose(z, depth.reshape(-1), atol=1e-12)
+    np.testing.assert_allclose(np.stack([u, v], 1), grid, atol=1e-9)
+    cam = pixel_rays(K, grid) * depth.reshape(-1, 1)  # the same points through the unit-z rays
+    np.testing.assert_allclose(transform_points(c2w, cam), world.reshape(-1, 3), atol=1e-12)
+
+
+def test_pixel_grid_samples_stride_centres():
+    g = pixel_grid(8, 12, stride=4)
+    assert g.shape == (2, 3, 2)
+    assert g[0, 0].tolist() == [2, 2] and g[1, 2].tolist() == [10, 6]
