@@ -27,7 +27,7 @@ LAYERS: list[tuple[str, int]] = [
     ("mast3r_sfm_dpp.sfm.scene_graph", 4),
     ("mast3r_sfm_dpp.sfm.pairwise", 5),
     ("mast3r_sfm_dpp.sfm.filter", 6),
-    ("mast3r_sfm_dpp.sfm.align", 7),
+    ("mast3r_sfm_dpp.sfm.align", 7), ("mast3r_sfm_dpp.sfm.dense", 7),
     ("mast3r_sfm_dpp.sfm.export", 8),
     ("mast3r_sfm_dpp.sfm.pipeline", 9), ("mast3r_sfm_dpp.sfm", 9),
     ("mast3r_sfm_dpp.classifier", 10), ("mast3r_sfm_dpp.geo", 10), ("mast3r_sfm_dpp.synthetic", 10),

@@ -18,6 +18,9 @@ import numpy as np
 
 from mast3r_sfm_dpp.core.geometry import lift, project
 
+GREY = 128
+"""Colour of points whose image has no colours."""
+
 
 @dataclass
 class RegisteredImage:

@@ -12,9 +12,9 @@ built pair by pair), ``init`` (Weiszfeld focal, maximum spanning tree, pairwise 
 ``averaging`` (global initialisation: rotation, scale and centre averaging over all edges), ``problem``
 (the streaming setup of one component), ``matches`` (flat match tensors, each unordered pair once), ``model``
 (parametrisation and forward model), ``losses`` (robust kernels, coarse 3D and fine 2D residuals, priors), ``optimize``
-(Adam + cosine, progress, peak memory), ``dense`` (dense depths, sparse points), ``cache`` (on-disk
-results keyed by content), ``component`` (orchestration), ``metrics``
-(evaluation against ground truth), ``geometry`` (small numpy helpers).
+(Adam + cosine, progress, peak memory), ``cache`` (on-disk results keyed by content), ``component``
+(orchestration), ``metrics`` (evaluation against ground truth). Dense depths and sparse points of the
+optimised model: :mod:`mast3r_sfm_dpp.sfm.dense.outputs`; geometry helpers: :mod:`mast3r_sfm_dpp.core.geometry`.
 
 Differences from the official sparse GA (docs/method.md §10), all measured on the §8.2 synthetic scenes:
 poses start from the pairwise Procrustes similarities of every real edge, averaged globally; the scene is normalised to

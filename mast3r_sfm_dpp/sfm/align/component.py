@@ -26,13 +26,13 @@ from mast3r_sfm_dpp.core.types import AlignedComponent, Reconstruction, Register
 from mast3r_sfm_dpp.sfm.align import losses
 from mast3r_sfm_dpp.sfm.align.cache import AlignCache, component_key
 from mast3r_sfm_dpp.sfm.align.config import LEVELS, AlignConfig
-from mast3r_sfm_dpp.sfm.align.dense import dense_depths, sparse_points
 from mast3r_sfm_dpp.sfm.align.inputs import ImageMeta
 from mast3r_sfm_dpp.sfm.align.model import SceneModel
 from mast3r_sfm_dpp.sfm.align.optimize import minimize, peak_memory, torch_threads
 from mast3r_sfm_dpp.sfm.align.problem import Problem, prepare
 from mast3r_sfm_dpp.sfm.align.refine import Refined, refine, sparse_from_tracks
 from mast3r_sfm_dpp.sfm.align.source import StoredArtefacts, Subset
+from mast3r_sfm_dpp.sfm.dense.outputs import dense_depths, sparse_points
 from mast3r_sfm_dpp.sfm.filter import FilteredGraph
 from mast3r_sfm_dpp.sfm.pairwise.artefact import ArtefactStore, PairArtefact
 

@@ -1,1 +1,1 @@
-"""Exporters: PLY point clouds, COLMAP sparse models, GLB scenes, reports."""
+"""Exporters: PLY point clouds, COLMAP sparse models, GLB scenes and meshes, reports (dense work: ``sfm.dense``)."""

@@ -14,15 +14,12 @@ import numpy as np
 
 from mast3r_sfm_dpp.core.errors import UserError
 from mast3r_sfm_dpp.core.files import atomic_write_bytes
-from mast3r_sfm_dpp.core.types import AlignedComponent
+from mast3r_sfm_dpp.core.types import GREY, AlignedComponent
 
 log = logging.getLogger(__name__)
 
 DEFAULT_CONF_THRESHOLD = 1.5
 """Dense points are kept iff their confidence is > this (the MASt3R demo's slider default)."""
-
-GREY = 128
-"""Colour of points whose image has no colours."""
 
 _PLY_TYPES = {
     "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "<i2", "int16": "<i2",

@@ -20,11 +20,13 @@ from pathlib import Path
 from tqdm import tqdm
 
 from mast3r_sfm_dpp.core.types import AlignedComponent, Reconstruction
+from mast3r_sfm_dpp.sfm.dense.clean import clean_images
+from mast3r_sfm_dpp.sfm.dense.depth_maps import kept_mask, write_depth_maps
+from mast3r_sfm_dpp.sfm.dense.tsdf import fuse_tsdf
 from mast3r_sfm_dpp.sfm.export.cameras import write_cameras
 from mast3r_sfm_dpp.sfm.export.colmap_model import component_to_model, write_model
-from mast3r_sfm_dpp.sfm.export.depth_clean import clean_images
-from mast3r_sfm_dpp.sfm.export.depth_maps import kept_mask, write_depth_maps
 from mast3r_sfm_dpp.sfm.export.glb import write_glb
+from mast3r_sfm_dpp.sfm.export.mesh import write_mesh
 from mast3r_sfm_dpp.sfm.export.ply import (
     DEFAULT_CONF_THRESHOLD,
     dense_point_cloud,
@@ -33,7 +35,6 @@ from mast3r_sfm_dpp.sfm.export.ply import (
 )
 from mast3r_sfm_dpp.sfm.export.report import write_report
 from mast3r_sfm_dpp.sfm.export.splat import SplatSource, write_splat
-from mast3r_sfm_dpp.sfm.export.tsdf import fuse_tsdf, write_mesh
 from mast3r_sfm_dpp.sfm.export.viewer import write_viewer
 from mast3r_sfm_dpp.sfm.filter import SceneGraphRecord, write_scene_graph
 from mast3r_sfm_dpp.sfm.layout import ComponentLayout, OutputLayout
@@ -50,7 +51,7 @@ def export_component(component: AlignedComponent, folder: ComponentLayout, index
     """Write one component folder; returns the number of dense points written (``None`` if sparse only).
 
     Dense outputs (not with ``sparse_only``): ``points.ply`` after the clean-up across views
-    (:mod:`~mast3r_sfm_dpp.sfm.export.depth_clean`, unless ``clean_depth`` is False), the per-image depth
+    (:mod:`~mast3r_sfm_dpp.sfm.dense.clean`, unless ``clean_depth`` is False), the per-image depth
     maps (``depth_maps``) and, with ``tsdf_voxel``, the TSDF mesh. With ``splat``, also ``splat/``
     (:mod:`~mast3r_sfm_dpp.sfm.export.splat`).
     """
@@ -126,7 +127,7 @@ def export_reconstruction(recon: Reconstruction, out: Path, scene_graph_record: 
     ``sparse_only``: no ``points.ply`` (nor depth maps, nor mesh); ``glb``: also ``scene.glb``;
     ``viewer``: also ``viewer.html``; ``dense_stride``: dense points from every k-th pixel row/column;
     ``timings``: stage -> seconds, copied into the report; ``clean_depth``: drop the dense points that
-    another view sees through (:mod:`~mast3r_sfm_dpp.sfm.export.depth_clean`); ``tsdf_voxel``: also
+    another view sees through (:mod:`~mast3r_sfm_dpp.sfm.dense.clean`); ``tsdf_voxel``: also
     ``mesh.ply`` / ``mesh.glb`` fused at this voxel size (world units of each component);
     ``depth_maps``: also ``depth/NAME.npz`` and ``.png`` per image; ``splat``: where the photos are, to
     write ``splat/`` per component (:mod:`~mast3r_sfm_dpp.sfm.export.splat`); ``report_extra``: more keys for

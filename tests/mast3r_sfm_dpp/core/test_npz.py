@@ -20,7 +20,7 @@ from mast3r_sfm_dpp.core.errors import UserError
 from mast3r_sfm_dpp.core.npz import NpzError, archive_size_limit, read_npz
 from mast3r_sfm_dpp.core.types import AlignedComponent, RegisteredImage, SparsePoints
 from mast3r_sfm_dpp.sfm.align.cache import AlignCache
-from mast3r_sfm_dpp.sfm.export.depth_maps import depth_map_bytes, read_depth_map
+from mast3r_sfm_dpp.sfm.dense.depth_maps import depth_map_bytes, read_depth_map
 from mast3r_sfm_dpp.sfm.pairwise.artefact import ArtefactStore, PairArtefact
 
 BUDGET = 8 << 20

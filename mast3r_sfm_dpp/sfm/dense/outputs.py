@@ -5,13 +5,10 @@ import numpy as np
 import torch
 
 from mast3r_sfm_dpp.core.geometry import pixel_grid
-from mast3r_sfm_dpp.core.types import SparsePoints
+from mast3r_sfm_dpp.core.types import GREY, SparsePoints
 from mast3r_sfm_dpp.sfm.align.canonical import CanonicalView, cell_index
 from mast3r_sfm_dpp.sfm.align.matches import MatchSet
 from mast3r_sfm_dpp.sfm.align.model import Cameras, lift, pixel_depth
-
-GREY = 128
-"""Colour of sparse points of images given without colours."""
 
 
 @torch.no_grad()

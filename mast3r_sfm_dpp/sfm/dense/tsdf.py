@@ -1,4 +1,5 @@
-"""TSDF fusion of a component's depth maps into a surface mesh (``run --tsdf VOXEL``; ``mesh.ply``, ``mesh.glb``).
+"""TSDF fusion of a component's depth maps into a surface mesh (``run --tsdf VOXEL``; written by
+:func:`mast3r_sfm_dpp.sfm.export.mesh.write_mesh` as ``mesh.ply``, ``mesh.glb``).
 
 A truncated signed distance field on a voxel grid of side ``voxel`` (world units of the component),
 integrated the classic way (Curless & Levoy; KinectFusion's projective distance): each voxel centre is
@@ -7,7 +8,7 @@ clean-up), ``sdf = D(pixel) - z`` (positive in front of the surface) counts if `
 as ``min(1, sdf / truncation)`` with weight 1. The field is the weighted mean; voxels no image
 observed stay undefined. Only a band of voxels around the dense points is stored (each point's ray
 sampled over ``[-truncation, truncation]``), so memory follows the surface area, not the volume. The
-zero level set is meshed by :func:`mast3r_sfm_dpp.sfm.export.marching.marching_tetrahedra` (no
+zero level set is meshed by :func:`mast3r_sfm_dpp.sfm.dense.marching.marching_tetrahedra` (no
 dependency); vertex colours come from the nearest dense point.
 
 This is not the demo's ``TSDFPostProcess`` (docs/method.md §5.5), which refines each pixel's depth by sampling
@@ -17,16 +18,12 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 
-from mast3r_sfm_dpp.core.files import atomic_write_bytes
-from mast3r_sfm_dpp.core.types import RegisteredImage
-from mast3r_sfm_dpp.sfm.export.depth_maps import kept_mask
-from mast3r_sfm_dpp.sfm.export.glb import OPENCV_TO_GLTF
-from mast3r_sfm_dpp.sfm.export.marching import CORNER_OFFSETS, marching_tetrahedra
-from mast3r_sfm_dpp.sfm.export.ply import GREY
+from mast3r_sfm_dpp.core.types import GREY, RegisteredImage
+from mast3r_sfm_dpp.sfm.dense.depth_maps import kept_mask
+from mast3r_sfm_dpp.sfm.dense.marching import CORNER_OFFSETS, marching_tetrahedra
 
 log = logging.getLogger(__name__)
 
@@ -217,25 +214,3 @@ def _vertex_colours(images: list[RegisteredImage], kept: list[np.ndarray | None]
         return np.full((len(vertices), 3), GREY, np.uint8)
     _, nearest = cKDTree(xyz).query(vertices, workers=-1)
     return rgb[nearest]
-
-
-def _trimesh(mesh: Mesh):
-    import trimesh
-
-    colours = None if mesh.colors is None else np.hstack([mesh.colors, np.full((len(mesh.colors), 1), 255, np.uint8)])
-    return trimesh.Trimesh(mesh.vertices, mesh.faces, vertex_colors=colours, process=False)
-
-
-def write_mesh(mesh: Mesh, ply_path: Path | None = None, glb_path: Path | None = None) -> None:
-    """Write ``mesh`` as binary PLY (component frame) and/or GLB (turned y-up like ``scene.glb``), atomically."""
-    if ply_path is not None:
-        data = _trimesh(mesh).export(file_type="ply", encoding="binary")
-        atomic_write_bytes(Path(ply_path), lambda f: f.write(data))
-    if glb_path is not None:
-        import trimesh
-
-        scene = trimesh.Scene()
-        scene.add_geometry(_trimesh(mesh), geom_name="mesh")
-        scene.apply_transform(OPENCV_TO_GLTF)
-        data = scene.export(file_type="glb")
-        atomic_write_bytes(Path(glb_path), lambda f: f.write(data))

@@ -8,11 +8,11 @@ import trimesh
 from PIL import Image
 
 from mast3r_sfm_dpp.core.types import AlignedComponent, Reconstruction, RegisteredImage, SparsePoints
-from mast3r_sfm_dpp.sfm.export.depth_clean import clean_images, inconsistent_masks
-from mast3r_sfm_dpp.sfm.export.depth_maps import read_depth_map
-from mast3r_sfm_dpp.sfm.export.marching import CORNER_OFFSETS, marching_tetrahedra
+from mast3r_sfm_dpp.sfm.dense.clean import clean_images, inconsistent_masks
+from mast3r_sfm_dpp.sfm.dense.depth_maps import read_depth_map
+from mast3r_sfm_dpp.sfm.dense.marching import CORNER_OFFSETS, marching_tetrahedra
+from mast3r_sfm_dpp.sfm.dense.tsdf import fuse_tsdf
 from mast3r_sfm_dpp.sfm.export.ply import read_ply
-from mast3r_sfm_dpp.sfm.export.tsdf import fuse_tsdf
 from mast3r_sfm_dpp.sfm.export.writer import export_reconstruction
 from mast3r_sfm_dpp.sfm.layout import OutputLayout, depth_map_stem
 from mast3r_sfm_dpp.synthetic import SyntheticConfig, make_scene
