@@ -6,7 +6,7 @@ The layers, bottom to top (a module may import its own layer or a lower one):
 1. ``mast3r_sfm_dpp.core`` -- errors, atomic files, hashes, result types, conventions.
 2. ``mast3r_sfm_dpp.network``, ``mast3r_sfm_dpp.distributed`` -- loading the network, torchrun ranks.
 3-9. ``mast3r_sfm_dpp.sfm``, one rank per stage in pipeline order.
-10. tools built on the pipeline: ``classifier``, ``geo``, ``synthetic``.
+10. tools built on the pipeline: ``classifier``, ``geo``, ``testing`` (synthetic scenes; ``synthetic`` is its old path).
 11. ``integrations`` (COLMAP, viewer tooling); 12. ``cli``; 13. the package root and compatibility paths.
 """
 from __future__ import annotations
@@ -30,7 +30,8 @@ LAYERS: list[tuple[str, int]] = [
     ("mast3r_sfm_dpp.sfm.align", 7), ("mast3r_sfm_dpp.sfm.dense", 7),
     ("mast3r_sfm_dpp.sfm.export", 8),
     ("mast3r_sfm_dpp.sfm.pipeline", 9), ("mast3r_sfm_dpp.sfm", 9),
-    ("mast3r_sfm_dpp.classifier", 10), ("mast3r_sfm_dpp.geo", 10), ("mast3r_sfm_dpp.synthetic", 10),
+    ("mast3r_sfm_dpp.classifier", 10), ("mast3r_sfm_dpp.geo", 10), ("mast3r_sfm_dpp.testing", 10),
+    ("mast3r_sfm_dpp.synthetic", 10),
     ("mast3r_sfm_dpp.integrations", 11),
     ("mast3r_sfm_dpp.cli", 12),
     ("mast3r_sfm_dpp.pipeline", 13), ("mast3r_sfm_dpp.scoring", 13), ("mast3r_sfm_dpp.pairwise", 13),

@@ -22,7 +22,7 @@ import numpy as np
 
 from mast3r_sfm_dpp.sfm.align.component import align_component
 from mast3r_sfm_dpp.sfm.align.config import AlignConfig
-from mast3r_sfm_dpp.synthetic import SyntheticConfig, make_scene
+from mast3r_sfm_dpp.testing import SyntheticConfig, make_scene
 
 OFFICIAL_S_PER_ITER = 0.15
 """Official coarse seconds per iteration, 8 images / 13 pairs (about 33k matches), idle 2-core CPU."""

@@ -43,7 +43,7 @@ METHODS = ("ours", "ours-coarse", "ours-adam", "colmap-incremental", "colmap-glo
 
 
 def _scene(name: str, width: int):
-    from mast3r_sfm_dpp.synthetic import SyntheticConfig, make_scene
+    from mast3r_sfm_dpp.testing import SyntheticConfig, make_scene
     return make_scene(SyntheticConfig(width=width, height=width * 3 // 4, **SCENES[name]))
 
 

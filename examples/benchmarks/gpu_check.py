@@ -10,7 +10,7 @@ once ``--budget-s`` is spent):
    with the peak GPU memory of each run;
 3. the bf16-vs-float32 score deviation on the benchmark pairs and on the reference pair (tiny reference
    checkpoint, when ``../shared/reference`` is present), and how many pairs change side of tau;
-4. the alignment of a synthetic scene (:mod:`mast3r_sfm_dpp.synthetic`) on the GPU against the CPU: time,
+4. the alignment of a synthetic scene (:mod:`mast3r_sfm_dpp.testing`) on the GPU against the CPU: time,
    pose errors against the truth, largest camera-centre difference between the two;
 5. with two or more GPUs: the pairwise stage in 2 processes (``torchrun``, NCCL), each rank its share, then
    a merge pass that must find every pair on disk.
@@ -49,7 +49,7 @@ from mast3r_sfm_dpp.sfm.align.config import AlignConfig
 from mast3r_sfm_dpp.sfm.pairwise.artefact import ArtefactStore
 from mast3r_sfm_dpp.sfm.pairwise.stage import PairwiseConfig, run_pairwise
 from mast3r_sfm_dpp.sfm.scene_graph.graphs import make_pairs
-from mast3r_sfm_dpp.synthetic import SyntheticConfig, make_scene
+from mast3r_sfm_dpp.testing import SyntheticConfig, make_scene
 
 REPO = Path(__file__).resolve().parents[2]
 QUICK_CONFIG = DGPP_VITL_512.with_(enc_depth=2, dec_embed_dim=192, dec_num_heads=4, dec_depth=10)

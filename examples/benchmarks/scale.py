@@ -39,7 +39,7 @@ def worker(args: argparse.Namespace) -> dict:
     from mast3r_sfm_dpp.sfm.align.config import AlignConfig
     from mast3r_sfm_dpp.sfm.align.optimize import peak_rss_mb
     from mast3r_sfm_dpp.sfm.pairwise.artefact import ArtefactStore
-    from mast3r_sfm_dpp.synthetic import SyntheticConfig, make_scene
+    from mast3r_sfm_dpp.testing import SyntheticConfig, make_scene
 
     if args.threads:
         torch.set_num_threads(args.threads)

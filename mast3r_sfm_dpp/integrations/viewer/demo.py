@@ -18,7 +18,7 @@ from mast3r_sfm_dpp.sfm.export.viewer import write_viewer
 from mast3r_sfm_dpp.sfm.filter import FilteredGraph, filter_graph
 
 if TYPE_CHECKING:
-    from mast3r_sfm_dpp.synthetic import SyntheticConfig, SyntheticScene
+    from mast3r_sfm_dpp.testing import SyntheticConfig, SyntheticScene
 
 
 DEFAULT_MAX_POINTS = 200_000
@@ -32,7 +32,7 @@ KEPT_COLOUR, DROPPED_COLOUR = "#2ca02c", "#d62728"
 def demo_scene_config() -> SyntheticConfig:
     """The synthetic doppelganger scene of :func:`write_demo`: two 8-camera arcs (two components) in the
     box room, one isolated image and four doppelganger edges (score 0.1) among true edges (score 0.95)."""
-    from mast3r_sfm_dpp.synthetic import SyntheticConfig
+    from mast3r_sfm_dpp.testing import SyntheticConfig
 
     return SyntheticConfig(n_images=8, width=160, height=120, components=2, doppelgangers=4, isolated_image=True,
                            graph="swin-2-noncyclic")
@@ -98,7 +98,7 @@ def write_demo(out: Path, config: SyntheticConfig | None = None, align: bool = F
     (minutes on a CPU). Returns the path of ``viewer.html``.
     """
     from mast3r_sfm_dpp.sfm.export.writer import export_reconstruction
-    from mast3r_sfm_dpp.synthetic import make_scene
+    from mast3r_sfm_dpp.testing import make_scene
 
     config = config or demo_scene_config()
     scene = make_scene(config)

@@ -14,7 +14,7 @@ import pytest
 
 from mast3r_sfm_dpp.cli import main
 from mast3r_sfm_dpp.sfm.layout import OutputLayout
-from mast3r_sfm_dpp.synthetic import SyntheticConfig, make_scene
+from mast3r_sfm_dpp.testing import SyntheticConfig, make_scene
 
 
 @pytest.fixture(scope="module")

@@ -14,7 +14,7 @@ from mast3r_sfm_dpp.sfm.align.config import AlignConfig
 from mast3r_sfm_dpp.sfm.layout import OutputLayout
 from mast3r_sfm_dpp.sfm.pairwise.artefact import ArtefactStore, pair_key
 from mast3r_sfm_dpp.sfm.pipeline import RunConfig, RunManifest
-from mast3r_sfm_dpp.synthetic import SyntheticConfig, make_scene
+from mast3r_sfm_dpp.testing import SyntheticConfig, make_scene
 
 PRODUCER = "synthetic-producer"
 

@@ -31,7 +31,7 @@ from mast3r_sfm_dpp.sfm.pairwise.artefact import ArtefactStore, pair_key
 from mast3r_sfm_dpp.sfm.pairwise.job import PairwiseOutput
 from mast3r_sfm_dpp.sfm.pairwise.stage import PairwiseStats
 from mast3r_sfm_dpp.sfm.pipeline import RunConfig, RunManifest, align_output, reconstruct
-from mast3r_sfm_dpp.synthetic import SyntheticConfig, make_scene
+from mast3r_sfm_dpp.testing import SyntheticConfig, make_scene
 
 REPO = Path(__file__).resolve().parents[3]
 PRODUCER = "synthetic-producer"

@@ -18,7 +18,7 @@ from mast3r_sfm_dpp.sfm import known_cameras as kc
 from mast3r_sfm_dpp.sfm.align.config import AlignConfig
 from mast3r_sfm_dpp.sfm.images import ImageFile
 from mast3r_sfm_dpp.sfm.pipeline import RunConfig
-from mast3r_sfm_dpp.synthetic import SyntheticConfig, make_scene
+from mast3r_sfm_dpp.testing import SyntheticConfig, make_scene
 
 
 @pytest.fixture(scope="module")

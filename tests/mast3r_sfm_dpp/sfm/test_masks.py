@@ -23,7 +23,7 @@ from mast3r_sfm_dpp.sfm.masks import (
     mask_depth_confidence,
     network_mask,
 )
-from mast3r_sfm_dpp.synthetic import SyntheticConfig, make_scene
+from mast3r_sfm_dpp.testing import SyntheticConfig, make_scene
 
 BOX = (150, 100, 420, 300)
 """x0, y0, x1, y1 of the white box in the 640x480 test image (and the black box of its mask)."""

@@ -12,7 +12,7 @@ import pytest
 
 from mast3r_sfm_dpp.sfm.align.config import AlignConfig
 from mast3r_sfm_dpp.sfm.pipeline import RunConfig, reconstruct_from_artefacts
-from mast3r_sfm_dpp.synthetic import SyntheticConfig, make_scene
+from mast3r_sfm_dpp.testing import SyntheticConfig, make_scene
 
 
 @pytest.fixture(scope="module")

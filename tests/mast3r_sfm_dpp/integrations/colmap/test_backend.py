@@ -23,7 +23,7 @@ from mast3r_sfm_dpp.integrations.colmap.match_database import (
 from mast3r_sfm_dpp.sfm.align.config import AlignConfig
 from mast3r_sfm_dpp.sfm.export.colmap_model import read_model
 from mast3r_sfm_dpp.sfm.pipeline import RunConfig, reconstruct_from_artefacts
-from mast3r_sfm_dpp.synthetic import SyntheticConfig, make_scene
+from mast3r_sfm_dpp.testing import SyntheticConfig, make_scene
 
 pycolmap = pytest.importorskip("pycolmap")
 TAU = 0.5  # true edges score 0.95, doppelgangers 0.1

@@ -23,7 +23,7 @@ from mast3r_sfm_dpp.sfm.export.viewer import build_figure, write_viewer
 from mast3r_sfm_dpp.sfm.export.viewer_scene import load_scene
 from mast3r_sfm_dpp.sfm.filter import Edge, SceneGraphRecord, filter_graph  # noqa: E402
 from mast3r_sfm_dpp.sfm.layout import OutputLayout  # noqa: E402
-from mast3r_sfm_dpp.synthetic import SyntheticConfig  # noqa: E402
+from mast3r_sfm_dpp.testing import SyntheticConfig  # noqa: E402
 
 CONFIG = SyntheticConfig(n_images=5, width=64, height=48, components=2, doppelgangers=2, isolated_image=True,
                          graph="swin-2-noncyclic", stride=4, min_matches=10)

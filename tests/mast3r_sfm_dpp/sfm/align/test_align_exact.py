@@ -6,7 +6,7 @@ import pytest
 
 from mast3r_sfm_dpp.sfm.align.component import align_component, align_component_levels
 from mast3r_sfm_dpp.sfm.align.config import AlignConfig
-from mast3r_sfm_dpp.synthetic import SyntheticConfig, make_scene
+from mast3r_sfm_dpp.testing import SyntheticConfig, make_scene
 
 ONE_THREAD = dict(num_threads=1)
 

@@ -12,7 +12,7 @@ from mast3r_sfm_dpp.sfm.align.canonical import (
 from mast3r_sfm_dpp.sfm.align.init import initial_poses, spanning_tree, weiszfeld_focal
 from mast3r_sfm_dpp.sfm.align.metrics import pose_metrics
 from mast3r_sfm_dpp.sfm.pairwise.artefact import PairArtefact
-from mast3r_sfm_dpp.synthetic import BASE_FOCAL, SyntheticConfig, make_scene
+from mast3r_sfm_dpp.testing import BASE_FOCAL, SyntheticConfig, make_scene
 
 H, W = 96, 128
 

@@ -5,7 +5,7 @@ import pytest
 
 from mast3r_sfm_dpp.sfm.align.component import align_component_levels
 from mast3r_sfm_dpp.sfm.align.config import LEVELS, AlignConfig
-from mast3r_sfm_dpp.synthetic import SyntheticConfig, make_scene
+from mast3r_sfm_dpp.testing import SyntheticConfig, make_scene
 
 pytestmark = pytest.mark.slow  # minutes of CPU: the slow tier (pytest -m slow)
 

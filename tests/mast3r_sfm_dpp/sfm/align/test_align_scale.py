@@ -20,7 +20,7 @@ from mast3r_sfm_dpp.sfm.align.config import AlignConfig
 from mast3r_sfm_dpp.sfm.align.source import StoredArtefacts
 from mast3r_sfm_dpp.sfm.filter import filter_graph
 from mast3r_sfm_dpp.sfm.pairwise.artefact import ArtefactStore
-from mast3r_sfm_dpp.synthetic import SyntheticConfig, make_scene
+from mast3r_sfm_dpp.testing import SyntheticConfig, make_scene
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 

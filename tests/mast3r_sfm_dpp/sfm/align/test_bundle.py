@@ -129,7 +129,7 @@ def test_known_poses_put_the_component_in_the_users_frame(mode):
 
     from mast3r_sfm_dpp.sfm.align.component import align_component
     from mast3r_sfm_dpp.sfm.align.config import AlignConfig
-    from mast3r_sfm_dpp.synthetic import SyntheticConfig, make_scene
+    from mast3r_sfm_dpp.testing import SyntheticConfig, make_scene
 
     scene = make_scene(SyntheticConfig(n_images=6, width=128, height=96, preset="mild", graph="swin-2-noncyclic"))
     world = np.eye(4)
@@ -182,7 +182,7 @@ def test_open_ring_bundle_adjustment_beats_colmap_on_the_same_matches(tmp_path):
     from mast3r_sfm_dpp.sfm.align.component import align_scene
     from mast3r_sfm_dpp.sfm.align.config import AlignConfig
     from mast3r_sfm_dpp.sfm.filter import filter_graph
-    from mast3r_sfm_dpp.synthetic import SyntheticConfig, make_scene
+    from mast3r_sfm_dpp.testing import SyntheticConfig, make_scene
 
     scene = make_scene(SyntheticConfig(n_images=16, span_deg=337.5, graph="swin-3-noncyclic", preset="mild",
                                        width=256, height=192))

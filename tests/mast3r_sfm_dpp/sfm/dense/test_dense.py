@@ -15,7 +15,7 @@ from mast3r_sfm_dpp.sfm.dense.tsdf import fuse_tsdf
 from mast3r_sfm_dpp.sfm.export.ply import read_ply
 from mast3r_sfm_dpp.sfm.export.writer import export_reconstruction
 from mast3r_sfm_dpp.sfm.layout import OutputLayout, depth_map_stem
-from mast3r_sfm_dpp.synthetic import SyntheticConfig, make_scene
+from mast3r_sfm_dpp.testing import SyntheticConfig, make_scene
 
 W, H = 64, 48
 CONFIG = SyntheticConfig(n_images=12, width=W, height=H, span_deg=360, graph="swin-1", stride=4, min_matches=10)

@@ -16,7 +16,7 @@ from mast3r_sfm_dpp.sfm.export.colmap_model import read_model
 from mast3r_sfm_dpp.sfm.export.writer import export_reconstruction
 from mast3r_sfm_dpp.sfm.filter import SceneGraphRecord, filter_graph
 from mast3r_sfm_dpp.sfm.layout import OutputLayout
-from mast3r_sfm_dpp.synthetic import SyntheticConfig, make_scene
+from mast3r_sfm_dpp.testing import SyntheticConfig, make_scene
 
 CONFIG = SyntheticConfig(n_images=5, width=64, height=48, components=2, doppelgangers=2, isolated_image=True,
                          graph="swin-2-noncyclic", stride=4, min_matches=10)

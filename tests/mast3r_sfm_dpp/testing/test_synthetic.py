@@ -6,7 +6,7 @@ import pytest
 
 from mast3r_sfm_dpp.core.geometry import pixel_grid, pixel_rays, transform_points
 from mast3r_sfm_dpp.sfm.pairwise.artefact import ArtefactStore
-from mast3r_sfm_dpp.synthetic import SyntheticConfig, make_scene
+from mast3r_sfm_dpp.testing import SyntheticConfig, make_scene
 
 pytestmark = pytest.mark.slow  # minutes of CPU: the slow tier (pytest -m slow)
 
