@@ -41,7 +41,7 @@ from mast3r_sfm_dpp.core.errors import UserError
 from mast3r_sfm_dpp.core.files import file_sha256
 from mast3r_sfm_dpp.core.geometry import pose_inverse, qvec_to_rotmat
 from mast3r_sfm_dpp.sfm.align.inputs import ImageMeta
-from mast3r_sfm_dpp.sfm.export.colmap_model import CAMERA_MODELS
+from mast3r_sfm_dpp.sfm.export.colmap_types import CAMERA_MODELS
 from mast3r_sfm_dpp.sfm.images import ImageFile
 
 log = logging.getLogger(__name__)

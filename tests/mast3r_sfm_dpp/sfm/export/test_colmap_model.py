@@ -9,16 +9,12 @@ from mast3r_sfm_dpp.core.errors import UserError
 from mast3r_sfm_dpp.core.geometry import rotmat_to_qvec
 from mast3r_sfm_dpp.core.types import AlignedComponent, RegisteredImage, SparsePoints
 from mast3r_sfm_dpp.sfm.export.colmap_model import (
-    CAMERA_MODELS,
-    Camera,
-    ColmapModel,
-    Image,
-    Point3D,
     project,
     read_model,
     write_model,
     write_reconstruction,
 )
+from mast3r_sfm_dpp.sfm.export.colmap_types import CAMERA_MODELS, Camera, ColmapModel, Image, Point3D
 
 
 def random_model(seed: int = 0) -> ColmapModel:
