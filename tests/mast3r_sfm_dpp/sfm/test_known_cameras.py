@@ -14,6 +14,7 @@ import pytest
 from PIL import Image
 
 from mast3r_sfm_dpp.core.errors import UserError
+from mast3r_sfm_dpp.sfm import camera_files
 from mast3r_sfm_dpp.sfm import known_cameras as kc
 from mast3r_sfm_dpp.sfm.align.config import AlignConfig
 from mast3r_sfm_dpp.sfm.images import ImageFile
@@ -213,7 +214,7 @@ def test_huge_missing_and_binary_files_are_refused(scene, tmp_path):
     images = _photos(scene, tmp_path / "photos")
     huge = tmp_path / "cameras.txt"
     with open(huge, "wb") as f:
-        f.truncate(kc.MAX_FILE_BYTES + 1)  # sparse: no disk used
+        f.truncate(camera_files.MAX_FILE_BYTES + 1)  # sparse: no disk used
     with pytest.raises(UserError, match=r"cameras\.txt: COLMAP cameras file of 64 MiB, more than the 64 MiB"):
         kc.load_known_cameras(images, huge)
     with pytest.raises(UserError, match=r"nothere\.txt: COLMAP images file not found"):
