@@ -6,7 +6,7 @@ offline mode: plotly.js is embedded inline; no external script, style or font). 
 (one model, or numbered models ``0/``, ``1/``, ...). It shows
 
 * every component's point cloud (uniformly subsampled to ``max_points`` in total, image colours
-  quantised to :data:`COLOUR_LEVELS` per channel), its camera pyramids (image name on hover) and
+  quantised to :data:`~.viewer_layout.COLOUR_LEVELS` per channel), its camera pyramids (image name on hover) and
   camera centres in one colour per component, and one legend entry per component that toggles it;
 * the scene graph: kept edges (solid) and dropped edges (dashed) between camera centres, coloured by
   score on a scale that breaks at tau (marked on the colour bar), the four probabilities on hover
@@ -27,7 +27,6 @@ from __future__ import annotations
 import logging
 from html import escape
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -40,6 +39,13 @@ from mast3r_sfm_dpp.sfm.export.cameras import (
     frustum_vertices,
 )
 from mast3r_sfm_dpp.sfm.export.ply import PointCloud
+from mast3r_sfm_dpp.sfm.export.viewer_layout import (
+    colour_bins,
+    component_offsets,
+    segment_polyline,
+    split_points,
+    view_axes,
+)
 from mast3r_sfm_dpp.sfm.export.viewer_scene import (
     ViewerComponent,
     ViewerScene,
@@ -47,13 +53,8 @@ from mast3r_sfm_dpp.sfm.export.viewer_scene import (
 )
 from mast3r_sfm_dpp.sfm.export.viewer_tau import INIT as TAU_INIT
 from mast3r_sfm_dpp.sfm.export.viewer_tau import SliderTraces, page_parts, slider_data
-from mast3r_sfm_dpp.sfm.filter import (
-    EdgeRecord,
-)
+from mast3r_sfm_dpp.sfm.filter import EdgeRecord
 from mast3r_sfm_dpp.sfm.layout import CONFIG, OutputLayout
-
-if TYPE_CHECKING:
-    pass
 
 log = logging.getLogger(__name__)
 
@@ -75,91 +76,6 @@ def _plotly():
         raise UserError("the HTML viewer needs plotly, the optional 'viz' extra: "
                         "pip install 'mast3r_sfm_dpp[viz]' (or: pip install plotly)") from None
     return go, make_subplots
-
-
-COLOUR_LEVELS = 6
-"""Points are drawn in at most COLOUR_LEVELS**3 colours (one plotly trace each): per-point colours
-cost plotly.js a string parse per point, which makes large clouds several times slower to open."""
-
-
-def colour_bins(rgb: np.ndarray, levels: int = COLOUR_LEVELS) -> list[tuple[np.ndarray, str]]:
-    """Groups of (N, 3) uint8 colours quantised to ``levels`` per channel: ``(indices, '#rrggbb' mean colour)``."""
-    rgb = np.asarray(rgb, np.uint8).reshape(-1, 3)
-    q = rgb.astype(np.int64) * levels // 256
-    key = (q[:, 0] * levels + q[:, 1]) * levels + q[:, 2]
-    order = np.argsort(key, kind="stable")
-    _, starts = np.unique(key[order], return_index=True)
-    groups = np.split(order, starts[1:]) if len(order) else []
-    return [(np.sort(g), "#{:02x}{:02x}{:02x}".format(*rgb[g].mean(0).round().astype(int))) for g in groups]
-
-
-def _robust_box(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """2nd and 98th percentiles per axis of (N, 3) points (zeros when empty)."""
-    points = points[np.isfinite(points).all(1)]
-    if not len(points):
-        return np.zeros(3), np.zeros(3)
-    return tuple(np.percentile(points, [2, 98], axis=0))
-
-
-def view_axes(components: list[ViewerComponent]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(up, back, right) unit vectors of the initial view, from the first component's cameras.
-
-    up: mean camera up (-y of the OpenCV frame); back: opposite of the mean viewing direction, made
-    orthogonal to up (camera 0's when the mean vanishes, e.g. on a full ring); right = up x back.
-    """
-    images = components[0].images if components and components[0].images else []
-    if not images:
-        return np.array([0.0, -1, 0]), np.array([0.0, 0, -1]), np.array([1.0, 0, 0])
-    rot = np.array([im.cam2world[:3, :3] for im in images])
-    up = -rot[:, :, 1].mean(0)
-    up = up / np.linalg.norm(up) if np.linalg.norm(up) > 1e-6 else np.array([0.0, -1, 0])
-    back = None
-    for forward in (rot[:, :, 2].mean(0), rot[0, :, 2], np.cross(up, [1.0, 0, 0]), np.cross(up, [0, 0, 1.0])):
-        b = -(forward - (forward @ up) * up)
-        if np.linalg.norm(b) > 0.1 * np.linalg.norm(forward) > 0:
-            back = b / np.linalg.norm(b)
-            break
-    return up, back, np.cross(up, back)
-
-
-def component_offsets(components: list[ViewerComponent], axis: np.ndarray, side_by_side: bool = True) -> np.ndarray:
-    """(C, 3) display translation of each component: side by side along ``axis``, gap = 20% of the widest.
-
-    Each component's robust box (2-98th percentiles of its cameras and points) is centred on the
-    first one's, then moved along ``axis`` until it clears the previous component.
-    """
-    offsets = np.zeros((len(components), 3))
-    if not side_by_side or len(components) < 2:
-        return offsets
-    axis = np.asarray(axis, np.float64) / np.linalg.norm(axis)
-    clouds = [np.vstack([np.array([im.center for im in c.images]).reshape(-1, 3), c.points.xyz]) for c in components]
-    centres = [np.mean(_robust_box(c), axis=0) for c in clouds]
-    extents = [np.percentile(c @ axis, [2, 98]) - centre @ axis if len(c) else np.zeros(2)
-               for c, centre in zip(clouds, centres)]
-    gap = 0.2 * max(float(hi - lo) for lo, hi in extents) or 1.0
-    right = extents[0][1]
-    for k in range(1, len(components)):
-        shift = right + gap - extents[k][0]
-        offsets[k] = centres[0] - centres[k] + shift * axis
-        right = shift + extents[k][1]
-    return offsets
-
-
-def _split_points(components: list[ViewerComponent], max_points: int, seed: int) -> list[PointCloud]:
-    """Each component's points, uniformly subsampled so that the total is <= ``max_points``."""
-    total = sum(len(c.points) for c in components)
-    if total <= max_points:
-        return [c.points for c in components]
-    quota = [int(max_points * len(c.points) / total) for c in components]
-    return [c.points.random_subset(q, seed + k) for k, (c, q) in enumerate(zip(components, quota))]
-
-
-def _segments(pairs: list[tuple[np.ndarray, np.ndarray]]) -> np.ndarray:
-    """(3 S, 3) polyline vertices of S segments separated by NaN rows (plotly's gaps)."""
-    out = np.full((3 * len(pairs), 3), np.nan)
-    for k, (a, b) in enumerate(pairs):
-        out[3 * k], out[3 * k + 1] = a, b
-    return out
 
 
 def _score_colourscale(tau: float | None) -> list:
@@ -202,7 +118,7 @@ def _build(scene: ViewerScene, max_points: int, seed: int, side_by_side: bool):
         fig = make_subplots(rows=1, cols=1, specs=[[{"type": "scene"}]])
     up, back, right = view_axes(scene.components)
     offsets = component_offsets(scene.components, right, side_by_side)
-    clouds = _split_points(scene.components, max_points, seed)
+    clouds = split_points(scene.components, max_points, seed)
     centres: dict[str, np.ndarray] = {}
     traces = SliderTraces()
     for k, (comp, cloud, offset) in enumerate(zip(scene.components, clouds, offsets)):
@@ -243,7 +159,7 @@ def _add_component(fig, go, comp: ViewerComponent, cloud: PointCloud, offset: np
         v = frustum_vertices(image.cam2world, image.K, image.size, depth) + offset
         segments += [(v[a], v[b]) for a, b in FRUSTUM_EDGES]
         labels += [image.name] * (3 * len(FRUSTUM_EDGES))
-    lines = _segments(segments)
+    lines = segment_polyline(segments)
     fig.add_trace(go.Scatter3d(
         x=lines[:, 0], y=lines[:, 1], z=lines[:, 2], mode="lines", text=labels, line=dict(color=colour, width=3),
         hovertemplate="%{text}<extra></extra>", legendgroup=comp.label, showlegend=False), row=1, col=1)
@@ -267,7 +183,7 @@ def _add_edges(fig, go, scene: ViewerScene, centres: dict[str, np.ndarray], trac
     for kept, dash, name in ((True, "solid", "kept edges"), (False, "dash", "dropped edges")):
         edges = [e for e in drawn if e.kept == kept]
         scores = np.nan_to_num(np.array([e.score for e in edges], float), nan=1.0)
-        lines = _segments([(centres[e.image_i], centres[e.image_j]) for e in edges])
+        lines = segment_polyline([(centres[e.image_i], centres[e.image_j]) for e in edges])
         fig.add_trace(go.Scatter3d(
             x=lines[:, 0], y=lines[:, 1], z=lines[:, 2], mode="lines", name=f"{name} ({len(edges)})",
             line=dict(color=np.repeat(scores, 3), colorscale=colourscale, cmin=0, cmax=1, width=6, dash=dash),
@@ -313,7 +229,7 @@ def _add_geo(fig, go, scene: ViewerScene, centres: dict[str, np.ndarray], row: i
     aligned = np.array([c["aligned_enu"] for c in cams], float)
     inlier = np.array([bool(c["inlier"]) for c in cams])
     names = [c["name"] for c in cams]
-    links = _segments(list(zip(geotag, aligned)))
+    links = segment_polyline(list(zip(geotag, aligned)))
     fig.add_trace(go.Scatter(x=links[:, 0], y=links[:, 1], mode="lines", line=dict(color="#999999", width=1),
                              hoverinfo="skip", showlegend=False), row=row, col=2)
     ratio = scene.geo.get("weighted_inlier_ratio")
