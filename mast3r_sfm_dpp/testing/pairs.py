@@ -111,7 +111,8 @@ def doppelganger_candidates(views: list[View], groups: np.ndarray, graph: set[tu
 
 
 def pair_artefact(names: list[str], i: int, j: int, geometry: dict, score: float, stride: int,
-              producer: dict) -> PairArtefact:
+                  producer: dict) -> PairArtefact:
+    """The artefact of pair (i, j): its geometry arrays, all four probabilities equal to ``score``."""
     h, w = geometry["conf_ii"].shape
     hj, wj = geometry["conf_jj"].shape
     return PairArtefact(image_i=names[i], image_j=names[j], hash_i=_name_hash(names[i]), hash_j=_name_hash(names[j]),
