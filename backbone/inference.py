@@ -20,9 +20,9 @@ from types import MappingProxyType
 from typing import Any
 
 import torch
-from tqdm.auto import tqdm
 
 from .model import MASt3R
+from .progress import progress_bar
 
 log = logging.getLogger(__name__)
 
@@ -175,7 +175,7 @@ class PairInference:
         by_shape: dict[tuple[int, int], list[ImageId]] = {}
         for key, img in todo.items():
             by_shape.setdefault(tuple(img.shape[-2:]), []).append(key)
-        with tqdm(total=len(todo), desc="encode", unit="img", disable=not self.progress, leave=False) as bar:
+        with progress_bar(total=len(todo), enabled=self.progress, desc="encode", unit="img", leave=False) as bar:
             for shape, keys in by_shape.items():
                 for start in range(0, len(keys), self.batch_size):
                     chunk = keys[start : start + self.batch_size]
@@ -223,7 +223,7 @@ class PairInference:
                 raise ValueError(f"pair ({i!r}, {j!r}) pairs an image with itself")
             flip = a.shape > b.shape  # orient so that every pair of a group has the same (shape 1, shape 2)
             groups.setdefault((min(a.shape, b.shape), max(a.shape, b.shape)), []).append((i, j, flip))
-        with tqdm(total=len(pairs), desc="pairs", unit="pair", disable=not self.progress, leave=False) as bar:
+        with progress_bar(total=len(pairs), enabled=self.progress, desc="pairs", unit="pair", leave=False) as bar:
             for members in groups.values():
                 for start in range(0, len(members), self.batch_size):
                     chunk = members[start : start + self.batch_size]

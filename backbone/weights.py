@@ -29,10 +29,9 @@ import urllib.request
 from dataclasses import dataclass
 from pathlib import Path
 
-from tqdm import tqdm
-
 from backbone.errors import UserError
 from backbone.files import file_sha256
+from backbone.progress import progress_bar
 
 log = logging.getLogger(__name__)
 
@@ -286,7 +285,7 @@ def _body_span(resp, have: int) -> tuple[int, int | None]:
 
 
 def _copy_body(resp, out, start: int, total: int | None, label: str) -> None:
-    with tqdm(total=total, initial=start, unit="B", unit_scale=True, unit_divisor=1024, desc=label,
+    with progress_bar(total=total, initial=start, unit="B", unit_scale=True, unit_divisor=1024, desc=label,
               leave=False) as bar:
         while chunk := resp.read(_CHUNK):
             out.write(chunk)

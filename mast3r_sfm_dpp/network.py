@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import hashlib
-import json
 import logging
 import os
 import re
@@ -12,7 +11,8 @@ from pathlib import Path
 from backbone.checkpoint import load_model
 from backbone.model import MASt3R
 from backbone.weights import default_cache_dir, resolve_weights
-from mast3r_sfm_dpp.core.files import atomic_write_bytes, file_sha256
+from mast3r_sfm_dpp.core.files import file_sha256
+from mast3r_sfm_dpp.core.jsonsafe import JsonFileError, read_json, write_json
 
 log = logging.getLogger(__name__)
 
@@ -33,14 +33,14 @@ def weights_id(path: str | os.PathLike) -> str:
         return file_sha256(path)
     memo = default_cache_dir() / "weights_ids.json"
     try:
-        known = json.loads(memo.read_text())
-    except (OSError, ValueError):
+        known = read_json(memo, "weights-id memo")
+    except JsonFileError:  # missing or damaged: the hash is recomputed and the memo rewritten
         known = {}
     known = known if isinstance(known, dict) else {}
     if not re.fullmatch(r"[0-9a-f]{64}", str(known.get(fingerprint, ""))):  # absent or not a SHA-256
         known[fingerprint] = file_sha256(path)
         try:
-            atomic_write_bytes(memo, lambda f: f.write(json.dumps(known, indent=1).encode()))
+            write_json(memo, known)
         except OSError as exc:  # a read-only cache only costs the hash next time
             log.debug("could not remember the weights id: %s", exc)
     return known[fingerprint]

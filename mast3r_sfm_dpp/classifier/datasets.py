@@ -44,6 +44,7 @@ import torch.nn.functional as F
 from backbone.preprocess import PreprocessConfig, normalize, open_rgb, sfm_target_shapes
 from mast3r_sfm_dpp.core.errors import UserError
 from mast3r_sfm_dpp.core.npz import read_npy_header, read_plain_npy
+from mast3r_sfm_dpp.core.unpickle import RefusedGlobal, load_allowed
 
 log = logging.getLogger(__name__)
 
@@ -88,32 +89,6 @@ def _listing(items: list[str]) -> str:
 
 
 # ---------------------------------------------------------------------- .npy (no code execution)
-_RECONSTRUCT = np.ndarray.__reduce__(np.zeros(1))[0]
-_SCALAR = np.int64(0).__reduce__()[0]
-_NUMPY_GLOBALS = {
-    **{(mod, "_reconstruct"): _RECONSTRUCT for mod in ("numpy.core.multiarray", "numpy._core.multiarray")},
-    **{(mod, "scalar"): _SCALAR for mod in ("numpy.core.multiarray", "numpy._core.multiarray")},
-    ("numpy", "ndarray"): np.ndarray,
-    ("numpy", "dtype"): np.dtype,
-}
-
-
-class _ArrayOnlyUnpickler(pickle.Unpickler):
-    """Unpickler that can rebuild NumPy arrays of plain Python objects and nothing else."""
-
-    def __init__(self, file, source: Path):
-        super().__init__(file, encoding="latin1")
-        self.source = source
-
-    def find_class(self, module: str, name: str):
-        try:
-            return _NUMPY_GLOBALS[(module, name)]
-        except KeyError:
-            raise UserError(
-                f"{self.source}: refused to load the pickled global {module}.{name} (a pair file may only "
-                "hold NumPy arrays of strings and numbers); nothing from the file was executed") from None
-
-
 def _load_npy(path: Path) -> np.ndarray:
     try:
         with open(path, "rb") as f:
@@ -121,7 +96,10 @@ def _load_npy(path: Path) -> np.ndarray:
             if not dtype.hasobject:
                 f.seek(0)
                 return read_plain_npy(f, path.name)
-            array = _ArrayOnlyUnpickler(f, path).load()
+            array = load_allowed(f)
+    except RefusedGlobal as exc:
+        raise UserError(f"{path}: refused to load the pickled global {exc.module}.{exc.name} (a pair file may only "
+                        "hold NumPy arrays of strings and numbers); nothing from the file was executed") from None
     except (ValueError, EOFError, pickle.UnpicklingError, OSError) as exc:
         raise UserError(f"{path}: not a readable .npy pair file ({type(exc).__name__}: {exc})") from None
     if not isinstance(array, np.ndarray) or array.shape != shape:

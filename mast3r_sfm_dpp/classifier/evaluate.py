@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import csv
 import io
-import json
 import logging
 import os
 from dataclasses import asdict, dataclass, field
@@ -27,6 +26,7 @@ from mast3r_sfm_dpp.classifier.datasets import PairSet, load_pair_sets
 from mast3r_sfm_dpp.classifier.scoring import PairScore, score_pairs
 from mast3r_sfm_dpp.core.checks import check_batch_size, check_int
 from mast3r_sfm_dpp.core.files import atomic_write_bytes
+from mast3r_sfm_dpp.core.jsonsafe import write_json
 from mast3r_sfm_dpp.distributed import resolve_device
 from mast3r_sfm_dpp.network import DEFAULT_WEIGHTS, load_network
 
@@ -110,7 +110,7 @@ def evaluate(config: EvalConfig) -> dict:
         "subsets": report_sets,
         "files": {"scores": SCORES_NAME, **{p.stem: p.name for p in plots}},
     }
-    atomic_write_bytes(out / REPORT_NAME, lambda f: f.write(json.dumps(report, indent=1).encode()))
+    write_json(out / REPORT_NAME, report)
     return report
 
 

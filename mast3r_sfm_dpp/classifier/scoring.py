@@ -16,7 +16,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from tqdm.auto import tqdm
 
 from backbone.model import MASt3R
 from backbone.preprocess import PreprocessConfig, PreprocessedImage
@@ -32,6 +31,7 @@ from mast3r_sfm_dpp.core.checks import (
 from mast3r_sfm_dpp.core.errors import UserError
 from mast3r_sfm_dpp.core.files import atomic_write_bytes
 from mast3r_sfm_dpp.core.pair_columns import PAIR_COLUMNS, current_names
+from mast3r_sfm_dpp.core.progress import progress_bar
 from mast3r_sfm_dpp.sfm.pairwise.precision import guarded_runner
 from mast3r_sfm_dpp.sfm.pairwise.stage import autocast_dtype
 
@@ -108,10 +108,10 @@ def score_pairs(images: Sequence[str | os.PathLike | PreprocessedImage], pairs: 
                                        device=device, batch_size=batch_size, autocast=autocast_dtype(autocast),
                                        fast_cpu=fast_cpu)
             needed = sorted({i for pair in todo for i in pair} - set(runner.encodings))
-            runner.encode_images({i: load(i) for i in tqdm(needed, desc="encode", unit="img", disable=not progress,
-                                                           leave=False)})
-            for res in tqdm(runner.iter_pairs(todo), total=len(todo), desc="score", unit="pair",
-                            disable=not progress):
+            runner.encode_images({i: load(i) for i in progress_bar(needed, enabled=progress, desc="encode", unit="img",
+                                                                    leave=False)})
+            for res in progress_bar(runner.iter_pairs(todo), enabled=progress, total=len(todo), desc="score",
+                                    unit="pair"):
                 logits[(res.i, res.j)] = res.logits.numpy()
                 if cache is not None:
                     cache.save(res.i, res.j, logits[(res.i, res.j)])

@@ -31,7 +31,6 @@ from __future__ import annotations
 
 import csv
 import io
-import json
 import logging
 import math
 import time
@@ -41,7 +40,6 @@ from typing import Literal
 
 import torch
 import torch.nn.functional as F
-from tqdm.auto import tqdm
 
 from backbone.checkpoint import SAFE_GLOBALS, load_model, save_checkpoint
 from backbone.model import MASt3R
@@ -64,6 +62,8 @@ from mast3r_sfm_dpp.classifier.features import (
 from mast3r_sfm_dpp.core.checks import check_batch_size, check_finite, check_int
 from mast3r_sfm_dpp.core.errors import UserError
 from mast3r_sfm_dpp.core.files import atomic_write_bytes
+from mast3r_sfm_dpp.core.jsonsafe import read_json, write_json
+from mast3r_sfm_dpp.core.progress import progress_bar
 from mast3r_sfm_dpp.distributed import resolve_device
 
 log = logging.getLogger(__name__)
@@ -236,7 +236,7 @@ def _prepare_out_dir(config: TrainConfig) -> Path | None:
     if not ckpt.is_file():
         raise UserError(f"{ckpt}: nothing to resume from (no checkpoint in {out})")
     if saved.is_file():
-        before = json.loads(saved.read_text())
+        before = read_json(saved, "training configuration")
         changed = sorted(k for k, v in config.to_dict().items()
                          if k not in RESUMABLE_CHANGES and k in before and before[k] != v)
         if changed:
@@ -280,8 +280,8 @@ def _set_trainable(model: MASt3R) -> list[torch.nn.Parameter]:
     return params
 
 
-def train(config: TrainConfig) -> Path:
-    """Run (or resume) a training run; returns the path of the last checkpoint."""
+def train(config: TrainConfig, progress: bool = True) -> Path:
+    """Run (or resume) a training run; returns the path of the last checkpoint (``progress``: a bar per epoch)."""
     resume_from = _prepare_out_dir(config)
     out = Path(config.out_dir)
     pair_sets = load_pair_sets(config.data, config.image_roots)
@@ -297,12 +297,12 @@ def train(config: TrainConfig) -> Path:
         torch.set_rng_state(state["rng_state"])
         if device.type == "cuda" and state.get("cuda_rng_state") is not None:
             torch.cuda.set_rng_state(state["cuda_rng_state"])
-        history = [h for h in _read_json(out / HISTORY_NAME, []) if h["epoch"] < start_epoch]
+        history = _read_history(out / HISTORY_NAME, start_epoch)
         log_rows = [r for r in _read_loss_log(out / LOSS_LOG_NAME) if int(r["epoch"]) < start_epoch]
         log.info("resuming %s after epoch %d", out, start_epoch)
     else:
         torch.manual_seed(config.seed)
-    _write_json(out / CONFIG_NAME, config.to_dict())
+    write_json(out / CONFIG_NAME, config.to_dict())
 
     cache = None
     if config.cache_dir:
@@ -320,7 +320,8 @@ def train(config: TrainConfig) -> Path:
                                              num_workers=config.num_workers, collate_fn=_collate,
                                              generator=torch.Generator().manual_seed(config.seed))
         t0, losses, computed = time.perf_counter(), [], 0
-        for step, batch in enumerate(tqdm(loader, desc=f"epoch {epoch + 1}/{config.epochs}", unit="batch")):
+        for step, batch in enumerate(progress_bar(loader, enabled=progress, desc=f"epoch {epoch + 1}/{config.epochs}",
+                                                   unit="batch")):
             features, computed_now = _batch_features(model, batch, cache, device, autocast_dtype)
             computed += computed_now
             labels = torch.tensor([label for label, _, _ in batch])
@@ -340,7 +341,7 @@ def train(config: TrainConfig) -> Path:
                  history[-1]["mean_loss"], history[-1]["seconds"], computed)
         _save(ckpt, model, config, optimizer, epoch, device)
         _write_loss_log(out / LOSS_LOG_NAME, log_rows)
-        _write_json(out / HISTORY_NAME, history)
+        write_json(out / HISTORY_NAME, history)
     return ckpt
 
 
@@ -371,12 +372,16 @@ def _save(path: Path, model: MASt3R, config: TrainConfig, optimizer: torch.optim
     save_checkpoint(path, model, extra_args={f"train_{k}": v for k, v in config.to_dict().items()}, **others)
 
 
-def _write_json(path: Path, value) -> None:
-    atomic_write_bytes(path, lambda f: f.write(json.dumps(value, indent=1).encode()))
-
-
-def _read_json(path: Path, default):
-    return json.loads(path.read_text()) if path.is_file() else default
+def _read_history(path: Path, before_epoch: int) -> list[dict]:
+    """The epochs of ``history.json`` before ``before_epoch`` (none without the file); :class:`UserError` naming
+    the file if it is not a history."""
+    if not path.is_file():
+        return []
+    history = read_json(path, "training history")
+    if not isinstance(history, list) or not all(isinstance(h, dict) and isinstance(h.get("epoch"), int)
+                                                for h in history):
+        raise UserError(f"{path}: not a training history (a list of epochs); delete it to resume without it")
+    return [h for h in history if h["epoch"] < before_epoch]
 
 
 def _write_loss_log(path: Path, rows: list[dict]) -> None:

@@ -64,6 +64,6 @@ def run(args: argparse.Namespace) -> int:
         random_crop=args.random_crop, color_jitter=args.color_jitter, cache_dir=args.cache_dir,
         cache_dtype=args.cache_dtype, device=args.device, amp=args.amp, autocast=args.autocast,
         num_workers=args.num_workers, resume=args.resume)
-    checkpoint = train(config)
+    checkpoint = train(config, progress=not args.quiet)
     print(f"checkpoint: {checkpoint}")
     return 0

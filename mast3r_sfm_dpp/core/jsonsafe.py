@@ -1,9 +1,33 @@
-"""Plain-JSON views of values that hold numpy scalars and arrays (reports, caches)."""
+"""JSON files of every stage: one writer, one bounded reader, and plain-JSON views of numpy values.
+
+One policy for every JSON file the package writes (:func:`write_json`): the value goes through
+:func:`json_safe` (numpy scalars and arrays become plain types, non-finite floats ``null``, anything else JSON
+cannot hold its ``str``), is written with :data:`INDENT` and never as ``NaN`` / ``Infinity``, atomically (a
+temporary file, fsync, rename: a failed write leaves the previous file). Every JSON file read
+(:func:`read_json`) is size-checked first and fails with :class:`JsonFileError` naming the file and the
+problem, never with a traceback.
+"""
 from __future__ import annotations
 
+import json
 import math
+import os
+from pathlib import Path
+from typing import Any
 
 import numpy as np
+
+from mast3r_sfm_dpp.core.errors import UserError
+from mast3r_sfm_dpp.core.files import atomic_write_bytes
+
+INDENT = 1
+"""Indentation of every JSON file written."""
+MAX_JSON_BYTES = 64 * 2**20
+"""Default size limit of a JSON file read (64 MiB)."""
+
+
+class JsonFileError(UserError, ValueError):
+    """A JSON file that is missing, unreadable, too large or not valid JSON (the message names the file)."""
 
 
 def json_safe(value):
@@ -24,3 +48,40 @@ def json_safe(value):
     if value is None or isinstance(value, str):
         return value
     return str(value)
+
+
+def write_json(path: str | os.PathLike, value: Any) -> Path:
+    """Write :func:`json_safe` of ``value`` to ``path`` atomically (:data:`INDENT`, never ``NaN``); returns the
+    path."""
+    path = Path(path)
+    data = json.dumps(json_safe(value), indent=INDENT, allow_nan=False).encode("utf-8")
+    atomic_write_bytes(path, lambda f: f.write(data))
+    return path
+
+
+def read_json(path: str | os.PathLike, what: str = "JSON file", max_bytes: int = MAX_JSON_BYTES) -> Any:
+    """The content of the JSON file ``path`` (``what`` names it in errors), refused above ``max_bytes``.
+
+    Raises:
+        JsonFileError: missing or unreadable file, larger than ``max_bytes``, not UTF-8, or not valid JSON;
+            the message names the file (and the line of a syntax error).
+    """
+    path = Path(path)
+    try:
+        with open(path, "rb") as f:
+            size = os.fstat(f.fileno()).st_size
+            data = f.read(max_bytes + 1) if size <= max_bytes else b""
+    except FileNotFoundError:
+        raise JsonFileError(f"{path}: {what} not found") from None
+    except OSError as exc:
+        raise JsonFileError(f"{path}: cannot read the {what} ({exc.strerror or exc})") from None
+    if size > max_bytes or len(data) > max_bytes:
+        raise JsonFileError(f"{path}: {what} of {max(size, len(data))} bytes, more than the {max_bytes} read")
+    try:
+        return json.loads(data.decode("utf-8"))
+    except UnicodeDecodeError:
+        raise JsonFileError(f"{path}: {what} is not UTF-8 text") from None
+    except json.JSONDecodeError as exc:
+        raise JsonFileError(f"{path}:{exc.lineno}: {what} is not valid JSON ({exc.msg})") from None
+    except RecursionError:
+        raise JsonFileError(f"{path}: {what} is nested too deeply") from None

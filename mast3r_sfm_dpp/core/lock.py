@@ -26,6 +26,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 from mast3r_sfm_dpp.core.errors import UserError
+from mast3r_sfm_dpp.core.jsonsafe import JsonFileError, read_json
 
 log = logging.getLogger(__name__)
 
@@ -68,9 +69,9 @@ def _held_map() -> dict[str, tuple[int, int]]:
 def read_holder(path: str | os.PathLike) -> LockHolder | None:
     """The holder recorded in the lock file ``path``; None if it is missing, empty or unreadable."""
     try:
-        data = json.loads(Path(path).read_text())
+        data = read_json(path, "lock file")
         return LockHolder(int(data["pid"]), str(data["host"]), str(data["command"]), float(data["started"]))
-    except (OSError, ValueError, KeyError, TypeError):
+    except (JsonFileError, ValueError, KeyError, TypeError):
         return None
 
 

@@ -8,10 +8,12 @@ reads the data.
 """
 from __future__ import annotations
 
+import json
 import os
 import zipfile
 import zlib
 from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 
@@ -52,6 +54,29 @@ def read_npz(path: str | os.PathLike, max_bytes: Callable[[str], int],
     except (zipfile.BadZipFile, zlib.error, OSError, EOFError, ValueError, KeyError, MemoryError,
             NotImplementedError, RuntimeError) as exc:
         raise NpzError(f"unreadable ({type(exc).__name__}: {exc})") from None
+
+
+def meta_array(meta: dict[str, Any]) -> np.ndarray:
+    """The 0-d string array holding ``meta`` as JSON: the ``meta`` member of the package's npz files (written
+    with plain :func:`json.dumps`, so that existing files keep their bytes; ``NaN`` stays ``NaN``)."""
+    return np.array(json.dumps(meta))
+
+
+def read_meta_array(value: Any) -> dict[str, Any]:
+    """The dict of a :func:`meta_array` member.
+
+    Raises:
+        NpzError: not a 0-d string array, not JSON, or not a JSON object.
+    """
+    if not isinstance(value, np.ndarray) or value.shape != () or value.dtype.kind != "U":
+        raise NpzError("no readable 'meta' record (expected a 0-d string array)")
+    try:
+        meta = json.loads(str(value))
+    except (ValueError, RecursionError) as exc:
+        raise NpzError(f"'meta' is not JSON ({exc})") from None
+    if not isinstance(meta, dict):
+        raise NpzError("'meta' is not a JSON object")
+    return meta
 
 
 def archive_size_limit(path: str | os.PathLike) -> Callable[[str], int]:

@@ -26,7 +26,6 @@ Geodesy: WGS84 ellipsoid (NIMA TR8350.2); ENU = local east/north/up tangent fram
 """
 from __future__ import annotations
 
-import json
 import logging
 import math
 from dataclasses import dataclass, field
@@ -35,6 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from mast3r_sfm_dpp.core.files import atomic_write_bytes
+from mast3r_sfm_dpp.core.jsonsafe import write_json
 from mast3r_sfm_dpp.geo.geodesy import geodetic_to_enu, reference_point
 from mast3r_sfm_dpp.geo.geotags import match_geotags
 from mast3r_sfm_dpp.geo.sim3 import (
@@ -168,8 +168,7 @@ def write_geo_report(evaluation: GeoEvaluation, out_dir: str | Path, max_panels:
     """Write :data:`REPORT_JSON` and :data:`REPORT_PNG` (top view per evaluated component) into ``out_dir``."""
     out_dir = Path(out_dir)
     json_path, png_path = out_dir / REPORT_JSON, out_dir / REPORT_PNG
-    text = json.dumps(evaluation.to_json(), indent=2)
-    atomic_write_bytes(json_path, lambda f: f.write(text.encode("utf-8")))
+    write_json(json_path, evaluation.to_json())
     figure = _plot(evaluation, max_panels)
     atomic_write_bytes(png_path, lambda f: figure.savefig(f, format="png", dpi=110))
     return json_path, png_path

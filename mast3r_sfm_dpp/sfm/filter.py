@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import csv
 import io
-import json
 import math
 import numbers
 import os
@@ -20,7 +19,9 @@ from pathlib import Path
 
 from heads.vote import DEFAULT_TAU, keep
 from mast3r_sfm_dpp.core.checks import check_sequence, check_type
+from mast3r_sfm_dpp.core.errors import UserError
 from mast3r_sfm_dpp.core.files import atomic_write_bytes
+from mast3r_sfm_dpp.core.jsonsafe import read_json, write_json
 from mast3r_sfm_dpp.core.pair_columns import PAIR_COLUMNS
 from mast3r_sfm_dpp.sfm.layout import OutputLayout
 from mast3r_sfm_dpp.sfm.pairwise.artefact import PairArtefact
@@ -120,12 +121,17 @@ class SceneGraphRecord:
 
     def write_json(self, path: str | Path) -> None:
         """Write :meth:`to_dict` atomically."""
-        data = json.dumps(self.to_dict(), indent=1).encode()
-        atomic_write_bytes(Path(path), lambda f: f.write(data))
+        write_json(path, self.to_dict())
 
     @classmethod
     def read_json(cls, path: str | Path) -> SceneGraphRecord:
-        return cls.from_dict(json.loads(Path(path).read_text()))
+        """The record written by :meth:`write_json` (:class:`~mast3r_sfm_dpp.core.jsonsafe.JsonFileError` if the
+        file is unreadable, :class:`UserError` if it is not a scene-graph record)."""
+        data = read_json(path, "scene graph record")
+        try:
+            return cls.from_dict(data)
+        except (KeyError, TypeError, ValueError, AttributeError) as exc:
+            raise UserError(f"{path}: not a scene graph record ({type(exc).__name__}: {exc})") from None
 
     def write_csv(self, path: str | Path) -> None:
         """One row per edge (atomic): :data:`SCENE_GRAPH_COLUMNS`, the scores CSV's vocabulary."""

@@ -13,11 +13,11 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 from PIL import Image
-from tqdm import tqdm
 
 from backbone.preprocess import PreprocessConfig
 from mast3r_sfm_dpp.core.errors import UserError
 from mast3r_sfm_dpp.core.files import file_sha256
+from mast3r_sfm_dpp.core.progress import progress_bar
 
 log = logging.getLogger(__name__)
 
@@ -174,7 +174,8 @@ def _link_problem(path: Path) -> str | None:
 
 
 def validate_images(files: list[ImageFile], on_error: str = "skip", min_images: int = 2,
-                    preprocess: PreprocessConfig | None = None) -> tuple[list[ImageFile], dict[str, str]]:
+                    preprocess: PreprocessConfig | None = None, progress: bool = True
+                    ) -> tuple[list[ImageFile], dict[str, str]]:
     """Check every name (:func:`check_name`), decode and hash every image.
 
     Args:
@@ -182,6 +183,7 @@ def validate_images(files: list[ImageFile], on_error: str = "skip", min_images: 
         preprocess: the preprocessing the images are for (images it cannot prepare are bad images).
         on_error: ``'skip'`` drops unreadable images (logged and returned), ``'fail'`` raises on the first.
         min_images: fewest valid images a run needs (default 2: one pair).
+        progress: a progress bar (from 50 images on).
 
     Returns:
         The valid files with ``size`` and ``sha256`` filled in (input order), and bad name -> problem.
@@ -193,7 +195,7 @@ def validate_images(files: list[ImageFile], on_error: str = "skip", min_images: 
         raise UserError(f"on_error must be one of {', '.join(ON_ERROR)}, got {on_error!r}")
     good: list[ImageFile] = []
     bad: dict[str, str] = {}
-    for f in tqdm(files, desc="checking images", unit="img", disable=len(files) < 50):
+    for f in progress_bar(files, enabled=progress and len(files) >= 50, desc="checking images", unit="img"):
         try:
             check_name(f.name)
             size = check_image(f.path, preprocess)

@@ -18,10 +18,8 @@ content (``weights_id``, SHA-256, with the absolute path), so that a replay refu
 """
 from __future__ import annotations
 
-import json
 import logging
 import os
-import time
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -43,9 +41,10 @@ from mast3r_sfm_dpp.core.checks import (
 )
 from mast3r_sfm_dpp.core.config import check_field_types, config_from_dict, config_to_dict
 from mast3r_sfm_dpp.core.errors import NothingToDo, UserError
-from mast3r_sfm_dpp.core.files import atomic_write_bytes
+from mast3r_sfm_dpp.core.jsonsafe import read_json, write_json
 from mast3r_sfm_dpp.core.outputs import check_output_folder
 from mast3r_sfm_dpp.core.staging import StagedOutput, staged_output
+from mast3r_sfm_dpp.core.timing import stage_timer
 from mast3r_sfm_dpp.core.types import Reconstruction
 from mast3r_sfm_dpp.distributed import DEFAULT_TIMEOUT_S, rank_info
 from mast3r_sfm_dpp.sfm.align.component import align_scene
@@ -225,18 +224,14 @@ class RunManifest:
     used (:attr:`RunConfig.intrinsics`, :attr:`RunConfig.poses`); empty without."""
 
     def write(self, path: Path) -> None:
-        text = json.dumps({"version": MANIFEST_VERSION, **config_to_dict(self)}, indent=1, default=str)
-        atomic_write_bytes(path, lambda f: f.write(text.encode()))
+        write_json(path, {"version": MANIFEST_VERSION, **config_to_dict(self)})
 
     @classmethod
     def read(cls, path: Path) -> RunManifest:
         """The manifest at ``path``; :class:`UserError` naming the file if it is missing or not one."""
-        try:
-            data = json.loads(Path(path).read_text())
-        except FileNotFoundError:
-            raise UserError(f"{path}: no run manifest (run `pairwise` or `run` into this folder first)") from None
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-            raise UserError(f"{path}: not a readable run manifest ({exc})") from None
+        if not Path(path).exists():
+            raise UserError(f"{path}: no run manifest (run `pairwise` or `run` into this folder first)")
+        data = read_json(path, "run manifest")
         if not isinstance(data, dict) or data.pop("version", None) != MANIFEST_VERSION:
             raise UserError(f"{path}: not a run manifest of version {MANIFEST_VERSION}")
         missing = [k for k in ("config",) if k not in data]
@@ -284,14 +279,15 @@ def reconstruct(images: str | os.PathLike, out: str | os.PathLike, config: RunCo
         return run_pairwise(images, out, cfg, progress)
     known = check_image_inputs(images, cfg)  # before the output folder is locked (created)
     with _staged(layout, "run"):
-        t0 = time.perf_counter()
-        pw = run_pairwise(images, out, cfg, progress, known=known)
-        timings = {"pairwise": time.perf_counter() - t0}
+        timings: dict[str, float] = {}
+        with stage_timer("pairwise", timings):
+            pw = run_pairwise(images, out, cfg, progress, known=known)
         metas = image_metas(pw, run_masks(cfg, pw.images), pw.known_cameras)
         extra = {"changes": pw.changes, **({"video": pw.video} if pw.video else {})}
         return reconstruct_from_artefacts(pw.artefacts, metas, out, cfg, names=[f.name for f in pw.images],
                                           skipped=pw.skipped, timings=timings, aligner=aligner,
-                                          image_folder=layout.frames if pw.video else images, report_extra=extra)
+                                          image_folder=layout.frames if pw.video else images, report_extra=extra,
+                                          progress=progress)
 
 
 def run_pairwise(images: str | os.PathLike, out: str | os.PathLike, config: RunConfig,
@@ -440,14 +436,15 @@ def reconstruct_from_artefacts(artefacts: list[PairArtefact], images: dict[str, 
                                names: list[str] | None = None, skipped: dict[str, str] | None = None,
                                timings: dict[str, float] | None = None, aligner: Aligner | None = None,
                                image_folder: str | os.PathLike | None = None,
-                               report_extra: dict | None = None) -> RunResult:
+                               report_extra: dict | None = None, progress: bool = True) -> RunResult:
     """Filtering, alignment and export from pair artefacts of any pairwise predictor.
 
     ``images``: per-image metadata (sizes, ``to_orig``, colours) by name, or None (derived from the
     artefacts); ``names``: every input image, so that images in no pair are reported; ``aligner``: the back end
     (:data:`Aligner`, default the MASt3R-SfM alignment; its ``undistort`` method, if any, undistorts the
     photos of ``export_splat``); ``image_folder``: the photos (needed by ``config.export_splat``);
-    ``report_extra``: more keys for ``report.json`` (e.g. ``changes``, :func:`input_changes`). Arguments of the
+    ``report_extra``: more keys for ``report.json`` (e.g. ``changes``, :func:`input_changes`); ``progress``:
+    progress bars of the alignment and the export (not of a custom ``aligner``). Arguments of the
     wrong type are refused first (``TypeError`` naming the argument), before anything in ``out`` is touched.
     """
     _check_reconstruct_arguments(artefacts, images, out, config, names, aligner)
@@ -456,7 +453,7 @@ def reconstruct_from_artefacts(artefacts: list[PairArtefact], images: dict[str, 
     prepare_output(layout)
     with _staged(layout, "align") as stage:
         report, recon, graph = _align_and_export(artefacts, images, layout, stage, cfg, names, skipped, timings,
-                                                 aligner, image_folder, report_extra)
+                                                 aligner, image_folder, report_extra, progress)
     log.info("done: %d component(s), %d unregistered image(s); outputs in %s", len(recon.components),
              len(recon.unregistered), layout.root)
     return RunResult(recon, graph, list(artefacts), layout, report, dict(skipped or {}), images,
@@ -466,12 +463,13 @@ def reconstruct_from_artefacts(artefacts: list[PairArtefact], images: dict[str, 
 def _align_and_export(artefacts: list[PairArtefact], images: dict[str, ImageMeta] | None, layout: OutputLayout,
                       stage: StagedOutput, cfg: RunConfig, names: list[str] | None, skipped: dict[str, str] | None,
                       timings: dict[str, float] | None, aligner: Aligner | None,
-                      image_folder: str | os.PathLike | None, report_extra: dict | None
+                      image_folder: str | os.PathLike | None, report_extra: dict | None, progress: bool
                       ) -> tuple[dict, Reconstruction, FilteredGraph]:
     timings = dict(timings or {})
     skipped = dict(skipped or {})
     artefacts = mask_artefacts(artefacts, images)  # unchanged without masks
-    graph = filter_graph(artefacts, cfg.tau, cfg.min_matches, cfg.filter_enabled, images=names)
+    with stage_timer("filter"):
+        graph = filter_graph(artefacts, cfg.tau, cfg.min_matches, cfg.filter_enabled, images=names)
     if not graph.components:
         _stop(stage.root, graph, _nothing_kept_message(graph, cfg))
     if aligner is not None and hasattr(aligner, "writing_into"):
@@ -483,12 +481,12 @@ def _align_and_export(artefacts: list[PairArtefact], images: dict[str, ImageMeta
         splat = SplatSource(Path(image_folder), exif=cfg.preprocess.use_exif,
                             undistort=getattr(aligner, "undistort", None))
         check_splat_source(splat, sorted({n for comp in graph.components for n in comp}))
-    t0 = time.perf_counter()
-    if aligner is None:
-        recon = align_scene(artefacts, graph, images, config=cfg.align, cache=layout.align_cache)
-    else:
-        recon = aligner(artefacts, graph, images, config=cfg.align)
-    timings["align"] = time.perf_counter() - t0
+    with stage_timer("align", timings):
+        if aligner is None:
+            recon = align_scene(artefacts, graph, images, config=cfg.align, cache=layout.align_cache,
+                                progress=progress)
+        else:
+            recon = aligner(artefacts, graph, images, config=cfg.align)
     if not recon.components:
         reasons = sorted(set(recon.unregistered.values()))
         _stop(stage.root, graph, "no component could be aligned: " + "; ".join(reasons[:3]))
@@ -499,7 +497,7 @@ def _align_and_export(artefacts: list[PairArtefact], images: dict[str, ImageMeta
     report = export_reconstruction(recon, stage.root, graph.record, conf_threshold=cfg.conf_threshold,
                                    sparse_only=cfg.sparse_only, glb=cfg.glb, viewer=cfg.viewer, timings=timings,
                                    clean_depth=cfg.clean_depth, tsdf_voxel=cfg.tsdf_voxel, depth_maps=cfg.depth_maps,
-                                   splat=splat, report_extra=report_extra)
+                                   splat=splat, report_extra=report_extra, progress=progress)
     return report, recon, graph
 
 
@@ -603,8 +601,7 @@ def video_frames(source: str | os.PathLike, layout: OutputLayout, config: RunCon
 def add_to_report(result: RunResult, extra: dict) -> None:
     """Add keys to ``report.json`` (rewritten atomically) and to ``result.report``."""
     result.report.update(extra)
-    text = json.dumps(result.report, indent=1, allow_nan=False).encode()
-    atomic_write_bytes(result.out.report_json, lambda f: f.write(text))
+    write_json(result.out.report_json, result.report)
 
 
 def load_run_artefacts(manifest: RunManifest, store: ArtefactStore) -> list[PairArtefact]:

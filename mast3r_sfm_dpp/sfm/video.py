@@ -26,10 +26,10 @@ from pathlib import Path
 
 import numpy as np
 from PIL import Image
-from tqdm import tqdm
 
 from mast3r_sfm_dpp.core.errors import UserError
 from mast3r_sfm_dpp.core.files import atomic_write_bytes
+from mast3r_sfm_dpp.core.progress import progress_bar
 from mast3r_sfm_dpp.sfm.images import scan_folder
 
 log = logging.getLogger(__name__)
@@ -253,7 +253,7 @@ def extract_frames(source: str | os.PathLike, folder: str | os.PathLike, config:
         check_video(source)
     records, thumbs = [], []
     decoded = 0
-    with tqdm(desc="frames", unit="frame", disable=not progress) as bar:
+    with progress_bar(enabled=progress, desc="frames", unit="frame") as bar:
         for index, t, name, rgb in (_folder_frames(source, config) if from_folder
                                     else _video_frames(source, config)):
             records.append(FrameRecord(index, t, name, sharpness(rgb)))

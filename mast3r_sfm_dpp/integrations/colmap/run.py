@@ -34,10 +34,8 @@ pycolmap is the optional extra ``colmap`` (``pip install '.[colmap]'``, tested w
 """
 from __future__ import annotations
 
-import json
 import logging
 import os
-import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -54,8 +52,10 @@ from mast3r_sfm_dpp.classifier.scoring import (
 )
 from mast3r_sfm_dpp.core.checks import check_batch_size, check_tau
 from mast3r_sfm_dpp.core.errors import NothingFound, UserError
-from mast3r_sfm_dpp.core.files import atomic_write_bytes, file_sha256
+from mast3r_sfm_dpp.core.files import file_sha256
+from mast3r_sfm_dpp.core.jsonsafe import JsonFileError, json_safe, read_json, write_json
 from mast3r_sfm_dpp.core.staging import staged_output
+from mast3r_sfm_dpp.core.timing import stage_timer
 from mast3r_sfm_dpp.core.types import (
     Reconstruction,
 )
@@ -251,10 +251,10 @@ def _reusable_database(folder: Path, record: dict) -> bool:
     if not database.is_file():
         return False
     try:
-        saved = json.loads((folder / DATABASE_RECORD).read_text())
-    except (OSError, ValueError):
+        saved = read_json(folder / DATABASE_RECORD, "database record")
+    except JsonFileError:
         saved = None
-    if saved != json.loads(json.dumps(record, default=str)):
+    if saved != json_safe(record):
         why = "records no options" if saved is None else "was built from other images or options"
         log.info("%s %s: extracting and matching again", database, why)
         return False
@@ -287,7 +287,9 @@ def run_colmap(images: str | os.PathLike, out: str | os.PathLike, model: MASt3R,
 def _run_colmap(images: str | os.PathLike, layout: OutputLayout, stage, model: MASt3R, cfg: ColmapRunConfig,
                 progress: bool) -> ColmapRunResult:
     timings: dict[str, float] = {}
-    files, bad = validate_images(discover_images(images), on_error="skip", preprocess=cfg.scoring.preprocess)
+    with stage_timer("images"):
+        files, bad = validate_images(discover_images(images), on_error="skip", preprocess=cfg.scoring.preprocess,
+                                     progress=progress)
     names = [f.name for f in files]
     if cfg.colmap.matcher == "pairs":
         read_pairs_file(cfg.colmap.pairs_file, names)  # before anything else
@@ -302,16 +304,14 @@ def _run_colmap(images: str | os.PathLike, layout: OutputLayout, stage, model: M
             stage.keep(name)
     else:
         database = stage.path(DATABASE)
-        t0 = time.perf_counter()
-        pairs = _matching_pairs(images, files, cfg.colmap, model, cfg.scoring, progress, layout.root)
-        pairs_file = None
-        if pairs:
-            pairs_file = stage.path(MATCH_PAIRS)
-            write_pairs_file(pairs_file, [(names[i], names[j]) for i, j in pairs])
-        build_database(images, database, names, cfg.colmap, pairs_file)
-        text = json.dumps(record, indent=1, default=str).encode()
-        atomic_write_bytes(stage.path(DATABASE_RECORD), lambda f: f.write(text))
-        timings["colmap_features_matching"] = time.perf_counter() - t0
+        with stage_timer("colmap_features_matching", timings):
+            pairs = _matching_pairs(images, files, cfg.colmap, model, cfg.scoring, progress, layout.root)
+            pairs_file = None
+            if pairs:
+                pairs_file = stage.path(MATCH_PAIRS)
+                write_pairs_file(pairs_file, [(names[i], names[j]) for i, j in pairs])
+            build_database(images, database, names, cfg.colmap, pairs_file)
+            write_json(stage.path(DATABASE_RECORD), record)
     contents = read_database(database)
     if set(contents.names.values()) != set(names):
         raise UserError(f"{database} holds {len(contents.names)} images, not the {len(names)} of {images}: "
@@ -319,23 +319,21 @@ def _run_colmap(images: str | os.PathLike, layout: OutputLayout, stage, model: M
     if not contents.pairs:
         raise NothingFound(f"{database}: no verified image pair (the images do not overlap, or are too few)")
 
-    t0 = time.perf_counter()
-    cache = None if not cfg.weights_id else ScoreCache.beside(layout.root / SCORES, ScoreCache.producer_id(
-        cfg.weights_id, cfg.scoring.preprocess, cfg.scoring.autocast))
-    scores = score_verified_pairs(images, contents.pairs, model, cfg.scoring, progress, cache)
-    write_scores_csv(stage.path(SCORES), scores)
-    text = json.dumps(cfg.to_dict(), indent=2, default=str).encode()
-    atomic_write_bytes(stage.path(CONFIG), lambda f: f.write(text))
-    timings["scoring"] = time.perf_counter() - t0
+    with stage_timer("scoring", timings):
+        cache = None if not cfg.weights_id else ScoreCache.beside(layout.root / SCORES, ScoreCache.producer_id(
+            cfg.weights_id, cfg.scoring.preprocess, cfg.scoring.autocast))
+        scores = score_verified_pairs(images, contents.pairs, model, cfg.scoring, progress, cache)
+        write_scores_csv(stage.path(SCORES), scores)
+        write_json(stage.path(CONFIG), cfg.to_dict())
 
-    graph = filter_graph(_edges(contents.pairs, scores), cfg.scoring.tau, min_matches=0, images=names)
-    drop = {frozenset((e.image_i, e.image_j)) for e, kept in zip(graph.edges, graph.kept) if not kept}
-    filtered = filter_database(database, stage.path(FILTERED_DATABASE), drop)
+    with stage_timer("filter"):
+        graph = filter_graph(_edges(contents.pairs, scores), cfg.scoring.tau, min_matches=0, images=names)
+        drop = {frozenset((e.image_i, e.image_j)) for e, kept in zip(graph.edges, graph.kept) if not kept}
+        filtered = filter_database(database, stage.path(FILTERED_DATABASE), drop)
     kept_edges = [(p.image1, p.image2) for p in filtered.kept]
 
-    t0 = time.perf_counter()
-    models = map_database(stage.path(FILTERED_DATABASE), images, stage.path(SPARSE), cfg.colmap)
-    timings["mapping"] = time.perf_counter() - t0
+    with stage_timer("mapping", timings):
+        models = map_database(stage.path(FILTERED_DATABASE), images, stage.path(SPARSE), cfg.colmap)
     recon = models_to_reconstruction(models, names, kept_edges, graph.isolated)
     recon.unregistered.update(bad)
     summary = {"images": len(names), "verified_pairs": len(contents.pairs), "kept_pairs": len(filtered.kept),
@@ -344,20 +342,18 @@ def _run_colmap(images: str | os.PathLike, layout: OutputLayout, stage, model: M
 
     unfiltered = None
     if cfg.also_unfiltered:
-        t0 = time.perf_counter()
-        models_u = map_database(database, images, stage.path(UNFILTERED) / SPARSE, cfg.colmap)
-        timings["mapping_unfiltered"] = time.perf_counter() - t0
+        with stage_timer("mapping_unfiltered", timings):
+            models_u = map_database(database, images, stage.path(UNFILTERED) / SPARSE, cfg.colmap)
         unfiltered = models_to_reconstruction(models_u, names, [(p.image1, p.image2) for p in contents.pairs],
                                               sparse_folder=SPARSE)
         export_reconstruction(unfiltered, stage.path(UNFILTERED), None, sparse_only=True, viewer=cfg.viewer,
-                              timings={"mapping": timings["mapping_unfiltered"]})
+                              timings={"mapping": timings["mapping_unfiltered"]}, progress=progress)
         summary["unfiltered"] = _models_record(unfiltered, timings["mapping_unfiltered"])
 
     export_reconstruction(recon, stage.root, graph.record, sparse_only=True, viewer=cfg.viewer, timings=timings,
-                          splat=splat)
+                          splat=splat, progress=progress)
     summary["timings"] = timings
-    text = json.dumps(summary, indent=1).encode()
-    atomic_write_bytes(stage.path(SUMMARY), lambda f: f.write(text))
+    write_json(stage.path(SUMMARY), summary)
     log.info("filtered: %d model(s) %s; %d of %d verified pairs dropped at tau=%g", len(recon.components),
              [len(c.images) for c in recon.components], len(filtered.dropped), len(contents.pairs), cfg.scoring.tau)
     return ColmapRunResult(contents, scores, graph, filtered, recon, unfiltered, summary)

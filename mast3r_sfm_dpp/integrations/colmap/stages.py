@@ -5,12 +5,12 @@ import logging
 import os
 import shutil
 import tempfile
-import time
 from dataclasses import dataclass
 from pathlib import Path
 
 from mast3r_sfm_dpp.core.checks import check_int
 from mast3r_sfm_dpp.core.errors import UserError
+from mast3r_sfm_dpp.core.timing import stage_timer
 from mast3r_sfm_dpp.integrations.colmap.database import (
     _remove_database,
     require_pycolmap,
@@ -112,25 +112,24 @@ def build_database(images: str | os.PathLike, database: str | os.PathLike, names
     verification.ransac.random_seed = config.seed
     pycolmap.set_random_seed(config.seed)
     try:
-        t0 = time.perf_counter()
         log.info("SIFT extraction of %d images into %s", len(names), database)
-        pycolmap.extract_features(str(partial), str(images), image_names=names,
-                                  camera_mode=_camera_mode(pycolmap, config.camera_mode),
-                                  extraction_options=extraction, device=pycolmap.Device.cpu)
-        log.info("extraction: %.1f s; %s matching", time.perf_counter() - t0, config.matcher)
-        t0 = time.perf_counter()
+        with stage_timer("feature extraction"):
+            pycolmap.extract_features(str(partial), str(images), image_names=names,
+                                      camera_mode=_camera_mode(pycolmap, config.camera_mode),
+                                      extraction_options=extraction, device=pycolmap.Device.cpu)
+        log.info("%s matching", config.matcher)
         common = dict(matching_options=matching, verification_options=verification, device=pycolmap.Device.cpu)
-        if config.matcher == "exhaustive":
-            pycolmap.match_exhaustive(str(partial), **common)
-        elif config.matcher == "sequential":
-            pairing = pycolmap.SequentialPairingOptions()
-            pairing.overlap = config.overlap
-            pycolmap.match_sequential(str(partial), pairing_options=pairing, **common)
-        else:
-            pairing = pycolmap.ImportedPairingOptions()
-            pairing.match_list_path = str(pairs_file)
-            pycolmap.match_image_pairs(str(partial), pairing_options=pairing, **common)
-        log.info("matching: %.1f s", time.perf_counter() - t0)
+        with stage_timer("feature matching"):
+            if config.matcher == "exhaustive":
+                pycolmap.match_exhaustive(str(partial), **common)
+            elif config.matcher == "sequential":
+                pairing = pycolmap.SequentialPairingOptions()
+                pairing.overlap = config.overlap
+                pycolmap.match_sequential(str(partial), pairing_options=pairing, **common)
+            else:
+                pairing = pycolmap.ImportedPairingOptions()
+                pairing.match_list_path = str(pairs_file)
+                pycolmap.match_image_pairs(str(partial), pairing_options=pairing, **common)
         os.replace(partial, database)
     finally:
         _remove_database(partial)

@@ -32,7 +32,7 @@ import numpy as np
 from mast3r_sfm_dpp.core import __version__
 from mast3r_sfm_dpp.core.files import atomic_write_bytes
 from mast3r_sfm_dpp.core.jsonsafe import json_safe
-from mast3r_sfm_dpp.core.npz import archive_size_limit, read_npz
+from mast3r_sfm_dpp.core.npz import archive_size_limit, meta_array, read_meta_array, read_npz
 from mast3r_sfm_dpp.core.types import AlignedComponent, RegisteredImage, SparsePoints
 from mast3r_sfm_dpp.sfm.align.config import AlignConfig
 from mast3r_sfm_dpp.sfm.align.inputs import ImageMeta
@@ -164,7 +164,7 @@ class AlignCache:
             "depth_shapes": [None if im.depth is None else list(im.depth.shape) for im in comp.images],
         }
         path = self.path(key)
-        atomic_write_bytes(path, lambda f: np.savez(f, meta=np.array(json.dumps(meta)), **arrays))
+        atomic_write_bytes(path, lambda f: np.savez(f, meta=meta_array(meta), **arrays))
         log.debug("alignment cached in %s", path)
         return path
 
@@ -185,9 +185,7 @@ class AlignCache:
 
     def _read(self, path: Path, key: str, images: Mapping[str, ImageMeta] | None) -> AlignedComponent:
         arrays = read_npz(path, archive_size_limit(path))  # NpzError is a ValueError
-        meta = json.loads(str(arrays.pop("meta")))
-        if not isinstance(meta, dict):
-            raise CacheError("the meta record is not an object")
+        meta = read_meta_array(arrays.pop("meta", None))  # NpzError is a ValueError
         if meta.get("format") != FORMAT or meta.get("version") != VERSION:
             raise CacheError(f"format {meta.get('format')} v{meta.get('version')}, expected {FORMAT} v{VERSION}")
         if meta.get("key") != key:

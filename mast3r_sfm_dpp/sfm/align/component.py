@@ -14,12 +14,12 @@ from __future__ import annotations
 import copy
 import logging
 import os
-import time
 from collections.abc import Iterable, Mapping, Sequence
 
 import numpy as np
 import torch
 
+from mast3r_sfm_dpp.core.timing import stage_timer
 from mast3r_sfm_dpp.core.types import AlignedComponent, Reconstruction, RegisteredImage
 from mast3r_sfm_dpp.distributed import resolve_device
 from mast3r_sfm_dpp.sfm.align import losses
@@ -29,7 +29,7 @@ from mast3r_sfm_dpp.sfm.align.dense import dense_depths, sparse_points
 from mast3r_sfm_dpp.sfm.align.geometry import intrinsics_matrix
 from mast3r_sfm_dpp.sfm.align.inputs import ImageMeta
 from mast3r_sfm_dpp.sfm.align.model import SceneModel
-from mast3r_sfm_dpp.sfm.align.optimize import minimize, peak_memory, torch_threads
+from mast3r_sfm_dpp.sfm.align.optimize import minimize, torch_threads
 from mast3r_sfm_dpp.sfm.align.problem import Problem, prepare
 from mast3r_sfm_dpp.sfm.align.refine import Refined, refine, sparse_from_tracks
 from mast3r_sfm_dpp.sfm.align.source import StoredArtefacts, Subset
@@ -61,13 +61,12 @@ def _coarse(prob: Problem, cfg: AlignConfig, progress: bool = True) -> dict:
         scale = cfg.coarse_scale * cfg.coarse_anneal ** max(0.0, 1.0 - it / half)
         return losses.coarse_loss(model(), m, cfg.coarse_loss, scale, cfg.pixel_sigma, cfg.depth_sigma)
 
-    t0 = time.perf_counter()
-    res = minimize(params, loss_fn, cfg.lr1, cfg.niter1, model.freeze_gauge, desc="coarse", progress=progress)
-    dt = time.perf_counter() - t0
+    with stage_timer("coarse") as timing:
+        res = minimize(params, loss_fn, cfg.lr1, cfg.niter1, model.freeze_gauge, desc="coarse", progress=progress)
+    dt = timing.wall_s
     hist = res.losses
-    log.info("coarse stage: %d iterations in %.1f s (%.3g s/iter, %d matches), loss %.4g -> %.4g; %s", len(hist),
-             dt, dt / max(len(hist), 1), len(m), hist[0] if hist else float("nan"),
-             hist[-1] if hist else float("nan"), peak_memory(cfg.device))
+    log.info("coarse stage: %d iterations (%.3g s/iter, %d matches), loss %.4g -> %.4g", len(hist),
+             dt / max(len(hist), 1), len(m), hist[0] if hist else float("nan"), hist[-1] if hist else float("nan"))
     return {"coarse_iters": len(hist), "coarse_seconds": dt, "coarse_s_per_iter": dt / max(len(hist), 1),
             "coarse_loss_first": hist[0] if hist else None, "coarse_loss_last": hist[-1] if hist else None}
 
@@ -103,18 +102,17 @@ def _fine(prob: Problem, cfg: AlignConfig, level: str, progress: bool = True) ->
     with torch.no_grad():
         start = float(objective())
     lr = _fine_learning_rates(model, params, cfg)
-    t0 = time.perf_counter()
-    res = minimize(params, lambda it: objective(), lr, cfg.niter2, model.freeze_gauge, desc=level,
-                   keep_best=True, progress=progress)
-    dt = time.perf_counter() - t0
+    with stage_timer(level) as timing:
+        res = minimize(params, lambda it: objective(), lr, cfg.niter2, model.freeze_gauge, desc=level,
+                       keep_best=True, progress=progress)
+    dt = timing.wall_s
     with torch.no_grad():
         end = float(objective())
     improved = end < start
     if not improved:
         log.info("%s stage did not lower its objective (%.4g -> %.4g): keeping the coarse result", level, start, end)
-    log.info("%s stage: %d iterations in %.1f s (%.3g s/iter, %d matches), objective %.4g -> %.4g (best at "
-             "iteration %s); %s", level, len(res), dt, dt / max(len(res), 1), len(m), start, end, res.best_iter,
-             peak_memory(cfg.device))
+    log.info("%s stage: %d iterations (%.3g s/iter, %d matches), objective %.4g -> %.4g (best at iteration %s)",
+             level, len(res), dt / max(len(res), 1), len(m), start, end, res.best_iter)
     return {"fine_iters": len(res), "fine_seconds": dt, "fine_s_per_iter": dt / max(len(res), 1),
             "fine_objective_start": start, "fine_objective_end": end, "fine_kept": improved,
             "fine_best_iter": res.best_iter, "fine_inliers": int(inliers.sum()), "fine_matches": len(inliers)}
@@ -152,14 +150,14 @@ def _outputs(prob: Problem, stats: dict, refined: Refined | None = None) -> Alig
 
 def _bundle(prob: Problem, cfg: AlignConfig) -> tuple[Refined | None, dict]:
     """The bundle-adjustment fine stage; ``None`` (coarse result kept) if it produced no finite cameras."""
-    refined, stats = refine(prob, cfg)
+    with stage_timer("bundle adjustment"):
+        refined, stats = refine(prob, cfg)
     ok = all(np.isfinite(a).all() for a in (refined.rotation, refined.center, refined.focal, refined.depth_scale))
     if not ok:
         log.warning("bundle adjustment produced non-finite cameras: keeping the coarse result")
-    log.info("bundle adjustment: %d iterations in %.1f s, %d tracks (%d observations), median reprojection error "
-             "%.3g px; %s", stats["fine_iters"], stats["fine_seconds"], stats["tracks_final"],
-             stats["observations_final"], stats["reprojection_error_px_median"] or float("nan"),
-             peak_memory(cfg.device))
+    log.info("bundle adjustment: %d iterations, %d tracks (%d observations), median reprojection error %.3g px",
+             stats["fine_iters"], stats["tracks_final"], stats["observations_final"],
+             stats["reprojection_error_px_median"] or float("nan"))
     return (refined if ok else None), dict(stats, fine_kept=ok)
 
 
@@ -181,9 +179,10 @@ def align_component_levels(artefacts: Sequence[PairArtefact], images: Mapping[st
     artefacts = artefacts if isinstance(artefacts, Sequence) else list(artefacts)
     _check_device(cfg)
     with torch_threads(cfg.num_threads):
-        prob = prepare(artefacts, images, cfg)
-        log.info("setup: %d images, %d pairs, %d matches in %.1f s (%s init); %s", len(prob.names), len(prob.pairs),
-                 len(prob.matches), prob.setup_seconds, prob.stats.get("init"), peak_memory(cfg.device))
+        with stage_timer("align setup"):
+            prob = prepare(artefacts, images, cfg)
+        log.info("setup: %d images, %d pairs, %d matches (%s init)", len(prob.names), len(prob.pairs),
+                 len(prob.matches), prob.stats.get("init"))
         base = {"images": len(prob.names), "pairs": len(prob.pairs), "matches": len(prob.matches),
                 "unit": prob.unit, "setup_seconds": prob.setup_seconds, **prob.stats}
         base.update(_coarse(prob, cfg, progress))
@@ -244,23 +243,33 @@ def align_scene(source: ArtefactStore | Sequence[PairArtefact], graph: FilteredG
     store = cache if isinstance(cache, AlignCache) or cache is None else AlignCache(cache)
     components, unregistered = [], dict(graph.isolated)
     for k, comp in enumerate(graph.components):
-        arts = Subset(artefacts, graph.component_edges(k))
-        key = None
-        try:
-            if store is not None:
-                key = component_key(arts, images, cfg)
-                cached = store.load(key, images)
-                if cached is not None:
-                    log.info("component %d: %d images, alignment read from the cache", k, len(comp))
-                    components.append(cached)
-                    continue
-            log.info("aligning component %d: %d images", k, len(comp))
-            result = align_component(arts, images, cfg, progress)
-        except ValueError as exc:  # unusable network output for this component: report it, align the others
-            log.warning("component %d (%d images) not aligned: %s", k, len(comp), exc)
-            unregistered.update({name: f"alignment of its component failed: {exc}" for name in comp})
-            continue
-        if store is not None:
-            store.save(key, result)
-        components.append(result)
+        with stage_timer(f"align component {k}"):
+            result = _align_cached(k, comp, Subset(artefacts, graph.component_edges(k)), images, cfg, store, progress,
+                                   unregistered)
+        if result is not None:
+            components.append(result)
     return Reconstruction(components=components, unregistered=unregistered)
+
+
+def _align_cached(k: int, comp: list[str], arts: Sequence[PairArtefact], images: Mapping[str, ImageMeta] | None,
+                  cfg: AlignConfig, store: AlignCache | None, progress: bool,
+                  unregistered: dict[str, str]) -> AlignedComponent | None:
+    """Component ``k`` read from ``store`` or aligned (and stored); None, with its images added to
+    ``unregistered``, when its network output is unusable."""
+    key = None
+    try:
+        if store is not None:
+            key = component_key(arts, images, cfg)
+            cached = store.load(key, images)
+            if cached is not None:
+                log.info("component %d: %d images, alignment read from the cache", k, len(comp))
+                return cached
+        log.info("aligning component %d: %d images", k, len(comp))
+        result = align_component(arts, images, cfg, progress)
+    except ValueError as exc:  # unusable network output for this component: report it, align the others
+        log.warning("component %d (%d images) not aligned: %s", k, len(comp), exc)
+        unregistered.update({name: f"alignment of its component failed: {exc}" for name in comp})
+        return None
+    if store is not None:
+        store.save(key, result)
+    return result

@@ -1,17 +1,15 @@
-"""Adam with a cosine schedule, the optimiser of both stages (docs/method.md §4.7), with progress and
-peak-memory reporting."""
+"""Adam with a cosine schedule, the optimiser of both stages (docs/method.md §4.7), with a progress bar."""
 from __future__ import annotations
 
 import contextlib
 import logging
 import math
-import resource
-import sys
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 
 import torch
-from tqdm.auto import tqdm
+
+from mast3r_sfm_dpp.core.progress import progress_bar
 
 log = logging.getLogger(__name__)
 
@@ -36,21 +34,6 @@ def torch_threads(n: int | None) -> Iterator[None]:
 def cosine_lr(base: float, it: int, niter: int) -> float:
     """``base (1 + cos(pi it / niter)) / 2``: from ``base`` down to 0."""
     return base * (1.0 + math.cos(math.pi * it / niter)) / 2.0
-
-
-def peak_rss_mb() -> float:
-    """Peak resident memory of this process so far (MiB)."""
-    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    return peak / 2**20 if sys.platform == "darwin" else peak / 1024.0  # bytes on macOS, KiB on Linux
-
-
-def peak_memory(device: torch.device | str) -> str:
-    """``'peak RSS 812 MiB'`` (plus ``', CUDA peak 95 MiB'`` on a CUDA device)."""
-    text = f"peak RSS {peak_rss_mb():.0f} MiB"
-    device = torch.device(device)
-    if device.type == "cuda" and torch.cuda.is_available():
-        text += f", CUDA peak {torch.cuda.max_memory_allocated(device) / 2**20:.0f} MiB"
-    return text
 
 
 @dataclass
@@ -90,7 +73,7 @@ def minimize(params: list[torch.nn.Parameter], loss_fn: Callable[[int], torch.Te
             result.best, result.best_iter = value, it
             best_state = [p.detach().clone() for p in params]
 
-    bar = tqdm(range(niter), desc=desc, leave=False, mininterval=1.0, disable=not progress)
+    bar = progress_bar(range(niter), enabled=progress, desc=desc, leave=False, mininterval=1.0)
     for it in bar:
         for group, base in zip(opt.param_groups, lrs):
             group["lr"] = cosine_lr(base, it, niter)

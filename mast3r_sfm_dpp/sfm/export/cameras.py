@@ -13,13 +13,12 @@ Conventions are those of :mod:`mast3r_sfm_dpp.core.types` (OpenCV frame, cam-to-
 """
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
 
 from mast3r_sfm_dpp.core.errors import UserError
-from mast3r_sfm_dpp.core.files import atomic_write_bytes
+from mast3r_sfm_dpp.core.jsonsafe import read_json, write_json
 from mast3r_sfm_dpp.core.types import RegisteredImage
 
 FORMAT = "mast3r_sfm_dpp/cameras"
@@ -53,20 +52,13 @@ def cameras_dict(images: list[RegisteredImage]) -> dict:
 def write_cameras(path: Path, images: list[RegisteredImage]) -> Path:
     """Write ``cameras.json`` atomically."""
     path = Path(path)
-    data = json.dumps(cameras_dict(images), indent=1).encode()
-    atomic_write_bytes(path, lambda f: f.write(data))
-    return path
+    return write_json(path, cameras_dict(images))
 
 
 def read_cameras(path: Path) -> list[RegisteredImage]:
     """Read ``cameras.json`` back as registered images (poses and intrinsics, no depth)."""
     path = Path(path)
-    try:
-        content = json.loads(path.read_text())
-    except OSError as exc:
-        raise UserError(f"{path}: cannot read cameras file ({exc.strerror or exc})") from None
-    except ValueError as exc:
-        raise UserError(f"{path}: not valid JSON ({exc})") from None
+    content = read_json(path, "cameras file")
     if not isinstance(content, dict) or content.get("format") != FORMAT:
         raise UserError(f"{path}: not a cameras file (format is not '{FORMAT}')")
     if content.get("version") != VERSION:

@@ -21,7 +21,6 @@ camera's down axis) with centres and viewing directions, and the histogram of pa
 """
 from __future__ import annotations
 
-import json
 import logging
 import math
 from pathlib import Path
@@ -29,7 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from mast3r_sfm_dpp.core.files import atomic_write_bytes
-from mast3r_sfm_dpp.core.jsonsafe import json_safe
+from mast3r_sfm_dpp.core.jsonsafe import json_safe, write_json
 from mast3r_sfm_dpp.core.types import Reconstruction
 from mast3r_sfm_dpp.sfm.filter import EdgeRecord, SceneGraphRecord
 from mast3r_sfm_dpp.sfm.layout import COMPONENTS, OutputLayout
@@ -172,8 +171,7 @@ def write_report(out: Path, recon: Reconstruction, record: SceneGraphRecord | No
     report["warnings"] = list(report.get("warnings", [])) + empty_output_warnings(recon, dense_counts)
     for line in report["warnings"]:
         log.warning("%s", line)
-    text = json.dumps(report, indent=1, allow_nan=False).encode()
-    atomic_write_bytes(layout.report_json, lambda f: f.write(text))
+    write_json(layout.report_json, report)
     figure = report_figure(recon, report)
     atomic_write_bytes(layout.report_png, lambda f: figure.savefig(f, format="png", dpi=100))
     return report

@@ -31,7 +31,7 @@ from PIL import Image as PILImage
 from PIL import ImageOps
 
 from mast3r_sfm_dpp.core.errors import UserError
-from mast3r_sfm_dpp.core.files import atomic_write_bytes
+from mast3r_sfm_dpp.core.jsonsafe import write_json
 from mast3r_sfm_dpp.core.types import AlignedComponent
 from mast3r_sfm_dpp.sfm.export.colmap_model import ColmapModel, write_model
 from mast3r_sfm_dpp.sfm.export.ply import PointCloud, write_ply
@@ -105,8 +105,7 @@ def write_splat(component: AlignedComponent, model: ColmapModel, folder: Path, s
     if bad:
         raise ValueError(f"splat export needs pinhole cameras, got {bad}")
     write_model(model, scratch / SPARSE, binary=True)
-    text = json.dumps(transforms_dict(model), indent=1).encode()
-    atomic_write_bytes(scratch / TRANSFORMS, lambda f: f.write(text))
+    write_json(scratch / TRANSFORMS, transforms_dict(model))
     write_ply(scratch / POINTS, nerfstudio_points(model), comment="sparse points in the frame of transforms.json")
     _remove(folder)
     os.replace(scratch, folder)

@@ -1,7 +1,6 @@
 """What the viewer page shows, loaded from a run output folder or a COLMAP model (:class:`ViewerScene`)."""
 from __future__ import annotations
 
-import json
 import logging
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -10,6 +9,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from mast3r_sfm_dpp.core.errors import UserError
+from mast3r_sfm_dpp.core.jsonsafe import read_json
 from mast3r_sfm_dpp.core.types import (
     RegisteredImage,
 )
@@ -92,15 +92,9 @@ def load_output_folder(out: Path) -> ViewerScene:
         ply = next((p for p in (comp.points_ply, comp.sparse_ply) if p.is_file()), None)
         points = read_ply(ply) if ply else PointCloud(np.zeros((0, 3)), np.zeros((0, 3)))
         components.append(ViewerComponent(f"component {comp.root.name}", images, points))
-    report = _read_json(layout.report_json) if layout.report_json.is_file() else {}
-    record = None
-    if layout.scene_graph_json.is_file():
-        try:
-            record = SceneGraphRecord.read_json(layout.scene_graph_json)
-        except (ValueError, KeyError, TypeError) as exc:
-            raise UserError(f"{layout.scene_graph_json}: not a scene graph record "
-                            f"({type(exc).__name__}: {exc})") from None
-    geo = _read_json(layout.geo_eval) if layout.geo_eval.is_file() else None
+    report = read_json(layout.report_json) if layout.report_json.is_file() else {}
+    record = SceneGraphRecord.read_json(layout.scene_graph_json) if layout.scene_graph_json.is_file() else None
+    geo = read_json(layout.geo_eval) if layout.geo_eval.is_file() else None
     unregistered = report.get("unregistered", record.isolated if record else {})
     return ViewerScene(title=Path(out).resolve().name, components=components, record=record,
                        unregistered=dict(unregistered), geo=geo)
@@ -151,10 +145,3 @@ def approximate_pinhole(camera: colmap_model.Camera) -> np.ndarray:
         fx = fy = camera.width / 2
         cx, cy = camera.width / 2, camera.height / 2
     return np.array([[fx, 0, cx - 0.5], [0, fy, cy - 0.5], [0, 0, 1.0]])
-
-
-def _read_json(path: Path) -> dict:
-    try:
-        return json.loads(Path(path).read_text())
-    except (OSError, ValueError) as exc:
-        raise UserError(f"{path}: unreadable JSON ({exc})") from None

@@ -17,8 +17,8 @@ import shutil
 from dataclasses import replace
 from pathlib import Path
 
-from tqdm import tqdm
-
+from mast3r_sfm_dpp.core.progress import progress_bar
+from mast3r_sfm_dpp.core.timing import stage_timer
 from mast3r_sfm_dpp.core.types import AlignedComponent, Reconstruction
 from mast3r_sfm_dpp.sfm.export.cameras import write_cameras
 from mast3r_sfm_dpp.sfm.export.colmap_model import component_to_model, write_model
@@ -119,7 +119,8 @@ def export_reconstruction(recon: Reconstruction, out: Path, scene_graph_record: 
                           glb: bool = False, viewer: bool = True, dense_stride: int = 1,
                           timings: dict[str, float] | None = None, clean_depth: bool = True,
                           tsdf_voxel: float | None = None, depth_maps: bool = True,
-                          splat: SplatSource | None = None, report_extra: dict | None = None) -> dict:
+                          splat: SplatSource | None = None, report_extra: dict | None = None,
+                          progress: bool = True) -> dict:
     """Write all outputs of ``recon`` into ``out`` (see the module docstring); returns the report.
 
     ``conf_threshold``: dense points are kept iff confidence > it (default 1.5, the MASt3R demo's);
@@ -130,27 +131,29 @@ def export_reconstruction(recon: Reconstruction, out: Path, scene_graph_record: 
     ``mesh.ply`` / ``mesh.glb`` fused at this voxel size (world units of each component);
     ``depth_maps``: also ``depth/NAME.npz`` and ``.png`` per image; ``splat``: where the photos are, to
     write ``splat/`` per component (:mod:`~mast3r_sfm_dpp.sfm.export.splat`); ``report_extra``: more keys for
-    ``report.json``.
+    ``report.json``; ``progress``: a progress bar over the components.
     """
     layout = OutputLayout(out)
-    layout.root.mkdir(parents=True, exist_ok=True)
-    if scene_graph_record is not None:
-        write_scene_graph(scene_graph_record, layout.root)
-    else:
-        write_pairs_file(layout.pairs, [edge for comp in recon.components for edge in comp.edges])
-    _remove_stale_components(layout, len(recon.components))
-    dense_counts = []
-    for k, comp in enumerate(tqdm(recon.components, desc="export", unit="component", leave=False)):
-        dense_counts.append(export_component(comp, layout.component(k), k, conf_threshold, sparse_only, glb,
-                                             dense_stride, clean_depth, tsdf_voxel, depth_maps, splat))
-    report = write_report(layout.root, recon, scene_graph_record, dense_counts, timings, report_extra)
-    if viewer and importlib.util.find_spec("plotly") is None:
-        log.warning("viewer.html not written: plotly is missing (pip install 'mast3r_sfm_dpp[viz]')")
-        viewer = False
-    if viewer:
-        write_viewer(layout.root, lock=False)  # the caller holds the folder
-    elif layout.viewer.is_file():
-        layout.viewer.unlink()
-        log.info("removed %s (left by an earlier export)", layout.viewer)
+    with stage_timer("export"):
+        layout.root.mkdir(parents=True, exist_ok=True)
+        if scene_graph_record is not None:
+            write_scene_graph(scene_graph_record, layout.root)
+        else:
+            write_pairs_file(layout.pairs, [edge for comp in recon.components for edge in comp.edges])
+        _remove_stale_components(layout, len(recon.components))
+        dense_counts = [export_component(comp, layout.component(k), k, conf_threshold, sparse_only, glb, dense_stride,
+                                         clean_depth, tsdf_voxel, depth_maps, splat)
+                        for k, comp in enumerate(progress_bar(recon.components, enabled=progress, desc="export",
+                                                              unit="component", leave=False))]
+    with stage_timer("report"):
+        report = write_report(layout.root, recon, scene_graph_record, dense_counts, timings, report_extra)
+        if viewer and importlib.util.find_spec("plotly") is None:
+            log.warning("viewer.html not written: plotly is missing (pip install 'mast3r_sfm_dpp[viz]')")
+            viewer = False
+        if viewer:
+            write_viewer(layout.root, lock=False)  # the caller holds the folder
+        elif layout.viewer.is_file():
+            layout.viewer.unlink()
+            log.info("removed %s (left by an earlier export)", layout.viewer)
     log.info("exported %d component(s) to %s", len(recon.components), layout.root)
     return report

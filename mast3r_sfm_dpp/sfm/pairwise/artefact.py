@@ -39,7 +39,6 @@ integer coordinates.
 from __future__ import annotations
 
 import hashlib
-import json
 import logging
 import os
 from dataclasses import dataclass, field, replace
@@ -50,7 +49,7 @@ import numpy as np
 
 from backbone.preprocess import MAX_SIZE
 from mast3r_sfm_dpp.core.files import atomic_write_bytes
-from mast3r_sfm_dpp.core.npz import HEADER_SLACK, NpzError, read_npz
+from mast3r_sfm_dpp.core.npz import HEADER_SLACK, NpzError, meta_array, read_meta_array, read_npz
 
 log = logging.getLogger(__name__)
 
@@ -130,7 +129,7 @@ class PairArtefact:
             "has_geometry": self.has_geometry, "partner_stride": int(self.partner_stride),
             "producer": self.producer,
         }
-        arrays = {"meta": np.array(json.dumps(meta)), "probs": np.asarray(self.probs, dtype=np.float32).reshape(4)}
+        arrays = {"meta": meta_array(meta), "probs": np.asarray(self.probs, dtype=np.float32).reshape(4)}
         if self.geometry is not None:
             missing = set(GEOMETRY_KEYS) - set(self.geometry)
             if missing:
@@ -167,14 +166,10 @@ _META_FIELDS: dict[str, tuple[type, ...]] = {
 
 def read_meta(value: Any, source: str) -> dict[str, Any]:
     """The ``meta`` record of an artefact, with every key :meth:`PairArtefact.from_arrays` uses checked."""
-    if not isinstance(value, np.ndarray) or value.shape != () or value.dtype.kind != "U":
-        raise ArtefactError(f"{source}: no readable 'meta' record (expected a 0-d string array)")
     try:
-        meta = json.loads(str(value))
-    except ValueError as exc:
-        raise ArtefactError(f"{source}: 'meta' is not JSON ({exc})") from None
-    if not isinstance(meta, dict):
-        raise ArtefactError(f"{source}: 'meta' is not a JSON object")
+        meta = read_meta_array(value)
+    except NpzError as exc:
+        raise ArtefactError(f"{source}: {exc}") from None
     if meta.get("format_version") != FORMAT_VERSION:
         raise ArtefactError(f"{source}: format version {meta.get('format_version')!r} (expected {FORMAT_VERSION})")
     for key, types in _META_FIELDS.items():

@@ -17,7 +17,6 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
-from tqdm.auto import tqdm
 
 from backbone.inference import PairInference
 from backbone.preprocess import PreprocessConfig, PreprocessedImage
@@ -25,6 +24,8 @@ from backbone.weights import resolve_weights
 from mast3r_sfm_dpp.core.checks import check_timeout_s
 from mast3r_sfm_dpp.core.errors import UserError
 from mast3r_sfm_dpp.core.outputs import check_output_folder
+from mast3r_sfm_dpp.core.progress import progress_bar
+from mast3r_sfm_dpp.core.timing import stage_timer
 from mast3r_sfm_dpp.distributed import (
     DEFAULT_TIMEOUT_S,
     Session,
@@ -154,10 +155,12 @@ class PreparedImages(Sequence):
 
 
 def collect_images(folder: str | os.PathLike, on_error: str = "skip", session: Session | None = None,
-                   preprocess: PreprocessConfig | None = None) -> tuple[list[ImageFile], dict[str, str]]:
+                   preprocess: PreprocessConfig | None = None, progress: bool = True
+                   ) -> tuple[list[ImageFile], dict[str, str]]:
     """Valid images of a folder and the files skipped (with reasons); validation split across ranks.
 
-    ``preprocess``: images it cannot prepare (too elongated, too large) are skipped like unreadable ones.
+    ``preprocess``: images it cannot prepare (too elongated, too large) are skipped like unreadable ones;
+    ``progress``: a progress bar (on rank 0).
 
     Raises:
         UserError: see :func:`~mast3r_sfm_dpp.sfm.images.validate_images`.
@@ -169,7 +172,8 @@ def collect_images(folder: str | os.PathLike, on_error: str = "skip", session: S
 
     def check(indices: list[int]) -> list[ImageFile | str]:
         files = [scan.images[k] for k in indices]
-        good, bad = validate_images(files, on_error=on_error, min_images=0, preprocess=preprocess)
+        good, bad = validate_images(files, on_error=on_error, min_images=0, preprocess=preprocess,
+                                    progress=progress and session.is_main)
         by_name = {f.name: f for f in good}
         return [by_name.get(f.name) or bad[f.name] for f in files]
 
@@ -195,36 +199,40 @@ def run_pairwise_job(job: PairwiseJob) -> PairwiseOutput | None:
 
 def _run(job: PairwiseJob, session: Session) -> PairwiseOutput | None:
     check_output_folder(OutputLayout(Path(job.out)).artefacts, [job.images])  # before any work
-    files, skipped = collect_images(job.images, job.on_bad_image, session, job.preprocess)
+    progress = job.progress and session.is_main
+    with stage_timer("images"):
+        files, skipped = collect_images(job.images, job.on_bad_image, session, job.preprocess, progress)
     if job.pairs_file is None:
         parse_graph(job.graph or default_graph(len(files)))  # a bad string fails before the network loads
     else:
         read_pairs_file(job.pairs_file, [f.name for f in files])  # so does a pairs file naming an unknown image
-    model, wid = _load_network(job.weights, session)
+    with stage_timer("network"):
+        model, wid = _load_network(job.weights, session)
     config = replace(job.pairwise, device=str(session.device))
-    progress = job.progress and session.is_main
     runner = PairInference(model, device=session.device, batch_size=config.batch_size,
                            autocast_dtype=autocast_dtype(config.autocast), progress=False)
     prepared = PreparedImages(files, job.preprocess)
-    pairs, graph = build_pairs(files, job, runner, prepared, session, progress)
-    runner = stage_runner(model, config, prepared.__getitem__, pairs, exact=runner)  # fast CPU mode: probed here
-    store = ArtefactStore(OutputLayout(Path(job.out)).artefacts)
-    rank_stats: list[PairwiseStats] = []
-    if session.info.is_distributed:
-        mine = _my_share(pairs, files, store, config.producer_id(wid, job.preprocess), session)
-        runner.forget(set(runner.encodings) - images_of(pairs, mine))
-        _, stats = run_pairwise(files, [pairs[k] for k in mine], model, wid, store, config, job.preprocess,
-                                progress=progress, inference=runner, prepared=prepared)
-        log.info("rank %d/%d: %d pairs, %d loaded, %d computed (%d with geometry)", session.info.rank,
-                 session.info.world_size, len(mine), stats.loaded, stats.computed, stats.with_geometry)
-        rank_stats = session.all_gather(stats)  # waits for every rank's share
-        if not session.is_main:
-            return None
-    artefacts, final = run_pairwise(files, pairs, model, wid, store, config, job.preprocess, progress=progress,
-                                    inference=runner, prepared=prepared)
-    # the merge pass reloads what the ranks wrote: only what it had to compute adds to their counts
-    stats = _merge_stats(rank_stats + [replace(final, loaded=0)]) if rank_stats else final
-    return PairwiseOutput(files, list(prepared), pairs, artefacts, skipped, stats, wid, graph, rank_stats)
+    with stage_timer("scene graph"):
+        pairs, graph = build_pairs(files, job, runner, prepared, session, progress)
+    with stage_timer("pair artefacts"):
+        runner = stage_runner(model, config, prepared.__getitem__, pairs, exact=runner)  # fast CPU mode: probed here
+        store = ArtefactStore(OutputLayout(Path(job.out)).artefacts)
+        rank_stats: list[PairwiseStats] = []
+        if session.info.is_distributed:
+            mine = _my_share(pairs, files, store, config.producer_id(wid, job.preprocess), session)
+            runner.forget(set(runner.encodings) - images_of(pairs, mine))
+            _, stats = run_pairwise(files, [pairs[k] for k in mine], model, wid, store, config, job.preprocess,
+                                    progress=progress, inference=runner, prepared=prepared)
+            log.info("rank %d/%d: %d pairs, %d loaded, %d computed (%d with geometry)", session.info.rank,
+                     session.info.world_size, len(mine), stats.loaded, stats.computed, stats.with_geometry)
+            rank_stats = session.all_gather(stats)  # waits for every rank's share
+            if not session.is_main:
+                return None
+        artefacts, final = run_pairwise(files, pairs, model, wid, store, config, job.preprocess, progress=progress,
+                                        inference=runner, prepared=prepared)
+        # the merge pass reloads what the ranks wrote: only what it had to compute adds to their counts
+        stats = _merge_stats(rank_stats + [replace(final, loaded=0)]) if rank_stats else final
+        return PairwiseOutput(files, list(prepared), pairs, artefacts, skipped, stats, wid, graph, rank_stats)
 
 
 def build_pairs(files: Sequence[ImageFile], job: PairwiseJob, runner: PairInference, prepared: Sequence,
@@ -270,7 +278,7 @@ def _descriptors(runner: PairInference, prepared: Sequence, indices: list[int], 
     for the pairs while they fit in ``budget_mb`` (MiB; ``None``: all), the later ones are forgotten."""
     out, kept = [], 0
     budget = None if budget_mb is None else budget_mb * 2**20
-    with tqdm(total=len(indices), desc="encode for retrieval", unit="img", disable=not progress) as bar:
+    with progress_bar(total=len(indices), enabled=progress, desc="encode for retrieval", unit="img") as bar:
         for start in range(0, len(indices), runner.batch_size):
             chunk = indices[start:start + runner.batch_size]
             runner.encode_images({i: prepared[i] for i in chunk})

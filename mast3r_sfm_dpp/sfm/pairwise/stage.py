@@ -18,7 +18,6 @@ from typing import Literal, get_args
 
 import numpy as np
 import torch
-from tqdm.auto import tqdm
 
 from backbone.inference import PairInference, PairResult
 from backbone.model import MASt3R
@@ -34,6 +33,7 @@ from mast3r_sfm_dpp.core.checks import check_batch_size, check_finite, check_int
 from mast3r_sfm_dpp.core.config import check_field_types
 from mast3r_sfm_dpp.core.errors import UserError
 from mast3r_sfm_dpp.core.files import file_sha256
+from mast3r_sfm_dpp.core.progress import progress_bar
 from mast3r_sfm_dpp.distributed import resolve_device
 from mast3r_sfm_dpp.sfm.images import ImageFile
 
@@ -179,7 +179,7 @@ def run_pairwise(images: Sequence[ImageFile], pairs: Sequence[tuple[int, int]], 
         log.info("pairwise: %d pair(s) to compute at %dx%d; a time estimate follows the first pair", len(todo),
                  shape[1], shape[0])
         to_encode = len({v for k in todo for v in pairs[k]} - set(runner.encodings))
-        with tqdm(total=len(todo), desc="pairs", unit="pair", disable=not progress) as bar:
+        with progress_bar(total=len(todo), enabled=progress, desc="pairs", unit="pair") as bar:
             for batch in batches:
                 started, encoded = time.perf_counter(), cache.encoded
                 cache.ensure(batch)

@@ -27,9 +27,10 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from tqdm import tqdm
 
 from mast3r_sfm_dpp.core.errors import UserError
+from mast3r_sfm_dpp.core.progress import progress_bar
+from mast3r_sfm_dpp.core.unpickle import load_allowed
 
 log = logging.getLogger(__name__)
 
@@ -127,25 +128,12 @@ def _require_asmk():
     return asmk
 
 
-class _ArrayUnpickler(pickle.Unpickler):
-    """Unpickles plain containers and NumPy arrays only; any other global is refused by name."""
-
-    ALLOWED = {("numpy", "ndarray"), ("numpy", "dtype"), ("numpy.core.multiarray", "_reconstruct"),
-               ("numpy._core.multiarray", "_reconstruct"), ("numpy.core.multiarray", "scalar"),
-               ("numpy._core.multiarray", "scalar")}
-
-    def find_class(self, module: str, name: str):
-        if (module, name) not in self.ALLOWED:
-            raise pickle.UnpicklingError(f"refused global {module}.{name}")
-        return super().find_class(module, name)
-
-
 def load_codebook(path: str | os.PathLike) -> np.ndarray:
     """(K, C) float32 centroids from a ``*_retrieval_codebook.pkl`` (NumPy-only pickle, checked)."""
     try:
         with open(path, "rb") as f:
-            obj = _ArrayUnpickler(f).load()
-    except (OSError, pickle.UnpicklingError, EOFError) as exc:
+            obj = load_allowed(f)
+    except (OSError, pickle.UnpicklingError, EOFError, ValueError) as exc:
         raise UserError(f"{path}: cannot load the retrieval codebook ({exc})") from None
     if isinstance(obj, dict):
         arrays = [v for v in obj.values() if isinstance(v, np.ndarray) and v.ndim == 2]
@@ -230,10 +218,11 @@ class AsmkRetriever:
             x = self.postwhiten(x)
         return x.astype(np.float32)
 
-    def similarity_matrix(self, tokens: list[np.ndarray | torch.Tensor]) -> np.ndarray:
+    def similarity_matrix(self, tokens: list[np.ndarray | torch.Tensor], progress: bool = True) -> np.ndarray:
         """(n, n) ASMK scores: row = query image, column = database image (not symmetric)."""
         asmk = _require_asmk()
-        descs = [self.local_descriptors(t) for t in tqdm(tokens, desc="retrieval descriptors", unit="img")]
+        descs = [self.local_descriptors(t) for t in progress_bar(tokens, enabled=progress, desc="retrieval descriptors",
+                                                                      unit="img")]
         vecs = np.concatenate(descs)
         imids = np.concatenate([np.full(len(d), i) for i, d in enumerate(descs)])
         if vecs.shape[1] != self.codebook.shape[1]:
@@ -248,7 +237,7 @@ class AsmkRetriever:
         n = len(descs)
         sim = np.zeros((n, n))
         ma = min(self.params.multiple_assignment_query, size)
-        for i, d in enumerate(tqdm(descs, desc="retrieval queries", unit="img")):
+        for i, d in enumerate(progress_bar(descs, enabled=progress, desc="retrieval queries", unit="img")):
             _, words = cdb.quantize(d, multiple_assignment=ma)
             ranks, scores = ivf.search(*kernel.aggregate_image(d, words), topk=n,
                                        similarity_func=lambda q, v, ids: kernel.similarity(
