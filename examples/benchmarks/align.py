@@ -15,11 +15,11 @@ also extrapolated to the default iterations).
 from __future__ import annotations
 
 import argparse
-import resource
 import time
 
 import numpy as np
 
+from mast3r_sfm_dpp.core.timing import peak_rss_mb
 from mast3r_sfm_dpp.sfm.align.component import align_component
 from mast3r_sfm_dpp.sfm.align.config import AlignConfig
 from mast3r_sfm_dpp.synthetic import SyntheticConfig, make_scene
@@ -30,17 +30,13 @@ OFFICIAL_MATCHES = 33e3
 """Unique matches of that official run."""
 
 
-def _rss_mb() -> float:
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
-
-
 def run(n: int, iters: int | None, threads: int | None, device: str, graph: str = "swin-3-noncyclic") -> dict:
     scene = make_scene(SyntheticConfig(n_images=n, span_deg=360.0 if n > 12 else 120.0, graph=graph,
                                        preset="mild", dtype="float16"))
     cfg = AlignConfig(level="refine", num_threads=threads, device=device)
     if iters is not None:
         cfg.niter1 = cfg.niter2 = iters
-    before = _rss_mb()
+    before = peak_rss_mb()
     t0 = time.perf_counter()
     comp = align_component(scene.artefacts, scene.images, cfg)
     total = time.perf_counter() - t0
@@ -52,7 +48,7 @@ def run(n: int, iters: int | None, threads: int | None, device: str, graph: str 
     return {"graph": graph, "images": n, "pairs": st["pairs"], "matches": st["matches"],
             "setup_s": st["setup_seconds"],
             "coarse_s_it": st["coarse_s_per_iter"], "fine_s_it": st["fine_s_per_iter"], "total_s": total,
-            "total_default_s": full, "rss_growth_mb": _rss_mb() - before, "ate_rel": m["ate_rel"],
+            "total_default_s": full, "rss_growth_mb": peak_rss_mb() - before, "ate_rel": m["ate_rel"],
             "rre_med": m["rre_med"]}
 
 

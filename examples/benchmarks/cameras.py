@@ -15,7 +15,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import resource
 import subprocess
 import sys
 import tempfile
@@ -51,6 +50,7 @@ def one(name: str, method: str, width: int) -> dict:
     """Run ``method`` on scene ``name`` in this process; the row as a dict."""
     import torch
 
+    from mast3r_sfm_dpp.core.timing import peak_rss_mb
     from mast3r_sfm_dpp.sfm.align.component import align_scene
     from mast3r_sfm_dpp.sfm.align.config import AlignConfig
     from mast3r_sfm_dpp.sfm.filter import filter_graph
@@ -72,7 +72,7 @@ def one(name: str, method: str, width: int) -> dict:
     comps = sorted(recon.components, key=lambda c: -len(c.images))
     row = {"scene": name, "method": method, "images": len(scene.names), "components": len(comps),
            "registered": sum(len(c.images) for c in comps), "wall_s": wall, "cpu_s": cpu,
-           "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
+           "peak_rss_mb": peak_rss_mb()}
     if comps:
         m = scene.evaluate(comps[0])
         row.update(ate_rel=m["ate_rel"], rre_med=m["rre_med"], rre_max=m["rre_max"],

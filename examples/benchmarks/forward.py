@@ -13,9 +13,7 @@ part in k ordered pairs, and the peak RSS. Yardsticks: ``shared/docs/performance
 from __future__ import annotations
 
 import argparse
-import resource
 import statistics
-import sys
 import time
 from collections.abc import Callable
 
@@ -24,6 +22,7 @@ from measure import gflop_of, matmul_peak  # same folder
 
 from backbone.config import DGPP_VITL_512, ModelConfig
 from backbone.model import MASt3R
+from mast3r_sfm_dpp.core.timing import peak_rss_mb
 
 AUTHORS_SECONDS = {"encode": 4.8 / 2, "decode": 5.0 / 2, "head_3d": 4.0 / 4, "dg_head": 3.1 / 4}
 """The authors' implementation, same machine class (performance.md), per unit."""
@@ -53,11 +52,6 @@ def measure(fn: Callable[[], object], repeats: int) -> tuple[float, float]:
         fn()
         times.append(time.perf_counter() - start)
     return statistics.median(times), gflop
-
-
-def peak_rss_gb() -> float:
-    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    return rss / 1e9 if sys.platform == "darwin" else rss / 1e6
 
 
 def main() -> None:
@@ -111,7 +105,7 @@ def main() -> None:
     scoring_naive = 2 * (2 * enc + dec + 2 * dg + 2 * head)
     print(f"scoring an unordered pair, k={k} pairs per image: {scoring_once:.2f} s vs naive full forwards "
           f"{scoring_naive:.2f} s -> ratio {scoring_naive / scoring_once:.2f}x")
-    print(f"peak RSS {peak_rss_gb():.2f} GB")
+    print(f"peak RSS {peak_rss_mb() / 1024:.2f} GiB")
 
 
 if __name__ == "__main__":

@@ -35,9 +35,9 @@ def worker(args: argparse.Namespace) -> dict:
     """One scene, in this process: generate into a temporary store, align, evaluate."""
     import torch
 
+    from mast3r_sfm_dpp.core.timing import peak_rss_mb
     from mast3r_sfm_dpp.sfm.align.component import align_component
     from mast3r_sfm_dpp.sfm.align.config import AlignConfig
-    from mast3r_sfm_dpp.sfm.align.optimize import peak_rss_mb
     from mast3r_sfm_dpp.sfm.pairwise.artefact import ArtefactStore
     from mast3r_sfm_dpp.synthetic import SyntheticConfig, make_scene
 
