@@ -14,8 +14,9 @@ columns such as the published number of matches are ignored):
   train/test files (same row layout as far as documented; the released files could not be fetched
   here, so this reader is tested on files written in that layout). The published files are NumPy *object*
   arrays, which NumPy can only read with ``allow_pickle=True`` -- a full, code-executing unpickler. We do
-  not do that: the pickle stream is read with an unpickler that only resolves the globals NumPy itself
-  needs to rebuild an array (``_reconstruct``, ``ndarray``, ``dtype``, ``scalar``); anything else is refused before
+  not do that: the pickle stream is read with the package's allow-list unpickler
+  (:mod:`mast3r_sfm_dpp.core.unpickle`), which only resolves the globals NumPy itself needs to rebuild an array
+  (``_reconstruct``, ``ndarray``, ``dtype``, ``scalar``); anything else is refused before
   it is called, with an error naming the file and the global. Cells must then be plain ``str`` (image
   names), ``int``/``float`` (label, extra numbers); any other value is rejected. Plain string
   arrays (no pickle) are read as well.

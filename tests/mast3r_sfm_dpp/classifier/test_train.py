@@ -27,6 +27,7 @@ from mast3r_sfm_dpp.classifier.train import (
     HISTORY_NAME,
     LOSS_LOG_NAME,
     TrainConfig,
+    _read_history,
     pair_loss,
     train,
 )
@@ -178,6 +179,21 @@ def test_run_folder_and_option_errors(runs, tmp_path):
         TrainConfig(out_dir=str(tmp_path), random_crop=True, **common)
     with pytest.raises(UserError, match="unknown loss"):
         TrainConfig(data=["x.csv"], out_dir=str(tmp_path), loss="hinge")
+
+
+@pytest.mark.parametrize("content, message", [
+    ('[{"epoch": 0,', r"history\.json:1: training history is not valid JSON"),
+    ('{"epoch": 0}', r"history\.json: not a training history"),
+    ('[{"loss": 1}]', r"history\.json: not a training history"),
+])
+def test_a_damaged_history_stops_a_resume_naming_the_file(tmp_path, content, message):
+    path = tmp_path / HISTORY_NAME
+    path.write_text(content)
+    with pytest.raises(UserError, match=message):
+        _read_history(path, 1)
+    path.write_text(json.dumps([{"epoch": 0, "mean_loss": 0.5}, {"epoch": 1, "mean_loss": 0.4}]))
+    assert _read_history(path, 1) == [{"epoch": 0, "mean_loss": 0.5}]
+    assert _read_history(tmp_path / "absent.json", 1) == []
 
 
 def test_pair_loss_cross_entropy_and_focal():

@@ -8,6 +8,7 @@ import math
 import numpy as np
 import pytest
 
+from mast3r_sfm_dpp.core.errors import UserError
 from mast3r_sfm_dpp.sfm.filter import Edge, SceneGraphRecord, filter_graph
 from mast3r_sfm_dpp.sfm.pairwise.artefact import PairArtefact
 
@@ -91,3 +92,13 @@ def test_record_json_and_csv(tmp_path):
     assert [r["keep"] for r in rows] == ["1", "0", "0"]
     assert rows[2]["reason"].startswith("doppelganger filter") and rows[0]["num_matches"] == "30"
     assert not list(tmp_path.glob(".*.tmp"))
+
+
+@pytest.mark.parametrize("content, message", [
+    ('{"tau": 0.8, "edges": [', r"g\.json:1: scene graph record is not valid JSON"),
+    ('{"tau": 0.8}', r"g\.json: not a scene graph record \(KeyError"),
+])
+def test_a_damaged_record_is_a_clear_error_naming_the_file(tmp_path, content, message):
+    (tmp_path / "g.json").write_text(content)
+    with pytest.raises(UserError, match=message):
+        SceneGraphRecord.read_json(tmp_path / "g.json")
