@@ -96,7 +96,7 @@ def finished(tmp_path, scene, weights) -> OutputLayout:
 @pytest.fixture
 def truth_aligner(monkeypatch, scene):
     """The alignment replaced by the synthetic truth (the pipeline around it is what is tested)."""
-    monkeypatch.setattr(pipeline, "align_scene", lambda artefacts, graph, images, config, cache:
+    monkeypatch.setattr(pipeline, "align_scene", lambda artefacts, graph, images, config, cache, progress:
                         truth_reconstruction(scene, graph))
 
 
