@@ -51,7 +51,6 @@ def cameras_dict(images: list[RegisteredImage]) -> dict:
 
 def write_cameras(path: Path, images: list[RegisteredImage]) -> Path:
     """Write ``cameras.json`` atomically."""
-    path = Path(path)
     return write_json(path, cameras_dict(images))
 
 
