@@ -14,8 +14,9 @@ columns such as the published number of matches are ignored):
   train/test files (same row layout as far as documented; the released files could not be fetched
   here, so this reader is tested on files written in that layout). The published files are NumPy *object*
   arrays, which NumPy can only read with ``allow_pickle=True`` -- a full, code-executing unpickler. We do
-  not do that: the pickle stream is read with an unpickler that only resolves the globals NumPy itself
-  needs to rebuild an array (``_reconstruct``, ``ndarray``, ``dtype``, ``scalar``); anything else is refused before
+  not do that: the pickle stream is read with the package's allow-list unpickler
+  (:mod:`mast3r_sfm_dpp.core.unpickle`), which only resolves the globals NumPy itself needs to rebuild an array
+  (``_reconstruct``, ``ndarray``, ``dtype``, ``scalar``); anything else is refused before
   it is called, with an error naming the file and the global. Cells must then be plain ``str`` (image
   names), ``int``/``float`` (label, extra numbers); any other value is rejected. Plain string
   arrays (no pickle) are read as well.
@@ -44,6 +45,7 @@ from backbone.preprocess import PreprocessConfig, normalize, open_rgb, sfm_targe
 from mast3r_sfm_dpp.classifier.augment import AugmentConfig, color_jitter, random_resized_crop
 from mast3r_sfm_dpp.core.errors import UserError
 from mast3r_sfm_dpp.core.npz import read_npy_header, read_plain_npy
+from mast3r_sfm_dpp.core.unpickle import RefusedGlobal, load_allowed
 
 log = logging.getLogger(__name__)
 
@@ -88,32 +90,6 @@ def _listing(items: list[str]) -> str:
 
 
 # ---------------------------------------------------------------------- .npy (no code execution)
-_RECONSTRUCT = np.ndarray.__reduce__(np.zeros(1))[0]
-_SCALAR = np.int64(0).__reduce__()[0]
-_NUMPY_GLOBALS = {
-    **{(mod, "_reconstruct"): _RECONSTRUCT for mod in ("numpy.core.multiarray", "numpy._core.multiarray")},
-    **{(mod, "scalar"): _SCALAR for mod in ("numpy.core.multiarray", "numpy._core.multiarray")},
-    ("numpy", "ndarray"): np.ndarray,
-    ("numpy", "dtype"): np.dtype,
-}
-
-
-class _ArrayOnlyUnpickler(pickle.Unpickler):
-    """Unpickler that can rebuild NumPy arrays of plain Python objects and nothing else."""
-
-    def __init__(self, file, source: Path):
-        super().__init__(file, encoding="latin1")
-        self.source = source
-
-    def find_class(self, module: str, name: str):
-        try:
-            return _NUMPY_GLOBALS[(module, name)]
-        except KeyError:
-            raise UserError(
-                f"{self.source}: refused to load the pickled global {module}.{name} (a pair file may only "
-                "hold NumPy arrays of strings and numbers); nothing from the file was executed") from None
-
-
 def _load_npy(path: Path) -> np.ndarray:
     try:
         with open(path, "rb") as f:
@@ -121,7 +97,10 @@ def _load_npy(path: Path) -> np.ndarray:
             if not dtype.hasobject:
                 f.seek(0)
                 return read_plain_npy(f, path.name)
-            array = _ArrayOnlyUnpickler(f, path).load()
+            array = load_allowed(f)
+    except RefusedGlobal as exc:
+        raise UserError(f"{path}: refused to load the pickled global {exc.module}.{exc.name} (a pair file may only "
+                        "hold NumPy arrays of strings and numbers); nothing from the file was executed") from None
     except (ValueError, EOFError, pickle.UnpicklingError, OSError) as exc:
         raise UserError(f"{path}: not a readable .npy pair file ({type(exc).__name__}: {exc})") from None
     if not isinstance(array, np.ndarray) or array.shape != shape:
