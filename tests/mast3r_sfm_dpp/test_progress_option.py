@@ -19,7 +19,7 @@ from mast3r_sfm_dpp import RunConfig, reconstruct, score_pairs
 from mast3r_sfm_dpp.sfm.align.config import AlignConfig
 from mast3r_sfm_dpp.sfm.scene_graph.retrieval import AsmkRetriever
 from mast3r_sfm_dpp.sfm.video import VideoConfig, extract_frames
-from mast3r_sfm_dpp.synthetic import SyntheticConfig, make_scene
+from mast3r_sfm_dpp.testing import SyntheticConfig, make_scene
 
 
 @pytest.fixture
