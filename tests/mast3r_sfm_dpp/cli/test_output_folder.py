@@ -30,7 +30,7 @@ from mast3r_sfm_dpp.sfm.layout import OutputLayout
 from mast3r_sfm_dpp.sfm.pairwise.artefact import ArtefactStore, pair_key
 from mast3r_sfm_dpp.sfm.pairwise.job import PairwiseOutput
 from mast3r_sfm_dpp.sfm.pairwise.stage import PairwiseStats
-from mast3r_sfm_dpp.sfm.pipeline import RunConfig, RunManifest, align_output, reconstruct
+from mast3r_sfm_dpp.sfm.pipeline import RunConfig, RunManifest, align_output, from_artefacts, pairwise_run, reconstruct
 from mast3r_sfm_dpp.synthetic import SyntheticConfig, make_scene
 
 REPO = Path(__file__).resolve().parents[3]
@@ -96,7 +96,7 @@ def finished(tmp_path, scene, weights) -> OutputLayout:
 @pytest.fixture
 def truth_aligner(monkeypatch, scene):
     """The alignment replaced by the synthetic truth (the pipeline around it is what is tested)."""
-    monkeypatch.setattr(pipeline, "align_scene", lambda artefacts, graph, images, config, cache:
+    monkeypatch.setattr(from_artefacts, "align_scene", lambda artefacts, graph, images, config, cache:
                         truth_reconstruction(scene, graph))
 
 
@@ -153,7 +153,7 @@ def test_crash_mid_align_leaves_the_folder_byte_identical(stage, finished, truth
             (out / "components" / "000" / "sparse.ply").write_text("half")
         raise OSError(28, "No space left on device")
 
-    monkeypatch.setattr(pipeline, "align_scene" if stage == "align" else "export_reconstruction", crash)
+    monkeypatch.setattr(from_artefacts, "align_scene" if stage == "align" else "export_reconstruction", crash)
     before = tree_digest(finished.root)
     with pytest.raises(OSError):
         align_output(finished.root, RunConfig(tau=0.3, viewer=False))
@@ -255,7 +255,7 @@ def fake_pairwise(monkeypatch, scene):
         return PairwiseOutput(files, [], pairs, list(scene.artefacts), {}, PairwiseStats(loaded=len(pairs)),
                               weights_id(job.weights), "complete")
 
-    monkeypatch.setattr(pipeline, "run_pairwise_job", job)
+    monkeypatch.setattr(pairwise_run, "run_pairwise_job", job)
     return seen
 
 

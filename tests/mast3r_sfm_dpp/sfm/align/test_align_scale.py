@@ -151,21 +151,20 @@ def _count_optimisations(monkeypatch) -> list:
 
 @pytest.mark.slow
 def test_rerun_after_a_crash_in_export_does_not_optimise_again(small, tmp_path, monkeypatch):
-    from mast3r_sfm_dpp.sfm import pipeline
-    from mast3r_sfm_dpp.sfm.pipeline import RunConfig, reconstruct_from_artefacts
+    from mast3r_sfm_dpp.sfm.pipeline import RunConfig, from_artefacts, reconstruct_from_artefacts
 
     cfg = RunConfig(viewer=False, align=AlignConfig(**FAST))
-    real_export = pipeline.export_reconstruction
+    real_export = from_artefacts.export_reconstruction
 
     def crash(*args, **kwargs):
         raise RuntimeError("simulated crash during export")
 
-    monkeypatch.setattr(pipeline, "export_reconstruction", crash)
+    monkeypatch.setattr(from_artefacts, "export_reconstruction", crash)
     calls = _count_optimisations(monkeypatch)
     with pytest.raises(RuntimeError, match="simulated crash"):
         reconstruct_from_artefacts(small.artefacts, small.images, tmp_path, cfg, names=small.names)
     assert len(calls) == 2  # two components aligned, then export crashed
-    monkeypatch.setattr(pipeline, "export_reconstruction", real_export)
+    monkeypatch.setattr(from_artefacts, "export_reconstruction", real_export)
     cfg.sparse_only = True  # another export option: still the same alignment
     first = reconstruct_from_artefacts(small.artefacts, small.images, tmp_path, cfg, names=small.names)
     assert len(calls) == 2  # nothing optimised again
