@@ -5,7 +5,7 @@ once ``--budget-s`` is spent):
 
 1. the device and its float32 / bf16 matmul rates;
 2. pairs/s of ``score`` (:func:`~mast3r_sfm_dpp.classifier.scoring.score_pairs`) and of the pairwise stage
-   (:func:`~mast3r_sfm_dpp.sfm.pairwise.stage.run_pairwise`, geometry and matching for every pair) at full
+   (:func:`~mast3r_sfm_dpp.sfm.pairwise.stage.compute_artefacts`, geometry and matching for every pair) at full
    size (DGPP_VITL_512, random weights, the example renders at 512x384), in float32 and in bf16 autocast,
    with the peak GPU memory of each run;
 3. the bf16-vs-float32 score deviation on the benchmark pairs and on the reference pair (tiny reference
@@ -47,7 +47,7 @@ from mast3r_sfm_dpp.distributed import assign_pairs, distributed_session
 from mast3r_sfm_dpp.sfm.align.component import align_component
 from mast3r_sfm_dpp.sfm.align.config import AlignConfig
 from mast3r_sfm_dpp.sfm.pairwise.artefact import ArtefactStore
-from mast3r_sfm_dpp.sfm.pairwise.stage import PairwiseConfig, run_pairwise
+from mast3r_sfm_dpp.sfm.pairwise.stage import PairwiseConfig, compute_artefacts
 from mast3r_sfm_dpp.sfm.scene_graph.graphs import make_pairs
 from mast3r_sfm_dpp.synthetic import SyntheticConfig, make_scene
 
@@ -113,13 +113,13 @@ def score_run(model, images, pairs, device: torch.device, autocast: str | None) 
 def pairwise_run(model, files, images, pairs, device: torch.device, autocast: str | None) -> tuple[Timing, int, str]:
     """Timed pairwise stage with geometry for every pair: timing, matches, peak memory."""
     pre = PreprocessConfig(size=max(images[0].shape))
-    config = PairwiseConfig(tau=TAU, geometry="all", device=str(device), autocast=autocast)
+    config = PairwiseConfig(geometry="all", device=str(device), autocast=autocast)
     with tempfile.TemporaryDirectory() as tmp:
-        run_pairwise(files, pairs[:1], model, "random", ArtefactStore(Path(tmp) / "warm"), config, pre,
-                     progress=False, prepared=images)
+        compute_artefacts(files, pairs[:1], model, "random", ArtefactStore(Path(tmp) / "warm"), config, pre,
+                          progress=False, prepared=images)
         reset_peak_memory(device)
-        t, (arts, _) = timed(lambda: run_pairwise(files, pairs, model, "random", ArtefactStore(Path(tmp) / "run"),
-                                                  config, pre, progress=False, prepared=images), sync_of(device))
+        t, (arts, _) = timed(lambda: compute_artefacts(files, pairs, model, "random", ArtefactStore(Path(tmp) / "run"),
+                                                       config, pre, progress=False, prepared=images), sync_of(device))
     return t, sum(len(a.geometry["xy_i"]) for a in arts), peak_memory(device)
 
 
@@ -180,14 +180,15 @@ def nccl_worker(out: Path, device: str, quick: bool) -> None:
     with distributed_session(device) as session:
         model, files, images, pairs = workload(quick, 0)
         store = ArtefactStore(out)
-        config = PairwiseConfig(tau=TAU, geometry="all", device=str(session.device))
+        config = PairwiseConfig(geometry="all", device=str(session.device))
         pre = PreprocessConfig(size=max(images[0].shape))
         mine = [pairs[k] for k in assign_pairs(pairs, session.info.world_size)[session.info.rank]]
-        t, _ = timed(lambda: run_pairwise(files, mine, model, "random", store, config, pre, progress=False,
-                                          prepared=images), sync_of(session.device))
+        t, _ = timed(lambda: compute_artefacts(files, mine, model, "random", store, config, pre, progress=False,
+                                               prepared=images), sync_of(session.device))
         shares = session.all_gather((len(mine), t.wall, str(session.device)))
         if session.is_main:
-            _, stats = run_pairwise(files, pairs, model, "random", store, config, pre, progress=False, prepared=images)
+            _, stats = compute_artefacts(files, pairs, model, "random", store, config, pre, progress=False,
+                                         prepared=images)
             slowest = max(s[1] for s in shares)
             print(f"nccl: {session.info.world_size} processes ({', '.join(s[2] for s in shares)}): {len(pairs)} pairs "
                   f"in {slowest:.1f} s (slowest rank) = {len(pairs) / slowest:.2f} pairs/s; shares "

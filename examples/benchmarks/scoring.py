@@ -12,7 +12,7 @@ weight values), the example renders of ``examples/images`` (6 by default) at 512
 * **score fast CPU** = the same with ``fast_cpu=True`` (int8 linears, probe guard included in the time); its
   score deviation from float32 on the benchmark pairs and on the reference pair (tiny reference checkpoint,
   against the official score) is printed next to the speed-up;
-* **pairwise** = :func:`~mast3r_sfm_dpp.sfm.pairwise.stage.run_pairwise` with ``geometry='all'`` (3D heads and
+* **pairwise** = :func:`~mast3r_sfm_dpp.sfm.pairwise.stage.compute_artefacts` with ``geometry='all'`` (3D heads and
   matching for every pair, artefacts written) against naive forward + the same matching per pair.
 
 Before that, a profile of the parts (encoder, decoders, DG heads, 3D/descriptor heads, matching) prints
@@ -55,7 +55,7 @@ from mast3r_sfm_dpp.sfm.pairwise.precision import (
     pair_runner,
     positive_probs,
 )
-from mast3r_sfm_dpp.sfm.pairwise.stage import PairwiseConfig, run_pairwise
+from mast3r_sfm_dpp.sfm.pairwise.stage import PairwiseConfig, compute_artefacts
 from mast3r_sfm_dpp.sfm.scene_graph.graphs import make_pairs
 
 REPO = Path(__file__).resolve().parents[2]
@@ -294,8 +294,8 @@ def pairwise(model, files, images, pairs, t_base: Timing, skip_fast: bool) -> No
     """The stage with geometry for every pair against naive forward + matching (``t_base``)."""
     for label, fast in (("pairwise stage, float32", False), ("pairwise stage, fast CPU mode", True))[:2 - skip_fast]:
         with tempfile.TemporaryDirectory() as tmp:
-            config = PairwiseConfig(tau=TAU, geometry="all", fast_cpu=fast)
-            t, (arts, stats) = timed(lambda tmp=tmp, config=config: run_pairwise(
+            config = PairwiseConfig(geometry="all", fast_cpu=fast)
+            t, (arts, stats) = timed(lambda tmp=tmp, config=config: compute_artefacts(
                 files, pairs, model, "random", ArtefactStore(Path(tmp)), config,
                 PreprocessConfig(size=images[0].shape[1]), progress=False, prepared=images))
         line(label, t, t_base, f"  ({stats.with_geometry} pairs with geometry, "

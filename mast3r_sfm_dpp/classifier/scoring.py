@@ -12,7 +12,7 @@ import logging
 import math
 import os
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -29,11 +29,12 @@ from mast3r_sfm_dpp.core.checks import (
     check_tau,
     check_type,
 )
+from mast3r_sfm_dpp.core.config import check_field_types
 from mast3r_sfm_dpp.core.errors import UserError
 from mast3r_sfm_dpp.core.files import atomic_write_bytes
 from mast3r_sfm_dpp.core.pair_columns import PAIR_COLUMNS, current_names
 from mast3r_sfm_dpp.sfm.pairwise.precision import guarded_runner
-from mast3r_sfm_dpp.sfm.pairwise.stage import autocast_dtype
+from mast3r_sfm_dpp.sfm.pairwise.stage import PairwiseConfig, autocast_dtype
 
 log = logging.getLogger(__name__)
 
@@ -57,6 +58,33 @@ class PairScore:
     votes_neg: int
     keep: bool
     """``score >= tau``."""
+
+
+@dataclass(frozen=True)
+class ScoringConfig:
+    """How pairs are scored (``score``, ``colmap``, ``filter-db``): the threshold, the front end and the pairwise
+    stage's own scoring fields (``pairwise.vote``, ``batch_size``, ``device``, ``autocast``, ``fast_cpu``; its
+    geometry, precision, matching and encoding fields play no part in scoring)."""
+
+    tau: float = DEFAULT_TAU
+    """Keep a pair iff its score >= tau (higher = stricter)."""
+    preprocess: PreprocessConfig = field(default_factory=PreprocessConfig)
+    """Network front-end and image size."""
+    pairwise: PairwiseConfig = field(default_factory=PairwiseConfig)
+    """Vote rule, batch size, device, autocast and fast CPU mode, as in the pairwise stage."""
+
+    def __post_init__(self) -> None:
+        check_tau(self.tau)
+        check_field_types(self)
+
+    def score(self, images: Sequence[str | os.PathLike | PreprocessedImage], pairs: Sequence[tuple[int, int]],
+              model: MASt3R, names: Sequence[str] | None = None, progress: bool = True,
+              cache: ScoreCache | None = None) -> list[PairScore]:
+        """:func:`score_pairs` with these settings."""
+        p = self.pairwise
+        return score_pairs(images, pairs, model, names=names, tau=self.tau, vote=p.vote, batch_size=p.batch_size,
+                           device=p.device, autocast=p.autocast, preprocess=self.preprocess, progress=progress,
+                           cache=cache, fast_cpu=p.fast_cpu)
 
 
 def score_pairs(images: Sequence[str | os.PathLike | PreprocessedImage], pairs: Sequence[tuple[int, int]],

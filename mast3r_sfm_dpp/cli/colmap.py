@@ -10,13 +10,12 @@ from mast3r_sfm_dpp.cli.common import (
     add_tau_option,
     add_vote_option,
     add_weights_option,
-    preprocess_from_args,
+    scoring_config,
 )
 from mast3r_sfm_dpp.core.lock import folder_lock
 from mast3r_sfm_dpp.integrations.colmap.database import require_pycolmap
 from mast3r_sfm_dpp.integrations.colmap.run import (
     ColmapRunConfig,
-    ScoringConfig,
     run_colmap,
 )
 from mast3r_sfm_dpp.integrations.colmap.stages import (
@@ -45,9 +44,6 @@ def add_scoring_options(p: argparse.ArgumentParser) -> None:
     add_device_options(p)
 
 
-def scoring_config(args: argparse.Namespace) -> ScoringConfig:
-    return ScoringConfig(tau=args.tau, vote=args.vote, preprocess=preprocess_from_args(args, SIZE_OPTIONS),
-                         batch_size=args.batch_size, device=args.device, autocast=args.autocast)
 
 
 def prepare(args: argparse.Namespace) -> None:
@@ -100,7 +96,7 @@ def run(args: argparse.Namespace) -> int:
                           max_image_size=args.max_image_size, max_num_features=args.max_features,
                           camera_mode=args.camera_mode, mapper=args.mapper, min_model_size=args.min_model_size,
                           seed=args.colmap_seed, num_threads=args.threads)
-    scoring = scoring_config(args)
+    scoring = scoring_config(args, SIZE_OPTIONS)
     with folder_lock(args.out, "colmap"):  # a busy folder stops before the network loads
         model, weights_id = load_network(args.weights)
         config = ColmapRunConfig(colmap=colmap, scoring=scoring, weights_id=weights_id,

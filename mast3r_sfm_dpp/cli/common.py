@@ -12,7 +12,7 @@ from collections.abc import Sequence
 from dataclasses import replace
 from pathlib import Path
 
-from backbone.preprocess import PreprocessConfig
+from mast3r_sfm_dpp.classifier.scoring import ScoringConfig
 from mast3r_sfm_dpp.cli.options import add_config_options, apply_options, given
 from mast3r_sfm_dpp.sfm.pipeline import RunConfig, RunManifest
 
@@ -109,6 +109,8 @@ def add_kept_pairs_option(p: argparse.ArgumentParser) -> None:
                                                           "lines, the pairs format of hloc and COLMAP")
 
 
-def preprocess_from_args(args: argparse.Namespace, paths: Sequence[str] = PREPROCESS_OPTIONS) -> PreprocessConfig:
-    """The preprocessing of the options of ``paths`` (see :func:`add_preprocess_options`)."""
-    return apply_options(RunConfig(), args, paths, only_given=False).preprocess
+def scoring_config(args: argparse.Namespace, paths: Sequence[str] = PREPROCESS_OPTIONS) -> ScoringConfig:
+    """The scoring configuration of ``score``, ``colmap`` and ``filter-db``: their tau, vote and device options
+    and those of ``paths`` (preprocessing, fast CPU mode), as the ``RunConfig`` fields they are generated from."""
+    run = apply_options(RunConfig(), args, [*TAU_OPTIONS, *VOTE_OPTIONS, *DEVICE_OPTIONS, *paths], only_given=False)
+    return ScoringConfig(tau=run.tau, preprocess=run.preprocess, pairwise=run.pairwise)

@@ -3,8 +3,8 @@ from __future__ import annotations
 
 import argparse
 
-from mast3r_sfm_dpp.cli.colmap import add_scoring_options, prepare, scoring_config
-from mast3r_sfm_dpp.cli.common import add_kept_pairs_option
+from mast3r_sfm_dpp.cli.colmap import SIZE_OPTIONS, add_scoring_options, prepare
+from mast3r_sfm_dpp.cli.common import add_kept_pairs_option, scoring_config
 from mast3r_sfm_dpp.core.errors import UserError
 from mast3r_sfm_dpp.integrations.colmap.run import filter_db
 from mast3r_sfm_dpp.network import load_network
@@ -32,8 +32,8 @@ def run(args: argparse.Namespace) -> int:
         if args.images is None:
             raise UserError("filter-db needs --images (to score the pairs) or --scores (a scores CSV)")
         model, _ = load_network(args.weights)
-    result = filter_db(args.database, args.out, scoring_config(args), scores_csv=args.scores, images=args.images,
-                       model=model, progress=not getattr(args, "quiet", False))
+    result = filter_db(args.database, args.out, scoring_config(args, SIZE_OPTIONS), scores_csv=args.scores,
+                       images=args.images, model=model, progress=not getattr(args, "quiet", False))
     if args.kept_pairs:
         write_pairs_file(args.kept_pairs, [(p.image1, p.image2) for p in result.kept])
     print(f"{args.out}: {len(result.kept)} verified pairs kept, {len(result.dropped)} dropped (score < {args.tau:g})")

@@ -3,11 +3,14 @@ from __future__ import annotations
 
 import argparse
 import logging
+from dataclasses import replace
 from itertools import combinations
 
 from mast3r_sfm_dpp.classifier.score_cache import ScoreCache
-from mast3r_sfm_dpp.classifier.scoring import score_pairs, write_scores_csv
+from mast3r_sfm_dpp.classifier.scoring import write_scores_csv
 from mast3r_sfm_dpp.cli.common import (
+    FAST_CPU_OPTIONS,
+    PREPROCESS_OPTIONS,
     add_device_options,
     add_fast_cpu_option,
     add_kept_pairs_option,
@@ -15,11 +18,10 @@ from mast3r_sfm_dpp.cli.common import (
     add_tau_option,
     add_vote_option,
     add_weights_option,
-    preprocess_from_args,
+    scoring_config,
 )
 from mast3r_sfm_dpp.core.errors import UserError
 from mast3r_sfm_dpp.distributed import distributed_session
-from mast3r_sfm_dpp.integrations.colmap.run import ScoringConfig
 from mast3r_sfm_dpp.integrations.pair_lists import read_pair_list
 from mast3r_sfm_dpp.network import load_network
 from mast3r_sfm_dpp.sfm.images import discover_images, validate_images
@@ -49,8 +51,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    config = ScoringConfig(tau=args.tau, vote=args.vote, preprocess=preprocess_from_args(args),
-                           batch_size=args.batch_size, device=args.device, autocast=args.autocast)  # checks them
+    config = scoring_config(args, PREPROCESS_OPTIONS + FAST_CPU_OPTIONS)  # checks them
     files = discover_images(args.images)
     names = [f.name for f in files]
     if args.pairs:
@@ -67,13 +68,12 @@ def run(args: argparse.Namespace) -> int:
     paths = [f.path for f in files]
     with distributed_session(args.device) as session:  # one process unless started by torchrun
         model, wid = load_network(args.weights)
-        precision = "int8" if args.fast_cpu else config.autocast  # fast-mode scores are cached apart
+        on_device = replace(config, pairwise=replace(config.pairwise, device=str(session.device)))
+        precision = "int8" if config.pairwise.fast_cpu else config.pairwise.autocast  # fast-mode scores: cached apart
         producer = ScoreCache.producer_id(wid, config.preprocess, precision)
         cache = ScoreCache.beside(args.out, producer, session.info.rank)
-        scores = session.map_pairs(pairs, lambda share: score_pairs(
-            paths, share, model, names=names, tau=config.tau, vote=config.vote, batch_size=config.batch_size,
-            device=str(session.device), autocast=config.autocast, preprocess=config.preprocess,
-            progress=session.is_main and not args.quiet, cache=cache, fast_cpu=args.fast_cpu))
+        scores = session.map_pairs(pairs, lambda share: on_device.score(
+            paths, share, model, names=names, progress=session.is_main and not args.quiet, cache=cache))
     if not session.is_main:
         return 0
     write_scores_csv(args.out, scores)

@@ -11,12 +11,12 @@ from PIL import Image
 
 from backbone.preprocess import PreprocessConfig
 from mast3r_sfm_dpp.classifier.evaluate import EvalConfig
+from mast3r_sfm_dpp.classifier.scoring import ScoringConfig
 from mast3r_sfm_dpp.classifier.train import TrainConfig
 from mast3r_sfm_dpp.core.config import config_from_dict
 from mast3r_sfm_dpp.core.errors import UserError
 from mast3r_sfm_dpp.core.outputs import check_output_file, check_output_folder
 from mast3r_sfm_dpp.distributed import available_devices, resolve_device
-from mast3r_sfm_dpp.integrations.colmap.run import ScoringConfig
 from mast3r_sfm_dpp.integrations.colmap.stages import ColmapConfig
 from mast3r_sfm_dpp.sfm.images import discover_images, validate_images
 from mast3r_sfm_dpp.sfm.pairwise.job import PairwiseJob, run_pairwise_job
@@ -27,7 +27,7 @@ BAD_TAUS = [math.nan, math.inf, -math.inf, 1.5, -0.1, "0.5", True, None]
 
 
 @pytest.mark.parametrize("tau", BAD_TAUS)
-@pytest.mark.parametrize("config", [PairwiseConfig, RunConfig, ScoringConfig])
+@pytest.mark.parametrize("config", [RunConfig, ScoringConfig])
 def test_tau_is_a_finite_number_in_unit_interval(config, tau):
     with pytest.raises(UserError, match=r"tau .*finite number in \[0, 1\]"):
         config(tau=tau)
@@ -35,7 +35,7 @@ def test_tau_is_a_finite_number_in_unit_interval(config, tau):
 
 @pytest.mark.parametrize("tau", [0, 0.0, 0.5, 1, 1.0])
 def test_tau_bounds_are_accepted(tau):
-    assert PairwiseConfig(tau=tau).tau == tau and RunConfig(tau=tau).tau == tau
+    assert ScoringConfig(tau=tau).tau == tau and RunConfig(tau=tau).tau == tau
 
 
 def test_saved_config_is_checked_too():
@@ -49,7 +49,8 @@ def test_saved_config_is_checked_too():
 
 @pytest.mark.parametrize("batch_size", [0, -1, 10**6, 2.5])
 def test_batch_size_bounds(batch_size, tmp_path):
-    for build in (lambda: PairwiseConfig(batch_size=batch_size), lambda: ScoringConfig(batch_size=batch_size),
+    for build in (lambda: PairwiseConfig(batch_size=batch_size),
+                  lambda: config_from_dict(ScoringConfig, {"pairwise": {"batch_size": batch_size}}),
                   lambda: EvalConfig(data=["x"], out_dir=str(tmp_path), batch_size=batch_size),
                   lambda: TrainConfig(data=["x"], out_dir=str(tmp_path), batch_size=batch_size)):
         with pytest.raises(UserError, match="batch_size"):
@@ -83,9 +84,8 @@ def test_unavailable_device_names_the_available_ones():
         with pytest.raises(UserError) as err:
             resolve_device(name)
         assert repr(name) in str(err.value) and "available: " in str(err.value) and "cpu" in str(err.value)
-    for config in (PairwiseConfig, ScoringConfig):
-        with pytest.raises(UserError, match="cuda:99"):
-            config(device="cuda:99")
+    with pytest.raises(UserError, match="cuda:99"):
+        PairwiseConfig(device="cuda:99")
 
 
 def write(folder, name, size=(64, 48)):
@@ -121,8 +121,8 @@ def test_bad_name_refused_before_the_network_loads(tmp_path):
     """With --on-bad-image fail the name is the error, although the weights do not even exist."""
     write(tmp_path / "images", "a\tb.png")
     write(tmp_path / "images", "c.png")
-    job = PairwiseJob(images=tmp_path / "images", out=tmp_path / "out", weights=str(tmp_path / "missing.pth"),
-                      on_bad_image="fail", pairwise=PairwiseConfig(device="cpu"), progress=False)
+    run = RunConfig(weights=str(tmp_path / "missing.pth"), on_bad_image="fail", pairwise=PairwiseConfig(device="cpu"))
+    job = PairwiseJob(tmp_path / "images", tmp_path / "out", run, progress=False)
     with pytest.raises(UserError, match="'a.tb.png'.*pairs file"):  # the name as repr() writes it
         run_pairwise_job(job)
 
@@ -164,7 +164,7 @@ def test_artefact_folder_that_is_a_file_is_refused_before_any_work(tmp_path):
     write(tmp_path / "images", "b.png")
     (tmp_path / "out").mkdir()
     (tmp_path / "out" / "artefacts").write_text("not a folder")
-    job = PairwiseJob(images=tmp_path / "images", out=tmp_path / "out", weights=str(tmp_path / "missing.pth"),
-                      pairwise=PairwiseConfig(device="cpu"), progress=False)
+    run = RunConfig(weights=str(tmp_path / "missing.pth"), pairwise=PairwiseConfig(device="cpu"))
+    job = PairwiseJob(tmp_path / "images", tmp_path / "out", run, progress=False)
     with pytest.raises(UserError, match="artefacts: output folder is a file"):
         run_pairwise_job(job)

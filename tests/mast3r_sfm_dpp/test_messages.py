@@ -21,7 +21,7 @@ from mast3r_sfm_dpp.cli.app import build_parser, main
 from mast3r_sfm_dpp.core.errors import UserError
 from mast3r_sfm_dpp.sfm.images import discover_images, validate_images
 from mast3r_sfm_dpp.sfm.pairwise.artefact import ArtefactStore
-from mast3r_sfm_dpp.sfm.pairwise.stage import PairwiseConfig, run_pairwise
+from mast3r_sfm_dpp.sfm.pairwise.stage import PairwiseConfig, compute_artefacts
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -74,8 +74,8 @@ def test_nan_in_the_pairwise_stage_is_an_error(nan_weights, images, tmp_path):
     files = validate_images(discover_images(images))[0]
     store = ArtefactStore(tmp_path / "store")
     with pytest.raises(UserError, match="not finite"):
-        run_pairwise(files, [(0, 1)], load_model(nan_weights), "nan", store, PairwiseConfig(device="cpu"),
-                     PreprocessConfig(size=64), progress=False)
+        compute_artefacts(files, [(0, 1)], load_model(nan_weights), "nan", store, PairwiseConfig(device="cpu"),
+                          PreprocessConfig(size=64), progress=False)
     assert store.keys() == []  # nothing cached from a broken network
 
 

@@ -43,23 +43,19 @@ from pathlib import Path
 
 from backbone.inference import PairInference
 from backbone.model import MASt3R
-from backbone.preprocess import PreprocessConfig
-from heads.vote import DEFAULT_TAU
 from mast3r_sfm_dpp.classifier.score_cache import ScoreCache
 from mast3r_sfm_dpp.classifier.scoring import (
     PairScore,
+    ScoringConfig,
     read_scores_csv,
-    score_pairs,
     write_scores_csv,
 )
-from mast3r_sfm_dpp.core.checks import check_batch_size, check_tau
 from mast3r_sfm_dpp.core.errors import NothingFound, UserError
 from mast3r_sfm_dpp.core.files import atomic_write_bytes, file_sha256
 from mast3r_sfm_dpp.core.staging import staged_output
 from mast3r_sfm_dpp.core.types import (
     Reconstruction,
 )
-from mast3r_sfm_dpp.distributed import resolve_device
 from mast3r_sfm_dpp.integrations.colmap.convert import models_to_reconstruction
 from mast3r_sfm_dpp.integrations.colmap.database import (
     SIDECARS,
@@ -97,6 +93,7 @@ from mast3r_sfm_dpp.sfm.layout import (
 )
 from mast3r_sfm_dpp.sfm.pairwise.job import PairwiseJob, PreparedImages, build_pairs
 from mast3r_sfm_dpp.sfm.pairwise.stage import autocast_dtype
+from mast3r_sfm_dpp.sfm.pipeline import RunConfig
 from mast3r_sfm_dpp.sfm.scene_graph.graphs import (
     parse_graph,
     read_pairs_file,
@@ -106,29 +103,6 @@ from mast3r_sfm_dpp.sfm.scene_graph.graphs import (
 log = logging.getLogger(__name__)
 
 DATABASE_RECORD_VERSION = 1
-
-
-@dataclass
-class ScoringConfig:
-    """How the verified pairs are scored with the Doppelgangers++ classifier."""
-
-    tau: float = DEFAULT_TAU
-    """Keep a pair iff its score >= tau (higher = stricter; default 0.8)."""
-    vote: str = "four"
-    """'four' (both orders x both heads, the paper's and the COLMAP script's rule) or 'two'."""
-    preprocess: PreprocessConfig = field(default_factory=PreprocessConfig)
-    """Network front-end and image size (default: the loader at 512)."""
-    batch_size: int = 4
-    """Pairs per decoder call."""
-    device: str | None = None
-    """cuda, mps or cpu; None picks the best available."""
-    autocast: str | None = None
-    """'bf16'/'fp16' (CUDA only) or None."""
-
-    def __post_init__(self) -> None:
-        check_tau(self.tau)
-        check_batch_size(self.batch_size)
-        resolve_device(self.device)
 
 
 # ---------------------------------------------------------------------------------------------- scoring
@@ -148,10 +122,8 @@ def score_verified_pairs(images: str | os.PathLike, pairs: list[VerifiedPair], m
         raise UserError(f"{root}: {len(missing)} image(s) of the database are not in this folder "
                         f"(e.g. {missing[0]}); pass the folder the database was built from")
     index = {n: i for i, n in enumerate(names)}
-    return score_pairs([root / n for n in names], [(index[p.image1], index[p.image2]) for p in pairs], model,
-                       names=names, tau=scoring.tau, vote=scoring.vote, batch_size=scoring.batch_size,
-                       device=scoring.device, autocast=scoring.autocast, preprocess=scoring.preprocess,
-                       progress=progress, cache=cache)
+    return scoring.score([root / n for n in names], [(index[p.image1], index[p.image2]) for p in pairs], model,
+                         names=names, progress=progress, cache=cache)
 
 
 def _edges(pairs: list[VerifiedPair], scores: list[PairScore]) -> list[Edge]:
@@ -212,9 +184,10 @@ def _matching_pairs(images: str | os.PathLike, files: list[ImageFile], config: C
         if parse_graph(config.scene_graph)[0] == "retrieval":
             if model is None:
                 raise UserError(f"scene graph {config.scene_graph}: retrieval needs the network")
-            runner = PairInference(model, device=scoring.device, batch_size=scoring.batch_size,
-                                   autocast_dtype=autocast_dtype(scoring.autocast), progress=False)
-        job = PairwiseJob(images=images, out=out, graph=config.scene_graph, preprocess=scoring.preprocess)
+            runner = PairInference(model, device=scoring.pairwise.device, batch_size=scoring.pairwise.batch_size,
+                                   autocast_dtype=autocast_dtype(scoring.pairwise.autocast), progress=False)
+        run = RunConfig(graph=config.scene_graph, preprocess=scoring.preprocess, pairwise=scoring.pairwise)
+        job = PairwiseJob(images, out, run)
         pairs, _ = build_pairs(files, job, runner, PreparedImages(files, scoring.preprocess), progress=progress)
     else:
         return []
@@ -321,7 +294,7 @@ def _run_colmap(images: str | os.PathLike, layout: OutputLayout, stage, model: M
 
     t0 = time.perf_counter()
     cache = None if not cfg.weights_id else ScoreCache.beside(layout.root / SCORES, ScoreCache.producer_id(
-        cfg.weights_id, cfg.scoring.preprocess, cfg.scoring.autocast))
+        cfg.weights_id, cfg.scoring.preprocess, cfg.scoring.pairwise.autocast))
     scores = score_verified_pairs(images, contents.pairs, model, cfg.scoring, progress, cache)
     write_scores_csv(stage.path(SCORES), scores)
     text = json.dumps(cfg.to_dict(), indent=2, default=str).encode()

@@ -15,6 +15,7 @@ from collections import OrderedDict
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
+from typing import Protocol
 
 import numpy as np
 from tqdm.auto import tqdm
@@ -22,11 +23,9 @@ from tqdm.auto import tqdm
 from backbone.inference import PairInference
 from backbone.preprocess import PreprocessConfig, PreprocessedImage
 from backbone.weights import resolve_weights
-from mast3r_sfm_dpp.core.checks import check_timeout_s
 from mast3r_sfm_dpp.core.errors import UserError
 from mast3r_sfm_dpp.core.outputs import check_output_folder
 from mast3r_sfm_dpp.distributed import (
-    DEFAULT_TIMEOUT_S,
     Session,
     assign_pairs,
     contiguous_shares,
@@ -49,7 +48,7 @@ from mast3r_sfm_dpp.sfm.scene_graph.retrieval import (
 )
 
 from .artefact import ArtefactStore, PairArtefact, pair_key
-from .stage import PairwiseConfig, PairwiseStats, autocast_dtype, run_pairwise, stage_runner
+from .stage import PairwiseConfig, PairwiseStats, autocast_dtype, compute_artefacts, stage_runner
 
 log = logging.getLogger(__name__)
 
@@ -57,7 +56,22 @@ MIN_IMAGES = 2
 """Fewest valid images a job needs (one pair)."""
 
 
-@dataclass
+class RunSettings(Protocol):
+    """The fields of a run's configuration that a job reads: those of
+    :class:`~mast3r_sfm_dpp.sfm.pipeline.RunConfig` (the class the pipeline passes; it sits above this layer)."""
+
+    weights: str
+    graph: str | None
+    pairs_file: str | None
+    seed: int
+    tau: float
+    on_bad_image: str
+    preprocess: PreprocessConfig
+    pairwise: PairwiseConfig
+    timeout_s: float
+
+
+@dataclass(frozen=True)
 class PairwiseJob:
     """What to compute: the inputs of :func:`run_pairwise_job`."""
 
@@ -65,25 +79,12 @@ class PairwiseJob:
     """Folder of input images."""
     out: str | os.PathLike
     """Output folder; artefacts go to ``out/artefacts`` (see :mod:`mast3r_sfm_dpp.sfm.layout`)."""
-    weights: str = "dgpp"
-    """Weights file or known name."""
-    graph: str | None = None
-    """Scene graph string; None = :func:`~mast3r_sfm_dpp.sfm.scene_graph.graphs.default_graph` of the image count."""
-    pairs_file: str | os.PathLike | None = None
-    """Explicit pair list (overrides ``graph``)."""
-    preprocess: PreprocessConfig = field(default_factory=PreprocessConfig)
-    pairwise: PairwiseConfig = field(default_factory=PairwiseConfig)
-    on_bad_image: str = "skip"
-    """'skip' or 'fail' on unreadable images."""
-    seed: int = 0
-    """Seed of the retrieval graph's key-image sampling."""
+    config: RunSettings
+    """The run's configuration (a :class:`~mast3r_sfm_dpp.sfm.pipeline.RunConfig`): weights, scene graph (None =
+    :func:`~mast3r_sfm_dpp.sfm.scene_graph.graphs.default_graph` of the image count) or pairs file, retrieval seed,
+    tau, preprocessing, pairwise stage, bad images, torchrun timeout."""
     progress: bool = True
     """Progress bars (on rank 0 only under torchrun)."""
-    timeout_s: float = DEFAULT_TIMEOUT_S
-    """torchrun only: how long a rank waits for the others (seconds; default 12 h)."""
-
-    def __post_init__(self) -> None:
-        check_timeout_s(self.timeout_s)
 
 
 @dataclass
@@ -189,39 +190,40 @@ def run_pairwise_job(job: PairwiseJob) -> PairwiseOutput | None:
 
     Returns ``None`` on the ranks other than 0 under ``torchrun`` (see the module docstring).
     """
-    with distributed_session(job.pairwise.device, job.timeout_s) as session:
+    with distributed_session(job.config.pairwise.device, job.config.timeout_s) as session:
         return _run(job, session)
 
 
 def _run(job: PairwiseJob, session: Session) -> PairwiseOutput | None:
+    run = job.config
     check_output_folder(OutputLayout(Path(job.out)).artefacts, [job.images])  # before any work
-    files, skipped = collect_images(job.images, job.on_bad_image, session, job.preprocess)
-    if job.pairs_file is None:
-        parse_graph(job.graph or default_graph(len(files)))  # a bad string fails before the network loads
+    files, skipped = collect_images(job.images, run.on_bad_image, session, run.preprocess)
+    if run.pairs_file is None:
+        parse_graph(run.graph or default_graph(len(files)))  # a bad string fails before the network loads
     else:
-        read_pairs_file(job.pairs_file, [f.name for f in files])  # so does a pairs file naming an unknown image
-    model, wid = _load_network(job.weights, session)
-    config = replace(job.pairwise, device=str(session.device))
+        read_pairs_file(run.pairs_file, [f.name for f in files])  # so does a pairs file naming an unknown image
+    model, wid = _load_network(run.weights, session)
+    config = replace(run.pairwise, device=str(session.device))
     progress = job.progress and session.is_main
     runner = PairInference(model, device=session.device, batch_size=config.batch_size,
                            autocast_dtype=autocast_dtype(config.autocast), progress=False)
-    prepared = PreparedImages(files, job.preprocess)
+    prepared = PreparedImages(files, run.preprocess)
     pairs, graph = build_pairs(files, job, runner, prepared, session, progress)
-    runner = stage_runner(model, config, prepared.__getitem__, pairs, exact=runner)  # fast CPU mode: probed here
+    runner = stage_runner(model, config, prepared.__getitem__, pairs, run.tau, exact=runner)  # fast CPU: probed here
     store = ArtefactStore(OutputLayout(Path(job.out)).artefacts)
     rank_stats: list[PairwiseStats] = []
     if session.info.is_distributed:
-        mine = _my_share(pairs, files, store, config.producer_id(wid, job.preprocess), session)
+        mine = _my_share(pairs, files, store, config.producer_id(wid, run.preprocess), session)
         runner.forget(set(runner.encodings) - images_of(pairs, mine))
-        _, stats = run_pairwise(files, [pairs[k] for k in mine], model, wid, store, config, job.preprocess,
-                                progress=progress, inference=runner, prepared=prepared)
+        _, stats = compute_artefacts(files, [pairs[k] for k in mine], model, wid, store, config, run.preprocess,
+                                     progress=progress, inference=runner, prepared=prepared, tau=run.tau)
         log.info("rank %d/%d: %d pairs, %d loaded, %d computed (%d with geometry)", session.info.rank,
                  session.info.world_size, len(mine), stats.loaded, stats.computed, stats.with_geometry)
         rank_stats = session.all_gather(stats)  # waits for every rank's share
         if not session.is_main:
             return None
-    artefacts, final = run_pairwise(files, pairs, model, wid, store, config, job.preprocess, progress=progress,
-                                    inference=runner, prepared=prepared)
+    artefacts, final = compute_artefacts(files, pairs, model, wid, store, config, run.preprocess, progress=progress,
+                                         inference=runner, prepared=prepared, tau=run.tau)
     # the merge pass reloads what the ranks wrote: only what it had to compute adds to their counts
     stats = _merge_stats(rank_stats + [replace(final, loaded=0)]) if rank_stats else final
     return PairwiseOutput(files, list(prepared), pairs, artefacts, skipped, stats, wid, graph, rank_stats)
@@ -239,20 +241,21 @@ def build_pairs(files: Sequence[ImageFile], job: PairwiseJob, runner: PairInfere
         UserError: bad graph string or pairs file, or no pair at all.
     """
     session = session or single_process_session()
-    if job.pairs_file is not None:
-        pairs, graph = read_pairs_file(job.pairs_file, [f.name for f in files]), "pairs file"
+    run = job.config
+    if run.pairs_file is not None:
+        pairs, graph = read_pairs_file(run.pairs_file, [f.name for f in files]), "pairs file"
     else:
-        graph = job.graph or default_graph(len(files))
+        graph = run.graph or default_graph(len(files))
         sim = None
         if parse_graph(graph)[0] == "retrieval":
             sim = similarity_matrix(np.stack(session.map_shards(
                 contiguous_shares(range(len(files)), session.info.world_size),
-                lambda indices: _descriptors(runner, prepared, indices, progress, job.pairwise.encoding_budget_mb))))
-        pairs = make_pairs(len(files), graph, sim=sim, seed=job.seed)
+                lambda indices: _descriptors(runner, prepared, indices, progress, run.pairwise.encoding_budget_mb))))
+        pairs = make_pairs(len(files), graph, sim=sim, seed=run.seed)
     pairs = session.broadcast(pairs)  # rank 0's list, even if floating-point ties differ on another machine
     log.info("%d images, graph %s: %d pairs", len(files), graph, len(pairs))
     if not pairs:
-        raise UserError(f"{job.pairs_file or job.images}: no pair to compute (graph {graph})")
+        raise UserError(f"{run.pairs_file or job.images}: no pair to compute (graph {graph})")
     return pairs, graph
 
 

@@ -12,6 +12,7 @@ from __future__ import annotations
 import hashlib
 import logging
 import time
+import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field, replace
 from typing import Literal, get_args
@@ -49,17 +50,16 @@ GeometryPolicy = Literal["kept", "all", "none"]
 GEOMETRY_POLICIES: tuple[str, ...] = get_args(GeometryPolicy)
 
 
-@dataclass
+@dataclass(frozen=True)
 class PairwiseConfig:
-    """Parameters of :func:`run_pairwise`."""
+    """Parameters of :func:`compute_artefacts` (the threshold ``tau`` is the run's: :attr:`RunConfig.tau
+    <mast3r_sfm_dpp.sfm.pipeline.RunConfig.tau>`, passed to the stage)."""
 
-    tau: float = DEFAULT_TAU
-    """A pair is kept iff its score >= tau (higher = stricter). Default 0.8."""
     vote: VoteRule = "four"
     """'four': the paper's vote over both orders and both heads (default); 'two': the official
     MASt3R-SfM rule over the i->j order only."""
     geometry: GeometryPolicy = "kept"
-    """Which pairs get point maps and matches: 'kept' (score >= tau; default), 'all', 'none'."""
+    """Which pairs get point maps and matches: 'kept' (kept at the run's tau; default), 'all', 'none'."""
     batch_size: int = 4
     """Unordered pairs per decoder call (two rows each) and images per encoder call."""
     precision: Literal["float16", "float32"] = "float16"
@@ -88,7 +88,6 @@ class PairwiseConfig:
             raise ValueError(f"geometry must be one of {GEOMETRY_POLICIES}, got {self.geometry!r}")
         if self.precision not in ("float16", "float32"):
             raise ValueError(f"precision must be 'float16' or 'float32', got {self.precision!r}")
-        check_tau(self.tau)
         check_batch_size(self.batch_size)
         check_int("partner_stride", "stride of the stored partner point maps", self.partner_stride, 1, 256)
         if self.encoding_budget_mb is not None:
@@ -109,6 +108,14 @@ class PairwiseConfig:
         return hashlib.sha256(repr(sorted(parts.items())).encode()).hexdigest()[:16]
 
 
+def __getattr__(name: str):
+    if name == "run_pairwise":  # the old name of compute_artefacts
+        warnings.warn("mast3r_sfm_dpp.sfm.pairwise.stage.run_pairwise is now compute_artefacts (the pairwise entry "
+                      "point of a run is mast3r_sfm_dpp.sfm.pipeline.run_pairwise)", DeprecationWarning, stacklevel=2)
+        return compute_artefacts
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
 def autocast_dtype(name: str | None) -> torch.dtype | None:
     return {None: None, "bf16": torch.bfloat16, "fp16": torch.float16}[name]
 
@@ -126,20 +133,23 @@ class PairwiseStats:
     """Of :attr:`encoded`, images encoded again after their encoding was forgotten (memory budget)."""
 
 
-def run_pairwise(images: Sequence[ImageFile], pairs: Sequence[tuple[int, int]], model: MASt3R,
-                 weights_id: str, store: ArtefactStore, config: PairwiseConfig | None = None,
-                 preprocess: PreprocessConfig | None = None, progress: bool = True,
-                 inference: PairInference | None = None, prepared: Sequence[PreprocessedImage] | None = None
-                 ) -> tuple[list[PairArtefact], PairwiseStats]:
+def compute_artefacts(images: Sequence[ImageFile], pairs: Sequence[tuple[int, int]], model: MASt3R,
+                      weights_id: str, store: ArtefactStore, config: PairwiseConfig | None = None,
+                      preprocess: PreprocessConfig | None = None, progress: bool = True,
+                      inference: PairInference | None = None, prepared: Sequence[PreprocessedImage] | None = None,
+                      *, tau: float = DEFAULT_TAU) -> tuple[list[PairArtefact], PairwiseStats]:
     """Artefacts for ``pairs`` (indices into ``images``), computing only what the store lacks.
 
-    ``config`` and ``preprocess`` default (None) to ``PairwiseConfig()`` and ``PreprocessConfig()``.
+    The stage's core on images already found and paired; a run calls it through
+    :func:`mast3r_sfm_dpp.sfm.pipeline.run_pairwise` (the pairwise entry point: inputs, pairs, manifest).
+    ``config`` and ``preprocess`` default (None) to ``PairwiseConfig()`` and ``PreprocessConfig()``;
+    ``tau``: the run's threshold (which pairs are kept, for ``geometry='kept'`` and the fast CPU mode's probe).
     ``inference``: a runner that may already hold encodings (keyed by image index) to reuse;
     ``prepared``: the images already preprocessed with ``preprocess`` (same order as ``images``).
 
     Returns the artefacts in the order of ``pairs`` (oriented as given) and run statistics.
-    ``config`` / ``preprocess``: None = the defaults.
     """
+    check_tau(tau)
     config = PairwiseConfig() if config is None else config
     preprocess = PreprocessConfig() if preprocess is None else preprocess
     hashes = [im.sha256 or file_sha256(im.path) for im in images]
@@ -149,7 +159,7 @@ def run_pairwise(images: Sequence[ImageFile], pairs: Sequence[tuple[int, int]], 
     stats = PairwiseStats()
     for k, (i, j) in enumerate(pairs):
         art = store.load_valid(pair_key(hashes[i], hashes[j], producer), hashes[i], hashes[j], need_geometry=False)
-        if art is not None and _geometry_ok(art, config):
+        if art is not None and _geometry_ok(art, config, tau):
             # content-keyed: identical images share files, so the names are those of the request
             art = replace(art, image_i=images[i].name, image_j=images[j].name)
             art.score, art.branch = (v.item() for v in vote_probs(art.probs, config.vote))
@@ -164,7 +174,7 @@ def run_pairwise(images: Sequence[ImageFile], pairs: Sequence[tuple[int, int]], 
         def load(i: int) -> PreprocessedImage:
             return prepared[i] if prepared is not None else preprocess.load(images[i].path)
 
-        runner = inference or stage_runner(model, config, load, [pairs[k] for k in ordered])
+        runner = inference or stage_runner(model, config, load, [pairs[k] for k in ordered], tau)
         chunk = 4 * config.batch_size  # pairs per batch of the cache (the decoder batches within it)
         batches = [[pairs[k] for k in ordered[start:start + chunk]] for start in range(0, len(ordered), chunk)]
         first = pairs[ordered[0]][0]
@@ -175,7 +185,7 @@ def run_pairwise(images: Sequence[ImageFile], pairs: Sequence[tuple[int, int]], 
         cache.plan(batches)
         cache.forget_unneeded()  # e.g. retrieval encodings of images whose pairs are all on disk
         index = {pairs[k]: k for k in todo}
-        wants = _geometry_rule(config, model.has_dg_heads)
+        wants = _geometry_rule(config, model.has_dg_heads, tau)
         log.info("pairwise: %d pair(s) to compute at %dx%d; a time estimate follows the first pair", len(todo),
                  shape[1], shape[0])
         to_encode = len({v for k in todo for v in pairs[k]} - set(runner.encodings))
@@ -214,24 +224,26 @@ def log_time_estimate(per_pair_s: float, per_encoding_s: float, num_pairs: int, 
 
 
 def stage_runner(model: MASt3R, config: PairwiseConfig, load: Callable[[int], PreprocessedImage],
-                 pairs: Sequence[tuple[int, int]], exact: PairInference | None = None) -> PairInference:
+                 pairs: Sequence[tuple[int, int]], tau: float = DEFAULT_TAU,
+                 exact: PairInference | None = None) -> PairInference:
     """The runner of the stage in ``config``'s precision (:func:`~.precision.guarded_runner`: the fast CPU
-    mode is probed on the first ``pairs``; ``exact`` is a float32 runner to reuse)."""
-    return guarded_runner(model, load, pairs, score=lambda p: vote_probs(p, config.vote)[0], tau=config.tau,
+    mode is probed on the first ``pairs``, no score may change side of ``tau``; ``exact`` is a float32 runner
+    to reuse)."""
+    return guarded_runner(model, load, pairs, score=lambda p: vote_probs(p, config.vote)[0], tau=tau,
                           device=config.device, batch_size=config.batch_size, autocast=autocast_dtype(config.autocast),
                           fast_cpu=config.fast_cpu, exact=exact)[0]
 
 
-def _geometry_ok(art: PairArtefact, config: PairwiseConfig) -> bool:
+def _geometry_ok(art: PairArtefact, config: PairwiseConfig, tau: float) -> bool:
     """Whether a cached artefact has all the current policy asks for."""
     if art.has_geometry or config.geometry == "none":
         return True
     if config.geometry == "all":
         return False
-    return not keep(vote_probs(art.probs, config.vote)[0][0], config.tau)
+    return not keep(vote_probs(art.probs, config.vote)[0][0], tau)
 
 
-def _geometry_rule(config: PairwiseConfig, has_dg_heads: bool):
+def _geometry_rule(config: PairwiseConfig, has_dg_heads: bool, tau: float):
     """``geometry`` argument of :meth:`PairInference.iter_pairs`: a bool or a per-pair decision."""
     if config.geometry == "all" or (config.geometry == "kept" and not has_dg_heads):
         return True
@@ -239,7 +251,7 @@ def _geometry_rule(config: PairwiseConfig, has_dg_heads: bool):
         return False
 
     def kept(logits: torch.Tensor) -> bool:
-        return bool(keep(vote_probs(_probs(logits), config.vote)[0][0], config.tau))
+        return bool(keep(vote_probs(_probs(logits), config.vote)[0][0], tau))
 
     return kept
 

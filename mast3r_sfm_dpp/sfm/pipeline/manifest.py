@@ -60,6 +60,7 @@ class RunManifest:
         missing = [k for k in ("config",) if k not in data]
         if missing:
             raise UserError(f"{path}: not a complete run manifest (no {', '.join(missing)!s} entry)")
+        _drop_legacy_keys(data["config"])
         manifest = config_from_dict(cls, data, source=str(path))
         n = len(manifest.inputs)
         if any(not (0 <= i < n and 0 <= j < n) or i == j for i, j in manifest.pairs):
@@ -67,6 +68,13 @@ class RunManifest:
                 raise UserError(f"{path}: the manifest lists pairs but no input images")
             raise UserError(f"{path}: a pair refers to an image index outside 0..{n - 1}")
         return manifest
+
+
+def _drop_legacy_keys(config: object) -> None:
+    """Forget what manifests of earlier releases hold that the current :class:`RunConfig` has not: a copy of
+    ``tau`` in ``pairwise`` (always equal to the run's ``tau``, which is what is read)."""
+    if isinstance(config, dict) and isinstance(config.get("pairwise"), dict):
+        config["pairwise"].pop("tau", None)
 
 
 def previous_manifest(path: Path) -> RunManifest | None:

@@ -58,10 +58,7 @@ def run_pairwise(images: str | os.PathLike, out: str | os.PathLike, config: RunC
     if video is not None and graph is None and config.pairs_file is None:
         graph = sequential_graph(len(video.used))
         log.info("video: sequential scene graph %s", graph)
-    job = PairwiseJob(images=images, out=layout.root, weights=weights, graph=graph,
-                      pairs_file=config.pairs_file, preprocess=config.preprocess, pairwise=config.pairwise,
-                      on_bad_image=config.on_bad_image, seed=config.seed, progress=progress,
-                      timeout_s=config.timeout_s)
+    job = PairwiseJob(images, layout.root, replace(config, weights=weights, graph=graph), progress)
     if not is_main_rank():  # rank 0 holds the folder and writes its results
         return run_pairwise_job(job)
     prepare_output(layout)

@@ -61,7 +61,7 @@ class RunConfig:
     preprocess: PreprocessConfig = field(default_factory=PreprocessConfig)
     """Image front-end and network size."""
     pairwise: PairwiseConfig = field(default_factory=PairwiseConfig)
-    """Pairwise stage (its ``tau`` is kept equal to :attr:`tau`)."""
+    """Pairwise stage (it keeps pairs at :attr:`tau`, the run's one threshold)."""
     timeout_s: float = DEFAULT_TIMEOUT_S
     """torchrun only: how long ranks wait for each other, in seconds."""
     align: AlignConfig = field(default_factory=AlignConfig)
@@ -123,10 +123,8 @@ class RunConfig:
             self.align = replace(self.align, known_intrinsics=True)
         if self.graph is not None:
             parse_graph(self.graph)
-        # one tau for the whole run; without the filter every pair needs its geometry
-        self.pairwise = replace(self.pairwise, tau=self.tau,
-                                geometry="all" if not self.filter_enabled and self.pairwise.geometry == "kept"
-                                else self.pairwise.geometry)
+        if not self.filter_enabled and self.pairwise.geometry == "kept":  # every pair is kept: all need geometry
+            self.pairwise = replace(self.pairwise, geometry="all")
 
     def to_dict(self) -> dict:
         return config_to_dict(self)

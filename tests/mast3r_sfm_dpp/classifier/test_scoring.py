@@ -7,6 +7,7 @@ import signal
 import subprocess
 import sys
 import time
+from dataclasses import replace
 from itertools import combinations
 from pathlib import Path
 
@@ -16,7 +17,8 @@ import pytest
 from backbone.checkpoint import load_model
 from backbone.preprocess import PreprocessConfig
 from heads.vote import four_score_vote, two_score_vote
-from mast3r_sfm_dpp.classifier.scoring import CSV_COLUMNS, read_scores_csv, score_pairs
+from mast3r_sfm_dpp.classifier.scoring import CSV_COLUMNS, ScoringConfig, read_scores_csv, score_pairs
+from mast3r_sfm_dpp.sfm.pairwise.stage import PairwiseConfig
 
 REPO = Path(__file__).resolve().parents[3]
 SMALL = PreprocessConfig(size=224)
@@ -51,6 +53,11 @@ def test_reference_pair_scores(model, reference, manifest):
     two = score_pairs(paths, [(0, 1)], model, preprocess=pre, vote="two", progress=False)[0]
     assert abs(two.score - float(z["score_two_score_pq"])) <= tol
     assert two.branch == two_score_vote(*sm[:2]).branch
+    # the same through a ScoringConfig: the pairwise stage's vote field, the threshold beside it
+    config = ScoringConfig(tau=two.score, preprocess=pre, pairwise=PairwiseConfig(vote="two"))
+    again = config.score(paths, [(0, 1)], model, progress=False)[0]
+    assert again.score == two.score and again.keep
+    assert not replace(config, tau=min(1.0, two.score + 1e-3)).score(paths, [(0, 1)], model, progress=False)[0].keep
 
 
 @pytest.mark.slow

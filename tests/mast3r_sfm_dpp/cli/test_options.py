@@ -53,7 +53,7 @@ def test_only_given_options_override_a_base_config():
     base = RunConfig(tau=0.9, glb=True, align=dataclasses.replace(RunConfig().align, niter2=7))
     cfg = apply_options(base, p.parse_args(["--level", "coarse", "--no-filter", "--tau", "0.8"]), ALL)
     assert cfg.align.level == "coarse" and cfg.align.niter2 == 7 and cfg.glb      # untouched fields kept
-    assert cfg.tau == 0.8 and cfg.pairwise.tau == 0.8 and not cfg.filter_enabled  # given one = default value
+    assert cfg.tau == 0.8 and not cfg.filter_enabled  # given one = default value
     assert apply_options(base, p.parse_args([]), ALL) == base
 
 

@@ -247,13 +247,13 @@ def fake_pairwise(monkeypatch, scene):
     seen = []
 
     def job(job):
-        seen.append(job.weights)
+        seen.append(job.config.weights)
         files = [ImageFile(Path(job.images), n, (64, 48), hashes[n]) for n in scene.names]
         pairs = [(scene.names.index(a.image_i), scene.names.index(a.image_j)) for a in scene.artefacts]
         from mast3r_sfm_dpp.network import weights_id
 
         return PairwiseOutput(files, [], pairs, list(scene.artefacts), {}, PairwiseStats(loaded=len(pairs)),
-                              weights_id(job.weights), "complete")
+                              weights_id(job.config.weights), "complete")
 
     monkeypatch.setattr(pairwise_run, "run_pairwise_job", job)
     return seen

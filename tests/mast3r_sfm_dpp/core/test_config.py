@@ -78,7 +78,8 @@ def test_run_config_round_trip_and_validation():
     cfg = RunConfig(tau=0.9, filter_enabled=False)
     back = config_from_dict(RunConfig, json.loads(json.dumps(cfg.to_dict())))
     assert back == cfg
-    assert back.pairwise.tau == 0.9 and back.pairwise.geometry == "all"  # one tau; no filter -> all geometry
+    assert back.tau == 0.9 and back.pairwise.geometry == "all"  # no filter -> every pair needs its geometry
+    assert not hasattr(back.pairwise, "tau")  # one tau: the run's
     with pytest.raises(UserError, match="level"):
         config_from_dict(RunConfig, {"align": {"level": "fine"}})
 

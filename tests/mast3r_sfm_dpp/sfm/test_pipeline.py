@@ -120,3 +120,31 @@ def test_incomplete_manifests_are_refused_naming_the_file(tmp_path, data, messag
     path.write_text(json.dumps({"version": MANIFEST_VERSION, **data}))
     with pytest.raises(UserError, match=f"config.json: .*{message}"):
         RunManifest.read(path)
+
+
+def test_manifests_of_earlier_releases_are_read(tmp_path):
+    """Earlier releases kept a copy of tau in ``config.pairwise``: such a manifest still reads, at the run's tau."""
+    from mast3r_sfm_dpp.sfm.pipeline import MANIFEST_VERSION, RunManifest
+
+    config = RunConfig(tau=0.7, filter_enabled=False).to_dict()
+    config["pairwise"]["tau"] = 0.7
+    path = tmp_path / "config.json"
+    path.write_text(json.dumps({"version": MANIFEST_VERSION, "config": config, "inputs": [["a.png", "x"],
+                                                                                        ["b.png", "y"]],
+                                "pairs": [[0, 1]], "producer_id": "p"}))
+    manifest = RunManifest.read(path)
+    assert manifest.config == RunConfig(tau=0.7, filter_enabled=False) and manifest.pairs == [(0, 1)]
+    config["pairwise"]["speed"] = 1  # anything else unknown is still refused
+    path.write_text(json.dumps({"version": MANIFEST_VERSION, "config": config}))
+    with pytest.raises(Exception, match="unknown key.*speed"):
+        RunManifest.read(path)
+
+
+def test_configs_are_frozen_and_derived_by_replace():
+    import dataclasses
+
+    cfg = RunConfig()
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        cfg.tau = 0.5
+    other = dataclasses.replace(cfg, tau=0.5, filter_enabled=False)
+    assert (cfg.tau, cfg.pairwise.geometry) == (0.8, "kept") and (other.tau, other.pairwise.geometry) == (0.5, "all")

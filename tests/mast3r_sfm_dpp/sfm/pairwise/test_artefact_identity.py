@@ -20,7 +20,7 @@ from mast3r_sfm_dpp.network import weights_id
 from mast3r_sfm_dpp.sfm.filter import filter_graph
 from mast3r_sfm_dpp.sfm.images import discover_images, validate_images
 from mast3r_sfm_dpp.sfm.pairwise.artefact import ArtefactStore
-from mast3r_sfm_dpp.sfm.pairwise.stage import PairwiseConfig, run_pairwise
+from mast3r_sfm_dpp.sfm.pairwise.stage import PairwiseConfig, compute_artefacts
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
@@ -48,9 +48,9 @@ def twins(tmp_path):
 def test_identical_images_keep_their_own_names(model, twins, tmp_path):
     """(a, c) and (b, c) share one file; a rerun must still report both edges under their own names."""
     store = ArtefactStore(tmp_path / "store")
-    config = PairwiseConfig(device="cpu", tau=0.0, geometry="all")
-    first, _ = run_pairwise(twins, PAIRS, model, "tiny", store, config, PRE, progress=False)
-    second, stats = run_pairwise(twins, PAIRS, model, "tiny", store, config, PRE, progress=False)
+    config = PairwiseConfig(device="cpu", geometry="all")
+    first, _ = compute_artefacts(twins, PAIRS, model, "tiny", store, config, PRE, progress=False)
+    second, stats = compute_artefacts(twins, PAIRS, model, "tiny", store, config, PRE, progress=False)
     assert stats.loaded == len(PAIRS) and stats.computed == 0
     asked = [(twins[i].name, twins[j].name) for i, j in PAIRS]
     for arts in (first, second):
@@ -67,13 +67,13 @@ def test_tampered_artefact_is_recomputed(model, twins, tmp_path, caplog):
     """A file whose meta is mistyped is reported and recomputed on the next run (the network runs again)."""
     store = ArtefactStore(tmp_path / "store")
     config = PairwiseConfig(device="cpu")
-    run_pairwise(twins, PAIRS[2:], model, "tiny", store, config, PRE, progress=False)
+    compute_artefacts(twins, PAIRS[2:], model, "tiny", store, config, PRE, progress=False)
     (key,) = store.keys()
     arrays = dict(np.load(store.path(key)))
     arrays["meta"] = np.array(str(arrays["meta"]).replace('"has_geometry": false', '"has_geometry": "no"')
                               .replace('"has_geometry": true', '"has_geometry": "yes"'))
     np.savez(store.path(key), **arrays)
-    _, stats = run_pairwise(twins, PAIRS[2:], model, "tiny", store, config, PRE, progress=False)
+    _, stats = compute_artefacts(twins, PAIRS[2:], model, "tiny", store, config, PRE, progress=False)
     assert stats.computed == 1
     assert "has_geometry" in caplog.text and "recomputing pair" in caplog.text
     store.load(key)  # rewritten, valid again

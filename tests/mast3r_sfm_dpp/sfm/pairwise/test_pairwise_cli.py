@@ -27,6 +27,7 @@ from mast3r_sfm_dpp.sfm.pairwise.job import (
     build_pairs,
     collect_images,
 )
+from mast3r_sfm_dpp.sfm.pipeline import RunConfig
 from mast3r_sfm_dpp.sfm.scene_graph.retrieval import global_descriptor
 
 CUP = "yan2017_cup/images"
@@ -59,7 +60,7 @@ def test_retrieval_20_10_graph_on_all_64_photos(photo_sets, tiny_checkpoint, tmp
     model = load_model(tiny_checkpoint)
     runner = PairInference(model, device="cpu", progress=False)
     prepared = PreparedImages(files, PreprocessConfig(size=64))
-    job = PairwiseJob(images=photo_sets / CUP, out=tmp_path, graph="retrieval-20-10")
+    job = PairwiseJob(photo_sets / CUP, tmp_path, RunConfig(graph="retrieval-20-10"))
     pairs, graph = build_pairs(files, job, runner, prepared)
     assert graph == "retrieval-20-10" and pairs == sorted(set(pairs)) and all(i < j for i, j in pairs)
     assert 20 * 19 / 2 <= len(pairs) < 64 * 63 / 2

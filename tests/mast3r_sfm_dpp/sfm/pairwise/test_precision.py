@@ -25,7 +25,7 @@ from mast3r_sfm_dpp.core.errors import UserError
 from mast3r_sfm_dpp.sfm.images import discover_images, validate_images
 from mast3r_sfm_dpp.sfm.pairwise import precision
 from mast3r_sfm_dpp.sfm.pairwise.artefact import ArtefactStore
-from mast3r_sfm_dpp.sfm.pairwise.stage import PairwiseConfig, run_pairwise
+from mast3r_sfm_dpp.sfm.pairwise.stage import PairwiseConfig, compute_artefacts
 
 QLinear = torch.ao.nn.quantized.dynamic.Linear
 
@@ -157,8 +157,8 @@ def test_pairwise_stage_fast_cpu(model, reference, manifest, tmp_path, caplog):
         store = ArtefactStore(tmp_path / f"store{fast}")
         caplog.clear()
         with caplog.at_level(logging.INFO, logger=precision.__name__):
-            arts, stats = run_pairwise(images, pairs, model, "w", store,
-                                       PairwiseConfig(geometry="all", fast_cpu=fast), pre, progress=False)
+            arts, stats = compute_artefacts(images, pairs, model, "w", store,
+                                            PairwiseConfig(geometry="all", fast_cpu=fast), pre, progress=False)
         assert ("fast CPU mode (int8)" in caplog.text) == fast  # the int8 runner ran exactly when asked
         assert stats.computed == 3 and stats.with_geometry == 3
         out[fast] = np.array([a.score for a in arts])

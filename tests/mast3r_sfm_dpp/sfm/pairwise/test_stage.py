@@ -19,7 +19,7 @@ from backbone.inference import PairInference
 from backbone.preprocess import PreprocessConfig
 from mast3r_sfm_dpp.sfm.images import discover_images, validate_images
 from mast3r_sfm_dpp.sfm.pairwise.artefact import GEOMETRY_KEYS, ArtefactStore, pair_key
-from mast3r_sfm_dpp.sfm.pairwise.stage import PairwiseConfig, run_pairwise
+from mast3r_sfm_dpp.sfm.pairwise.stage import PairwiseConfig, compute_artefacts
 
 PRE = PreprocessConfig(size=64)
 SHAPE = (48, 64)  # network (H, W) of a 64x48 image at size 64
@@ -52,8 +52,8 @@ def images(reference, manifest, tmp_path_factory):
 def reference_run(model, images, tmp_path_factory):
     """An uninterrupted run with geometry for every pair: (store folder, artefacts)."""
     root = tmp_path_factory.mktemp("reference_store")
-    arts, stats = run_pairwise(images, PAIRS, model, "tiny", ArtefactStore(root), config(geometry="all"), PRE,
-                               progress=False)
+    arts, stats = compute_artefacts(images, PAIRS, model, "tiny", ArtefactStore(root), config(geometry="all"), PRE,
+                                    progress=False)
     assert stats.computed == len(PAIRS) and stats.with_geometry == len(PAIRS)
     return root, arts
 
@@ -128,18 +128,18 @@ class CrashingStore(ArtefactStore):
 def test_resume_after_crash_recomputes_only_missing_pairs(model, images, reference_run, tmp_path, monkeypatch):
     _, ref = reference_run
     with pytest.raises(RuntimeError, match="simulated crash"):
-        run_pairwise(images, PAIRS, model, "tiny", CrashingStore(tmp_path, limit=4), config(geometry="all"), PRE,
-                     progress=False)
+        compute_artefacts(images, PAIRS, model, "tiny", CrashingStore(tmp_path, limit=4), config(geometry="all"), PRE,
+                          progress=False)
     store = ArtefactStore(tmp_path)
     assert len(store.keys()) == 4
     count = Counter(model, monkeypatch)
-    arts, stats = run_pairwise(images, PAIRS, model, "tiny", store, config(geometry="all"), PRE, progress=False)
+    arts, stats = compute_artefacts(images, PAIRS, model, "tiny", store, config(geometry="all"), PRE, progress=False)
     assert count.pairs == len(PAIRS) - 4 and count.heads == 2 * (len(PAIRS) - 4)
     assert (stats.loaded, stats.computed) == (4, len(PAIRS) - 4)
     for a, b in zip(arts, ref):
         assert_same(a, b)
     count.decoded = 0
-    run_pairwise(images, PAIRS, model, "tiny", store, config(geometry="all"), PRE, progress=False)
+    compute_artefacts(images, PAIRS, model, "tiny", store, config(geometry="all"), PRE, progress=False)
     assert count.decoded == 0  # a third run computes nothing
 
 
@@ -152,7 +152,7 @@ def test_corrupt_and_foreign_artefacts_are_recomputed(model, images, reference_r
     # pair (2, 3)'s file replaced by pair (0, 4)'s: right name, other images inside
     shutil.copyfile(store.path(key_of(images, 0, 4, cfg)), store.path(key_of(images, 2, 3, cfg)))
     count = Counter(model, monkeypatch)
-    arts, stats = run_pairwise(images, PAIRS, model, "tiny", store, cfg, PRE, progress=False)
+    arts, stats = compute_artefacts(images, PAIRS, model, "tiny", store, cfg, PRE, progress=False)
     assert count.pairs == 2 and stats.computed == 2
     assert "unreadable" in caplog.text and "belongs to other images" in caplog.text
     for a, b in zip(arts, ref):
@@ -171,11 +171,11 @@ def test_changed_image_bytes_or_producer_recompute(model, images, reference_run,
     Image.fromarray(pixels).save(folder / images[2].name)
     edited = validate_images(discover_images(folder))[0]
     count = Counter(model, monkeypatch)
-    run_pairwise(edited, PAIRS, model, "tiny", store, config(geometry="all"), PRE, progress=False)
+    compute_artefacts(edited, PAIRS, model, "tiny", store, config(geometry="all"), PRE, progress=False)
     assert count.pairs == sum(2 in p for p in PAIRS)  # only the 4 pairs of the edited image
     count.decoded = 0
-    arts, _ = run_pairwise(images, PAIRS[:1], model, "tiny", store, config(geometry="all", precision="float32"),
-                           PRE, progress=False)
+    arts, _ = compute_artefacts(images, PAIRS[:1], model, "tiny", store, config(geometry="all", precision="float32"),
+                                PRE, progress=False)
     assert count.pairs == 1 and arts[0].geometry["pts_ii"].dtype == np.float32  # other producer: recomputed
 
 
@@ -189,22 +189,22 @@ def test_geometry_only_for_kept_pairs_and_upgrade_when_tau_lowered(model, images
     assert 0 < kept.sum() < len(PAIRS)
     store = ArtefactStore(tmp_path)
     count = Counter(model, monkeypatch)
-    arts, _ = run_pairwise(images, PAIRS, model, "tiny", store, config(tau=tau), PRE, progress=False)
+    arts, _ = compute_artefacts(images, PAIRS, model, "tiny", store, config(), PRE, progress=False, tau=tau)
     assert [a.has_geometry for a in arts] == kept.tolist()
     assert count.heads == 2 * kept.sum()  # the 3D/descriptor heads ran for the kept pairs only
     np.testing.assert_allclose([a.score for a in arts], scores, atol=1e-5)
 
     count.decoded = count.heads = 0
-    arts, stats = run_pairwise(images, PAIRS, model, "tiny", store, config(tau=float(scores.min())), PRE,
-                               progress=False)
+    arts, stats = compute_artefacts(images, PAIRS, model, "tiny", store, config(), PRE, progress=False,
+                                    tau=float(scores.min()))
     assert all(a.has_geometry for a in arts)
     assert count.pairs == (~kept).sum() == stats.computed  # only the score-only artefacts were upgraded
     for a, b in zip(arts, ref):
         assert_same(a, b)
 
     count.decoded = count.heads = 0
-    arts, _ = run_pairwise(images, PAIRS, model, "tiny", ArtefactStore(tmp_path / "none"), config(geometry="none"),
-                           PRE, progress=False)
+    arts, _ = compute_artefacts(images, PAIRS, model, "tiny", ArtefactStore(tmp_path / "none"), config(geometry="none"),
+                                PRE, progress=False)
     assert count.heads == 0 and not any(a.has_geometry for a in arts)
 
 
@@ -234,8 +234,8 @@ def test_artefact_contents(model, images, reference_run):
         assert len(np.unique(np.concatenate([xy_i, xy_j], 1), axis=0)) == len(xy_i)
     # the store keeps one file per unordered pair; asking for (j, i) returns the same pair swapped
     assert len(ArtefactStore(root).keys()) == len(PAIRS)
-    swapped, stats = run_pairwise(images, [(3, 0)], model, "tiny", ArtefactStore(root), config(geometry="all"), PRE,
-                                  progress=False)
+    swapped, stats = compute_artefacts(images, [(3, 0)], model, "tiny", ArtefactStore(root), config(geometry="all"),
+                                       PRE, progress=False)
     assert stats.loaded == 1 and swapped[0].image_i == images[3].name
     np.testing.assert_array_equal(swapped[0].probs, art.probs[[2, 3, 0, 1]])
     np.testing.assert_array_equal(swapped[0].geometry["xy_i"], g["xy_j"])
@@ -245,14 +245,24 @@ def test_artefact_contents(model, images, reference_run):
 def test_a_tight_encoding_budget_recomputes_encodings_not_pairs(model, images, reference_run, tmp_path, caplog):
     _, ref = reference_run
     caplog.set_level("INFO", logger="mast3r_sfm_dpp.sfm.pairwise")
-    one = run_pairwise(images, PAIRS, model, "tiny", ArtefactStore(tmp_path / "b"),
-                       PairwiseConfig(device="cpu", batch_size=1, geometry="all", encoding_budget_mb=1e-6), PRE,
-                       progress=False)
-    _, unbounded = run_pairwise(images, PAIRS, model, "tiny", ArtefactStore(tmp_path / "c"),
-                                config(geometry="all", encoding_budget_mb=None), PRE, progress=False)
+    one = compute_artefacts(images, PAIRS, model, "tiny", ArtefactStore(tmp_path / "b"),
+                            PairwiseConfig(device="cpu", batch_size=1, geometry="all", encoding_budget_mb=1e-6), PRE,
+                            progress=False)
+    _, unbounded = compute_artefacts(images, PAIRS, model, "tiny", ArtefactStore(tmp_path / "c"),
+                                     config(geometry="all", encoding_budget_mb=None), PRE, progress=False)
     arts, tight = one
     assert unbounded.encoded == 5 and unbounded.recomputed == 0  # each image encoded once
     assert tight.computed == len(PAIRS) and tight.encoded == 5 + tight.recomputed >= 5
     for a, b in zip(arts, ref):
         assert_same(a, b)
     assert "recomputed" in caplog.text and "on disk" in caplog.text  # encodings and the disk estimate logged
+
+
+def test_the_old_name_of_compute_artefacts_warns_and_works():
+    from mast3r_sfm_dpp.sfm.pairwise import stage
+
+    with pytest.warns(DeprecationWarning, match="compute_artefacts"):
+        old = stage.run_pairwise
+    assert old is compute_artefacts
+    with pytest.raises(AttributeError):
+        stage.no_such_name  # noqa: B018
