@@ -92,7 +92,7 @@ PRESETS: dict[str, NoisePreset] = {
 }
 
 
-@dataclass
+@dataclass(frozen=True)
 class SyntheticConfig:
     """What to generate. Defaults: 8 cameras on a 120 degree arc at 512x384, swin-2-noncyclic, clean."""
 

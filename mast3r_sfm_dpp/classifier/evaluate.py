@@ -38,7 +38,7 @@ ALL = "all"
 """Name of the pooled entry when several pair sets are evaluated."""
 
 
-@dataclass
+@dataclass(frozen=True)
 class EvalConfig:
     """What an evaluation run depends on (stored in ``report.json``)."""
 

@@ -77,7 +77,7 @@ RESUMABLE_CHANGES = {"epochs", "resume", "device", "num_workers", "cache_dir"}
 """Options that may differ between a run and its resumption."""
 
 
-@dataclass
+@dataclass(frozen=True)
 class TrainConfig:
     """Everything a training run depends on (written to ``train_config.json``)."""
 

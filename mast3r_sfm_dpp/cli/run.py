@@ -1,4 +1,5 @@
-"""``run``: a folder of photos in, a doppelganger-free reconstruction out (library: ``reconstruct``)."""
+"""``run``: a folder of photos in, a doppelganger-free reconstruction out (library: ``reconstruct``; the COLMAP back
+ends wrap it: :func:`~mast3r_sfm_dpp.integrations.colmap.backend.run_with_backend`)."""
 from __future__ import annotations
 
 import argparse
@@ -23,7 +24,7 @@ from mast3r_sfm_dpp.integrations.colmap.backend import (
     run_with_backend,
 )
 from mast3r_sfm_dpp.integrations.colmap.stages import set_colmap_verbosity
-from mast3r_sfm_dpp.sfm.pipeline import RunResult
+from mast3r_sfm_dpp.sfm.pipeline import RunResult, reconstruct
 
 HELP = "reconstruct a folder of images with the doppelganger filter (keep a pair iff score >= tau)"
 OPTIONS = {"video input": VIDEO_OPTIONS, "pairwise stage": PAIRWISE_OPTIONS, "doppelganger filter": FILTER_OPTIONS,
@@ -53,11 +54,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     config = run_config(args, [path for paths in OPTIONS.values() for path in paths])
-    if args.backend != "mast3r":
+    if args.backend == "mast3r":  # the pipeline alone
+        result = reconstruct(args.images, args.out, config, progress=not args.quiet)
+    else:
         set_colmap_verbosity(args.verbose, args.quiet)
-    colmap = apply_options(ColmapBackendConfig(), args, MAPPER_OPTIONS)
-    colmap = apply_options(colmap, args, COLMAP_OPTIONS, prefix="colmap-")
-    result = run_with_backend(args.images, args.out, config, args.backend, colmap, progress=not args.quiet)
+        colmap = apply_options(ColmapBackendConfig(), args, MAPPER_OPTIONS)
+        colmap = apply_options(colmap, args, COLMAP_OPTIONS, prefix="colmap-")
+        result = run_with_backend(args.images, args.out, config, args.backend, colmap, progress=not args.quiet)
     if result is not None:  # None: a torchrun rank other than 0
         print_summary(result)
     return 0

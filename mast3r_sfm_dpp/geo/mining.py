@@ -61,7 +61,7 @@ POSITIVE, NEGATIVE, UNKNOWN = 1, 0, -1
 """Labels: 1 = true match, 0 = doppelganger, -1 = unknown (not written unless asked)."""
 
 
-@dataclass
+@dataclass(frozen=True)
 class MiningConfig:
     """Thresholds of the mining rules (see the module docstring for the rule table)."""
 

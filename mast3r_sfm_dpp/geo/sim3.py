@@ -69,7 +69,7 @@ def _check_configuration(src: np.ndarray, dst: np.ndarray) -> None:
                                           "is not determined (rotation about their line is free)")
 
 
-@dataclass
+@dataclass(frozen=True)
 class Sim3RansacConfig:
     """RANSAC over Sim(3) with the 3-point Umeyama minimal solver."""
 

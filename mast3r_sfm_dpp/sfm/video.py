@@ -44,7 +44,7 @@ JPEG_QUALITY = 95
 _FRAME_NAME = re.compile(r"^frame_\d{6,}_t\d+\.\d{3}s\.jpg$")
 
 
-@dataclass
+@dataclass(frozen=True)
 class VideoConfig:
     """How frames are taken from a video (``run video.mp4``)."""
 

@@ -62,15 +62,17 @@ from mast3r_sfm_dpp.sfm.pipeline import (
 
 log = logging.getLogger(__name__)
 
-BACKENDS = ("mast3r", "colmap", "both")
-"""``run --backend``: the MASt3R-SfM alignment (default), COLMAP on our matches, or both."""
+COLMAP_BACKENDS = ("colmap", "both")
+"""The back ends of :func:`run_with_backend`: COLMAP on our matches, or the default one and COLMAP."""
+BACKENDS = ("mast3r", *COLMAP_BACKENDS)
+"""``run --backend``: the MASt3R-SfM alignment (default: the pipeline alone, no COLMAP), or those above."""
 BOTH_SUBFOLDER = COLMAP_SUBFOLDER
 """With ``--backend both``, the COLMAP back end's outputs go to ``OUT/colmap``."""
 MIN_DEPTH_SAMPLES = 5
 """Fewest triangulated keypoints an image needs for its scaled depth map."""
 
 
-@dataclass
+@dataclass(frozen=True)
 class ColmapBackendConfig:
     """The COLMAP back end of ``run`` (``--backend colmap``)."""
 
@@ -194,16 +196,16 @@ def _attach_depth(image: RegisteredImage, pixels: np.ndarray, xyz: np.ndarray, a
 # ---------------------------------------------------------------------------------------------- whole runs
 def run_with_backend(images: str | os.PathLike, out: str | os.PathLike, config: RunConfig, backend: str,
                      colmap: ColmapBackendConfig | None = None, progress: bool = True) -> RunResult | None:
-    """``run`` with ``backend`` (:data:`BACKENDS`); with 'both', the COLMAP result is the one returned
-    (the default one when COLMAP registered nothing).
+    """``run`` with a COLMAP back end (:data:`COLMAP_BACKENDS`), around the pipeline's
+    :func:`~mast3r_sfm_dpp.sfm.pipeline.reconstruct` (which alone is ``run --backend mast3r``); with 'both',
+    the COLMAP result is the one returned (the default one when COLMAP registered nothing).
 
     Returns ``None`` on torchrun ranks other than 0.
     """
-    if backend not in BACKENDS:
-        raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+    if backend not in COLMAP_BACKENDS:
+        raise ValueError(f"backend must be one of {COLMAP_BACKENDS} (the default back end is "
+                         f"mast3r_sfm_dpp.reconstruct), got {backend!r}")
     colmap = colmap or ColmapBackendConfig()
-    if backend == "mast3r":
-        return reconstruct(images, out, config, progress)
     if backend == "colmap":
         aligner = ColmapAligner(out, colmap)
         aligner.images = Path(images)

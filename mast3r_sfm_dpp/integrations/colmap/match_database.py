@@ -35,7 +35,7 @@ FOCAL_PRIOR = 1.2
 """COLMAP's default focal length guess: this times the longest image side."""
 
 
-@dataclass
+@dataclass(frozen=True)
 class MatchDatabaseConfig:
     """How our matches become a COLMAP database."""
 

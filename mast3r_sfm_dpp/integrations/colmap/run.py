@@ -133,7 +133,7 @@ def _edges(pairs: list[VerifiedPair], scores: list[PairScore]) -> list[Edge]:
 
 
 # ---------------------------------------------------------------------------------------------- whole runs
-@dataclass
+@dataclass(frozen=True)
 class ColmapRunConfig:
     """Everything ``colmap`` needs; saved as ``OUT/config.json``."""
 

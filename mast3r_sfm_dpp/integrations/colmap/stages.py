@@ -33,7 +33,7 @@ def set_colmap_verbosity(verbose: bool, quiet: bool = False) -> None:
 
 
 # ---------------------------------------------------------------------------------------------- configs
-@dataclass
+@dataclass(frozen=True)
 class ColmapConfig:
     """How COLMAP (through pycolmap) extracts, matches and maps."""
 

@@ -44,7 +44,7 @@ def check_kernel(name: str, value: str) -> None:
     raise UserError(f"{name} (robust kernel) must be one of {', '.join(KERNELS)} with g > 0, got {value!r}")
 
 
-@dataclass
+@dataclass(frozen=True)
 class AlignConfig:
     """How to align one component. Defaults are the ones validated on the synthetic scenes of docs/method.md §8.2."""
 

@@ -28,7 +28,7 @@ import torch
 from backbone.inference import PairInference
 from backbone.model import MASt3R
 from backbone.quantize import quantization_available, quantized_copy
-from heads.vote import softmax_probs
+from heads.vote import keep, softmax_probs
 from mast3r_sfm_dpp.core.errors import UserError
 
 log = logging.getLogger(__name__)
@@ -92,7 +92,7 @@ def check_fast_mode(fast: PairInference, exact: PairInference, load: Loader,
     """Score ``pairs`` with both runners and apply the bound (:data:`MAX_SCORE_DEVIATION`, no side change)."""
     s_fast, s_exact = probe_scores(fast, load, pairs, score), probe_scores(exact, load, pairs, score)
     deviation = float(np.abs(s_fast - s_exact).max())
-    flipped = int(((s_fast >= tau) != (s_exact >= tau)).sum())
+    flipped = int((keep(s_fast, tau) != keep(s_exact, tau)).sum())
     return FastModeCheck(len(pairs), deviation, flipped, deviation <= MAX_SCORE_DEVIATION and flipped == 0)
 
 

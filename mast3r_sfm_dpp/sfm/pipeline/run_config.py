@@ -33,7 +33,7 @@ COLMAP back end of :mod:`mast3r_sfm_dpp.integrations.colmap.backend`. An aligner
 method ``writing_into(folder)`` that returns one writing into ``folder`` (the run's staging folder)."""
 
 
-@dataclass
+@dataclass(frozen=True)
 class RunConfig:
     """Everything ``run`` needs; saved in ``OUT/config.json`` next to the outputs (see :class:`RunManifest`)."""
 
@@ -116,15 +116,16 @@ class RunConfig:
         if self.tsdf_voxel is not None:
             check_positive("tsdf_voxel", "TSDF voxel size in world units (--tsdf)", self.tsdf_voxel)
         check_field_types(self)
-        for name in ("masks", "intrinsics", "poses"):  # absolute: `align OUT` may run from another folder
-            if getattr(self, name) is not None:
-                setattr(self, name, str(Path(getattr(self, name)).resolve()))
-        if self.intrinsics is not None and not self.align.known_intrinsics:
-            self.align = replace(self.align, known_intrinsics=True)
         if self.graph is not None:
             parse_graph(self.graph)
+        # the values the other fields imply, settled once at construction (the only writes to a frozen config)
+        for name in ("masks", "intrinsics", "poses"):  # absolute: `align OUT` may run from another folder
+            if getattr(self, name) is not None:
+                object.__setattr__(self, name, str(Path(getattr(self, name)).resolve()))
+        if self.intrinsics is not None and not self.align.known_intrinsics:
+            object.__setattr__(self, "align", replace(self.align, known_intrinsics=True))
         if not self.filter_enabled and self.pairwise.geometry == "kept":  # every pair is kept: all need geometry
-            self.pairwise = replace(self.pairwise, geometry="all")
+            object.__setattr__(self, "pairwise", replace(self.pairwise, geometry="all"))
 
     def to_dict(self) -> dict:
         return config_to_dict(self)

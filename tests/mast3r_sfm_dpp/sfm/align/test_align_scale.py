@@ -3,6 +3,7 @@ alignment cache (rerun after a crash in export, invalidation, corrupt files), th
 and on a small-baseline ring."""
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -165,7 +166,7 @@ def test_rerun_after_a_crash_in_export_does_not_optimise_again(small, tmp_path, 
         reconstruct_from_artefacts(small.artefacts, small.images, tmp_path, cfg, names=small.names)
     assert len(calls) == 2  # two components aligned, then export crashed
     monkeypatch.setattr(from_artefacts, "export_reconstruction", real_export)
-    cfg.sparse_only = True  # another export option: still the same alignment
+    cfg = dataclasses.replace(cfg, sparse_only=True)  # another export option: still the same alignment
     first = reconstruct_from_artefacts(small.artefacts, small.images, tmp_path, cfg, names=small.names)
     assert len(calls) == 2  # nothing optimised again
     assert all(c.stats.get("from_cache") for c in first.reconstruction.components)
