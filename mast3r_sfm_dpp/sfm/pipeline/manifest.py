@@ -79,14 +79,12 @@ def _drop_legacy_keys(config: object) -> None:
 
 def previous_manifest(path: Path) -> RunManifest | None:
     """The manifest an earlier run left at ``path``, or None (none there, unreadable, or unfinished)."""
-    if not Path(path).is_file():
-        return None
     try:
-        manifest = RunManifest.read(path)
+        manifest = RunManifest.read(path) if Path(path).is_file() else None
     except UserError as exc:
         log.info("previous run manifest not usable, all photos count as new: %s", exc)
         return None
-    return manifest if manifest.producer_id else None
+    return manifest if manifest is not None and manifest.producer_id else None
 
 
 def input_changes(previous: RunManifest | None, current: RunManifest) -> dict:
