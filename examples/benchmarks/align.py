@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import resource
 import time
+from dataclasses import replace
 
 import numpy as np
 
@@ -39,7 +40,7 @@ def run(n: int, iters: int | None, threads: int | None, device: str, graph: str 
                                        preset="mild", dtype="float16"))
     cfg = AlignConfig(level="refine", num_threads=threads, device=device)
     if iters is not None:
-        cfg.niter1 = cfg.niter2 = iters
+        cfg = replace(cfg, niter1=iters, niter2=iters)
     before = _rss_mb()
     t0 = time.perf_counter()
     comp = align_component(scene.artefacts, scene.images, cfg)

@@ -24,6 +24,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from dataclasses import replace
 
 import numpy as np
 
@@ -53,7 +54,7 @@ def worker(args: argparse.Namespace) -> dict:
         gen = time.perf_counter() - t0
         cfg = AlignConfig(level=args.level, device=args.device, init=args.init)
         if args.iters is not None:
-            cfg.niter1 = cfg.niter2 = args.iters
+            cfg = replace(cfg, niter1=args.iters, niter2=args.iters)
         t0 = time.perf_counter()
         comp = align_component(scene.artefacts, scene.images, cfg, progress=not args.quiet)
         total = time.perf_counter() - t0

@@ -1,4 +1,5 @@
-"""Scoring pairs with the Doppelgangers++ classifier: the library call behind ``score``.
+"""Scoring pairs with the Doppelgangers++ classifier: the library call behind ``score`` (:func:`score_pairs`)
+and its settings for the scoring commands (:class:`ScoringConfig`).
 
 Each image is encoded once, pairs are batched, both orders of every pair are decoded in one call,
 and only the classifier heads run (no 3D/descriptor heads). Threshold convention: a pair is kept iff
