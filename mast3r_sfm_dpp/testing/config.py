@@ -9,7 +9,7 @@ BASE_FOCAL = 443.4
 """Focal (px) of a 60 degree horizontal field of view at width 512."""
 
 
-@dataclass
+@dataclass(frozen=True)
 class SyntheticConfig:
     """What to generate. Defaults: 8 cameras on a 120 degree arc at 512x384, swin-2-noncyclic, clean."""
 
