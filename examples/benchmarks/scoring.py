@@ -1,68 +1,67 @@
-"""Benchmark: ``score`` and the pairwise stage against the naive per-pair forward, in one process.
+"""Benchmark: the ``score`` command and the pairwise stage against the authors' route, part by part, in one process.
 
-Full-size Doppelgangers++ architecture (DGPP_VITL_512) with random weights (timings do not depend on the
-weight values), the example renders of ``examples/images`` (6 by default) at 512x384 and a window graph
-(``swin-2``: 12 pairs of 6 images). Every figure is a ratio against a baseline run in the same process:
+Full-size Doppelgangers++ architecture (DGPP_VITL_512) with random weights (timings do not depend on the weight
+values), the example renders of ``examples/images`` at 512x384, on each graph of ``--graph``: by default a window
+graph (``swin-2``: 12 pairs of 6 images) and a retrieval graph with k = 10 neighbours on all 12 renders (its
+similarity from grey thumbnails: random weights give no meaningful encoder retrieval). Both sides run the same
+pairs in the same process (``routes.py``): ours is the whole ``score`` command (and the pairwise stage with
+``geometry='all'``), theirs the per-pair symmetric batch of 2 with every head.
 
-* **naive** = the authors' route: for every unordered pair, the official-style full forward in both orders
-  (both images encoded each time, DG heads and 3D/descriptor heads), one pair at a time;
-* **score float32** = :func:`~mast3r_sfm_dpp.classifier.scoring.score_pairs` (each image encoded once, both
-  orders and several pairs per decoder call, classifier heads only); its scores are compared with the
-  scores computed from the naive logits;
-* **score fast CPU** = the same with ``fast_cpu=True`` (int8 linears, probe guard included in the time); its
-  score deviation from float32 on the benchmark pairs and on the reference pair (tiny reference checkpoint,
-  against the official score) is printed next to the speed-up;
-* **pairwise** = :func:`~mast3r_sfm_dpp.sfm.pairwise.stage.run_pairwise` with ``geometry='all'`` (3D heads and
-  matching for every pair, artefacts written) against naive forward + the same matching per pair.
+Per side and part (read + preprocess, image checks + hashing, encoder, decoders, DG heads, 3D/desc heads,
+matching, artefact assembly, writing) it prints seconds, GFLOP and GFLOP/s, then the time outside every part and
+the totals' effective GFLOP/s (``parts.py``). Below each table: the time ratio next to the work cap (the FLOP
+ratio, what the time ratio would be at equal rates; their quotient is our effective rate over theirs) and the
+largest score difference between the sides (float32: should be below 1e-6). The fast CPU mode (int8) runs the
+same command with ``--fast-cpu``: its time, its float32-equivalent rate, the guard's probe and the largest score
+deviation over *all* the pairs against the guard's bound.
 
-Before that, a profile of the parts (encoder, decoders, DG heads, 3D/descriptor heads, matching) prints
-GFLOP/s against the float32 matmul peak measured in this process, and the attention kernels are compared
-on the model's attention shapes. Every timing prints its CPU share (see ``measure.py``).
+    PYTHONPATH=. python examples/benchmarks/scoring.py                 # full size, both graphs (long: see --budget)
+    PYTHONPATH=. python examples/benchmarks/scoring.py --quick         # full size at 224 on 3-4 images, minutes
+    PYTHONPATH=. python examples/benchmarks/scoring.py --model small   # a small random network: a smoke test
 
-    PYTHONPATH=. python examples/benchmarks/scoring.py          # full size: roughly 35 min on an idle 2-core CPU
-    PYTHONPATH=. python examples/benchmarks/scoring.py --quick  # 3 images at 224, 3 pairs: roughly 8 min idle
-
-(the naive baseline is about 10 min of the full run: ``--naive-pairs 4`` times it on 4 pairs and scales it).
-    options: --images N --window W --size S --threads T --naive-pairs N --skip-fast --skip-pairwise
+The authors' route costs most of a full-size run (about 28 s a pair idle): ``--budget S`` stops its pair loop
+after S seconds per case and ``--naive-pairs N`` after N pairs; the measured pairs are extrapolated to all of them
+(their scores compared on the measured pairs). ``--kernels`` adds the attention-kernel comparison.
+    options: --graph G (repeatable) --images N --retrieval-images N --size S --threads T --skip-fast --skip-pairwise
 """
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import logging
 import os
-import tempfile
-from collections.abc import Mapping
+import time
+from collections.abc import Iterator, Mapping
 from pathlib import Path
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 from forward import random_model  # same folder
-from measure import Timing, gflop_of, matmul_peak, timed
+from measure import matmul_peak, timed
+from parts import PartProfiler, Profile, module_bindings
+from PIL import Image
+from routes import PARTS, authors_route, pairwise_stage, profiled, score_command
 
 from backbone.checkpoint import load_model
+from backbone.config import DGPP_VITL_512
 from backbone.preprocess import PreprocessConfig, PreprocessedImage
 from heads.doppelganger import encoder_layer
-from heads.vote import vote_probs
 from mast3r_sfm_dpp.classifier.scoring import score_pairs
 from mast3r_sfm_dpp.sfm.images import discover_images, validate_images
-from mast3r_sfm_dpp.sfm.pairwise.artefact import ArtefactStore
-from mast3r_sfm_dpp.sfm.pairwise.matching import PassDescriptors, match_pair_symmetric
-from mast3r_sfm_dpp.sfm.pairwise.precision import (
-    MAX_SCORE_DEVIATION,
-    PROBE_PAIRS,
-    pair_runner,
-    positive_probs,
-)
-from mast3r_sfm_dpp.sfm.pairwise.stage import PairwiseConfig, run_pairwise
-from mast3r_sfm_dpp.sfm.scene_graph.graphs import make_pairs
+from mast3r_sfm_dpp.sfm.pairwise import precision
+from mast3r_sfm_dpp.sfm.pairwise.stage import PairwiseConfig
+from mast3r_sfm_dpp.sfm.scene_graph.graphs import make_pairs, parse_graph
+from mast3r_sfm_dpp.sfm.scene_graph.retrieval import similarity_matrix
 
 REPO = Path(__file__).resolve().parents[2]
 EXAMPLE_IMAGES = REPO / "examples" / "images"
 REFERENCE = Path(os.environ.get("MAST3R_REFERENCE_DIR", REPO.parent / "shared" / "reference"))
 """The reference set (its ``manifest.json`` lists the cases), as in the tests."""
 TAU = 0.8
+SMALL = DGPP_VITL_512.with_(enc_depth=2, dec_embed_dim=128, dec_depth=10, dec_num_heads=4)
+"""``--model small``: the full-size layout with a 2-block encoder and 128-wide decoders (seconds per run)."""
 
 
 def example_images(n: int, size: int) -> tuple[list, list[PreprocessedImage]]:
@@ -72,122 +71,106 @@ def example_images(n: int, size: int) -> tuple[list, list[PreprocessedImage]]:
     return files, [pre.load(f.path) for f in files]
 
 
-def _shape(im: PreprocessedImage) -> torch.Tensor:
-    return torch.as_tensor(im.true_shape)
+def graph_pairs(graph: str, files) -> list[tuple[int, int]]:
+    """The pairs of ``graph`` on ``files``; a retrieval graph ranks by the cosine of 32x24 grey thumbnails."""
+    sim = None
+    if parse_graph(graph)[0] == "retrieval":
+        thumbs = [np.asarray(Image.open(f.path).convert("L").resize((32, 24)), np.float64).ravel() for f in files]
+        sim = similarity_matrix(np.stack([t - t.mean() for t in thumbs]))
+    return make_pairs(len(files), graph, sim=sim)
 
 
-def naive_forward(model, images, pairs, match: bool) -> tuple[Timing, Timing, np.ndarray, int]:
-    """The baseline: per pair, both orders through the full official-style forward (all heads), then (if
-    ``match``) the symmetric matching of the pair's two passes, timed apart.
+# ---------------------------------------------------------------------------------------------- tables
+def table(title: str, sides: Mapping[str, Profile]) -> None:
+    """Seconds, GFLOP and GFLOP/s per part and side, the time outside the parts and the totals."""
+    def cell(seconds: float, gflop: float) -> str:
+        rate = f"{gflop / seconds:8.1f}" if gflop and seconds > 0 else f"{'-':>8s}"
+        return f"{seconds:9.2f} {gflop:9.1f} {rate}" if gflop else f"{seconds:9.2f} {'-':>9s} {rate}"
 
-    Returns the forward and matching timings, the (P, 4) positive-class probabilities and the match count.
-    """
-    forward, matching = Timing(0.0, 0.0, torch.get_num_threads()), Timing(0.0, 0.0, torch.get_num_threads())
-    probs, matches = [], 0
-    for i, j in pairs:
-        t, (logits, outs) = timed(lambda i=i, j=j: _both_orders(model, images[i], images[j]))
-        forward = forward + t
-        probs.append(positive_probs(logits))
-        if match:
-            (f1, f2), (b1, b2) = outs  # pass i->j: views (i, j); pass j->i: views (j, i)
-            passes = [PassDescriptors(f1["desc"][0], f2["desc"][0], f1["desc_conf"][0], f2["desc_conf"][0]),
-                      PassDescriptors(b2["desc"][0], b1["desc"][0], b2["desc_conf"][0], b1["desc_conf"][0])]
-            t, (xy, _, _) = timed(lambda passes=passes: match_pair_symmetric(passes))
-            matching, matches = matching + t, matches + len(xy)
-    return forward, matching, np.stack(probs), matches
+    print(f"\n{title}")
+    print(f"{'':32s}" + "".join(f" | {name:^28s}" for name in sides))
+    print(f"{'part':32s}" + f" | {'seconds':>9s} {'GFLOP':>9s} {'GFLOP/s':>8s}" * len(sides))
+    names = [p for p in PARTS if any(p in s.parts for s in sides.values())]
+    for part in names:
+        print(f"{part:32s}" + "".join(f" | {cell(s.parts[part].seconds, s.parts[part].gflop)}"
+                                      if part in s.parts else f" | {'':28s}" for s in sides.values()))
+    print(f"{'outside the parts':32s}" + "".join(f" | {cell(s.outside, 0)}" for s in sides.values()))
+    print(f"{'total (effective rate)':32s}" + "".join(f" | {cell(s.total.wall, s.gflop)}" for s in sides.values()))
+    print(f"{'  CPU share of the total':32s}" + "".join(f" | {s.total.share:9.2f}{'':19s}" for s in sides.values()))
 
 
-@torch.inference_mode()
-def _both_orders(model, a: PreprocessedImage, b: PreprocessedImage):
-    """(2 orders, 2 heads, 2) logits and the ((res1, res2), (res1, res2)) head outputs of a -> b and b -> a."""
-    logits, outs = [], []
-    for x, y in ((a, b), (b, a)):
-        res1, res2, lg3, lg4 = model(x.img, _shape(x), y.img, _shape(y))
-        logits.append(torch.stack((lg3[0], lg4[0])))
-        outs.append((res1, res2))
-    return torch.stack(logits), outs
+def comparison(ours: Profile, theirs: Profile, label: str) -> None:
+    ratio, cap = theirs.total.wall / ours.total.wall, theirs.gflop / ours.gflop
+    print(f"  {label}: {ratio:.2f}x the authors' route; work cap (their GFLOP / ours) {cap:.2f}x; ratio / cap "
+          f"{ratio / cap:.2f} = our effective rate / theirs ({ours.rate:.1f} / {theirs.rate:.1f} GFLOP/s)")
 
 
-def _logits(runner, images, pairs) -> list:
-    """What ``score_pairs`` does with a runner: encode every image once, decode the pairs (logits)."""
-    runner.encode_images(dict(enumerate(images)))
-    return [res.logits for res in runner.run_pairs(pairs)]
+@contextlib.contextmanager
+def probe_record() -> Iterator[list]:
+    """Collects ``(FastModeCheck, seconds)`` of every fast-mode probe while the block runs."""
+    record, original = [], precision.check_fast_mode
+
+    def check(*args, **kwargs):
+        t, out = timed(lambda: original(*args, **kwargs))
+        record.append((out, t.wall))
+        return out
+
+    bindings = module_bindings(original)
+    for module, name in bindings:
+        setattr(module, name, check)
+    try:
+        yield record
+    finally:
+        for module, name in bindings:
+            setattr(module, name, original)
 
 
-def line(label: str, t: Timing, base: Timing | None = None, extra: str = "") -> None:
-    ratio = f"  {base.wall / t.wall:5.2f}x vs naive (CPU-time ratio {base.cpu / t.cpu:5.2f}x)" if base else ""
-    print(f"{label:34s} {t}{ratio}{extra}", flush=True)
+def fast_report(exact: np.ndarray, fast: np.ndarray, probes: list, t_fast: Profile, t_exact: Profile) -> None:
+    dev = np.abs(fast - exact)
+    flips = int(((fast >= TAU) != (exact >= TAU)).sum())
+    for check, seconds in probes:
+        print(f"  fast CPU mode: probe of {check.probed} of {len(exact)} pairs ({seconds:.1f} s, both precisions), "
+              f"max deviation {check.max_deviation:.2e}, {'accepted' if check.accepted else 'REFUSED'}")
+    within = "within" if dev.max() <= precision.MAX_SCORE_DEVIATION else "ABOVE"
+    print(f"  fast CPU mode: {t_exact.total.wall / t_fast.total.wall:.2f}x float32; float32-equivalent rate "
+          f"{t_exact.gflop / t_fast.total.wall:.1f} GFLOP/s; max |score - float32| over all {len(exact)} pairs "
+          f"{dev.max():.2e} ({within} the bound {precision.MAX_SCORE_DEVIATION}; pair {int(dev.argmax())}), {flips} "
+          f"pair(s) change side of tau={TAU}")
 
 
-# ---------------------------------------------------------------------------------------------- profile
-@torch.inference_mode()
-def profile_parts(model, images, peak: float) -> None:
-    """Seconds, GFLOP and GFLOP/s of each part on the first two images, against the matmul ``peak``."""
-    a, b = images[0], images[1]
-    img = torch.cat([a.img, b.img]) if a.img.shape == b.img.shape else a.img
-    shape = torch.cat([_shape(a), _shape(b)]) if a.img.shape == b.img.shape else _shape(a)
-    tok, pos = model.encode(img, shape)
-    t1, p1, t2, p2 = tok[:1], pos[:1], tok[-1:], pos[-1:]
-    rows = (torch.cat([t1, t2]), torch.cat([p1, p2]), torch.cat([t2, t1]), torch.cat([p2, p1]))  # both orders
-    list1, list2 = model.decode(*rows)
-    hw = tuple(a.img.shape[-2:])
-    desc = [model.head_3d(1, [t[:1] for t in list1], hw), model.head_3d(2, [t[:1] for t in list2], hw)]
-    passes = [PassDescriptors(desc[0]["desc"][0], desc[1]["desc"][0], desc[0]["desc_conf"][0],
-                              desc[1]["desc_conf"][0])] * 2
-    parts = {
-        "encoder (2 images)": lambda: model.encode(img, shape),
-        "decoders (1 pair, both orders)": lambda: model.decode(*rows),
-        "DG heads (4 calls, 1 pair)": lambda: model.classify(list1, list2),
-        "3D/desc heads (2 views)": lambda: (model.head_3d(1, [t[:1] for t in list1], hw),
-                                            model.head_3d(2, [t[:1] for t in list2], hw)),
-        "matching (1 pair, 4 runs)": lambda: match_pair_symmetric(passes),
-    }
-    print(f"\nparts at {hw[1]}x{hw[0]} ({torch.get_num_threads()} threads; matmul peak {peak:.0f} GFLOP/s):")
-    print(f"{'part':34s} {'seconds':>8s} {'share':>5s} {'GFLOP':>7s} {'GFLOP/s':>8s} {'of peak':>7s} "
-          f"{'per CPU-s':>9s}")
-    network = 0.0
-    for name, fn in parts.items():
-        gflop = gflop_of(fn)
-        t, _ = timed(fn)
-        rate = gflop / t.wall
-        cpu_rate = gflop / t.cpu * t.threads  # what the rate would be with every thread busy
-        if not name.startswith("matching"):
-            network += t.wall
-        note = f"  = {t.wall / network:.1%} of the network time above" if name.startswith("matching") else ""
-        print(f"{name:34s} {t.wall:8.2f} {t.share:5.2f} {gflop:7.0f} {rate:8.1f} {rate / peak:7.0%} "
-              f"{cpu_rate:9.1f}{note}", flush=True)
-    print("  (below 60 % of the peak: attention, LayerNorm/GELU/RoPE and the DPT's memory-bound convolutions "
-          "and up-samplings run below matmul speed; 'per CPU-s' removes the load of other processes)")
-    attention_kernels(model, list1)
+# ---------------------------------------------------------------------------------------------- cases
+def score_case(model, files, pairs, args, profiler: PartProfiler) -> None:
+    names = [f.name for f in files]
+    run = score_command(model, EXAMPLE_IMAGES, names, pairs, args.size)
+    ours, exact = profiled(profiler, run)
+    theirs, naive, _ = authors_route(model, files, pairs, PreprocessConfig(size=args.size), profiler, args.budget,
+                                     args.naive_pairs)
+    sides = {"score, float32": ours, f"authors' route ({len(naive)} pairs timed)": theirs}
+    if not args.skip_fast:
+        with probe_record() as probes:
+            fast_profile, fast = profiled(profiler, score_command(model, EXAMPLE_IMAGES, names, pairs, args.size,
+                                                                  ["--fast-cpu"]), flops=False)
+        sides["score, fast CPU mode (int8)"] = fast_profile
+    table(f"score on {len(pairs)} pairs", sides)
+    comparison(ours, theirs, "score, float32")
+    diff = np.abs(exact[:len(naive)] - naive).max()
+    print(f"  max |score - authors' route| on the {len(naive)} timed pairs: {diff:.1e}")
+    if not args.skip_fast:
+        fast_report(exact, fast, probes, fast_profile, ours)
 
 
-@torch.inference_mode()
-def attention_kernels(model, list1) -> None:
-    """SDPA backends on the model's attention shapes, and the DG head's two layer implementations."""
-    from torch.nn.attention import SDPBackend, sdpa_kernel
-
-    n = list1[0].shape[1]
-    shapes = {"encoder self-attention": (2, 16, n, 64), "decoder attention": (2, 12, n, 64),
-              "DG head attention (4N tokens)": (2, 8, 4 * n, 96)}
-    print("attention kernels (seconds per call):")
-    for name, shp in shapes.items():
-        q, k, v = (torch.randn(shp) for _ in range(3))
-        cells = []
-        for backend in (SDPBackend.FLASH_ATTENTION, SDPBackend.MATH):
-            with sdpa_kernel(backend):
-                F.scaled_dot_product_attention(q, k, v)
-                t, _ = timed(lambda q=q, k=k, v=v: F.scaled_dot_product_attention(q, k, v))
-            cells.append(f"{backend.name.lower()} {t.wall:.3f} (share {t.share:.2f})")
-        t, _ = timed(lambda q=q, k=k, v=v: F.scaled_dot_product_attention(q, k, v))
-        print(f"  {name:32s} default {t.wall:.3f} (share {t.share:.2f}); " + "; ".join(cells))
-    head = model.head3
-    seq = head.token_sequence(list1)
-    layer = head.transformer_encoder.layers[0]
-    t_fused, ref = timed(lambda: layer(seq))
-    t_sdpa, ours = timed(lambda: encoder_layer(layer, seq))
-    print(f"  DG layer: fused TransformerEncoderLayer kernel {t_fused.wall:.3f} s (share {t_fused.share:.2f}), "
-          f"SDPA layer (used) {t_sdpa.wall:.3f} s (share {t_sdpa.share:.2f}), max |diff| "
-          f"{(ref - ours).abs().max().item():.1e}")
+def pairwise_case(model, files, pairs, args, profiler: PartProfiler) -> None:
+    pre = PreprocessConfig(size=args.size)
+    config = PairwiseConfig(tau=TAU, geometry="all")
+    ours, arts = profiled(profiler, pairwise_stage(model, files, pairs, config, pre))
+    theirs, _, naive = authors_route(model, files, pairs, pre, profiler, args.budget, args.naive_pairs, config)
+    table(f"pairwise stage (geometry for every pair) on {len(pairs)} pairs",
+          {"pairwise stage, float32": ours, f"authors' route ({len(naive)} pairs timed)": theirs})
+    comparison(ours, theirs, "pairwise stage")
+    mine = arts[:len(naive)]
+    print(f"  on the {len(naive)} timed pairs: max |score diff| "
+          f"{max(abs(a.score - b.score) for a, b in zip(mine, naive)):.1e}; matches "
+          f"{sum(len(a.geometry['xy_i']) for a in mine)} (ours) vs {sum(len(a.geometry['xy_i']) for a in naive)}")
 
 
 # ---------------------------------------------------------------------------------------------- deviation
@@ -222,84 +205,85 @@ def reference_deviation() -> None:
               f"same side of tau={TAU}: {(fast >= TAU) == (official >= TAU)}")
 
 
-def score_deviation(label: str, got: np.ndarray, ref: np.ndarray) -> str:
-    flips = int(((got >= TAU) != (ref >= TAU)).sum())
-    margin = float(np.abs(ref - TAU).min())
-    return (f"  {label}: max |score diff| {np.abs(got - ref).max():.2e}, {flips} of {len(ref)} pairs change side "
-            f"of tau={TAU} (closest score to tau: {margin:.3f} away)")
+@torch.inference_mode()
+def attention_kernels(model, image: PreprocessedImage) -> None:
+    """SDPA backends on the model's attention shapes, and the DG head's two layer implementations."""
+    from torch.nn.attention import SDPBackend, sdpa_kernel
+
+    tok, pos = model.encode(image.img, torch.as_tensor(image.true_shape))
+    list1, _ = model.decode(tok, pos, tok, pos)
+    n, c = list1[0].shape[1], model.config
+    shapes = {"encoder self-attention": (2, c.enc_num_heads, n, c.enc_embed_dim // c.enc_num_heads),
+              "decoder attention": (2, c.dec_num_heads, n, c.dec_embed_dim // c.dec_num_heads),
+              "DG head attention (4N tokens)": (2, 8, 4 * n, c.dec_embed_dim // 8)}
+    print("\nattention kernels (seconds per call):")
+    for name, shp in shapes.items():
+        q, k, v = (torch.randn(shp) for _ in range(3))
+        cells = []
+        for backend in (SDPBackend.FLASH_ATTENTION, SDPBackend.MATH):
+            with sdpa_kernel(backend):
+                F.scaled_dot_product_attention(q, k, v)
+                t, _ = timed(lambda q=q, k=k, v=v: F.scaled_dot_product_attention(q, k, v))
+            cells.append(f"{backend.name.lower()} {t.wall:.3f} (share {t.share:.2f})")
+        t, _ = timed(lambda q=q, k=k, v=v: F.scaled_dot_product_attention(q, k, v))
+        print(f"  {name:32s} default {t.wall:.3f} (share {t.share:.2f}); " + "; ".join(cells))
+    seq = model.head3.token_sequence(list1)
+    layer = model.head3.transformer_encoder.layers[0]
+    t_fused, ref = timed(lambda: layer(seq))
+    t_sdpa, ours = timed(lambda: encoder_layer(layer, seq))
+    print(f"  DG layer: fused TransformerEncoderLayer kernel {t_fused.wall:.3f} s (share {t_fused.share:.2f}), "
+          f"SDPA layer (used) {t_sdpa.wall:.3f} s (share {t_sdpa.share:.2f}), max |diff| "
+          f"{(ref - ours).abs().max().item():.1e}")
 
 
 # ---------------------------------------------------------------------------------------------- main
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true", help="3 images at 224, 3 pairs (sanity check)")
-    parser.add_argument("--images", type=int, default=6)
-    parser.add_argument("--window", type=int, default=2, help="swin-W graph (default 2: 12 pairs of 6 images)")
+    parser.add_argument("--quick", action="store_true", help="224, swin-1 on 3 images and retrieval-1-2 on 4")
+    parser.add_argument("--model", choices=("full", "small"), default="full")
+    parser.add_argument("--graph", action="append", help="graph string (repeatable); default swin-2 and "
+                                                         "retrieval-1-10")
+    parser.add_argument("--images", type=int, default=6, help="images of the non-retrieval graphs (default 6)")
+    parser.add_argument("--retrieval-images", type=int, default=12, help="images of retrieval graphs (default 12)")
     parser.add_argument("--size", type=int, default=512)
     parser.add_argument("--threads", type=int, default=2)
-    parser.add_argument("--naive-pairs", type=int, default=None,
-                        help="time the naive baseline on the first N pairs only and scale it (it is slow)")
+    parser.add_argument("--budget", type=float, default=None,
+                        help="seconds of the authors' pair loop per case; the timed pairs are extrapolated")
+    parser.add_argument("--naive-pairs", type=int, default=None, help="at most N pairs of the authors' loop per case")
     parser.add_argument("--skip-fast", action="store_true")
     parser.add_argument("--skip-pairwise", action="store_true")
+    parser.add_argument("--kernels", action="store_true", help="also compare the attention kernels")
     args = parser.parse_args()
     if args.quick:
-        args.images, args.window, args.size = 3, 1, 224
+        args.size, args.images, args.retrieval_images = 224, 3, 4
+        args.graph = args.graph or ["swin-1", "retrieval-1-2"]
+    args.graph = args.graph or ["swin-2", "retrieval-1-10"]
     logging.basicConfig(level=logging.WARNING)
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
 
-    model = random_model()
-    files, images = example_images(args.images, args.size)
-    pairs = make_pairs(len(images), f"swin-{args.window}")
-    h, w = images[0].shape
+    start = time.perf_counter()
+    model = random_model(DGPP_VITL_512 if args.model == "full" else SMALL)
     peak, t_peak = matmul_peak()
-    print(f"DGPP_VITL_512 (random weights), {len(images)} example images at {w}x{h}, swin-{args.window}: "
-          f"{len(pairs)} pairs, {args.threads} threads; float32 matmul peak {peak:.0f} GFLOP/s "
+    print(f"{'DGPP_VITL_512' if args.model == 'full' else 'small network'} (random weights, built in "
+          f"{time.perf_counter() - start:.0f} s), {args.threads} threads; float32 matmul peak {peak:.0f} GFLOP/s "
           f"(CPU share {t_peak.share:.2f})")
-    profile_parts(model, images, peak)
-
-    subset = pairs[: args.naive_pairs] if args.naive_pairs else pairs
-    t_naive, t_match, naive_probs, matches = naive_forward(model, images, subset, not args.skip_pairwise)
-    scale = len(pairs) / len(subset)
-    t_naive, t_match = t_naive.scaled(scale), t_match.scaled(scale)
-    note = "" if len(subset) == len(pairs) else f"  (measured on {len(subset)} pairs, scaled to {len(pairs)})"
-    print()
-    line("naive forward (all heads)", t_naive, extra=note)
-
-    t_score, scores = timed(lambda: score_pairs(images, pairs, model, tau=TAU, progress=False))
-    exact = np.array([s.score for s in scores])
-    line("score, float32", t_score, t_naive)
-    print(score_deviation("vs naive", exact[: len(subset)], vote_probs(naive_probs, "four")[0]))
+    profiler = PartProfiler()
+    for graph in args.graph:
+        n = args.retrieval_images if parse_graph(graph)[0] == "retrieval" else args.images
+        files = validate_images(discover_images(EXAMPLE_IMAGES))[0][:n]
+        pairs = graph_pairs(graph, files)
+        h, w = PreprocessConfig(size=args.size).load(files[0].path).shape
+        print(f"\n=== graph {graph}: {len(pairs)} pairs of {len(files)} images at {w}x{h} "
+              f"({2 * len(pairs) / len(files):.1f} pairs per image)")
+        score_case(model, files, pairs, args, profiler)
+        if not args.skip_pairwise:
+            pairwise_case(model, files, pairs, args, profiler)
     if not args.skip_fast:
-        t_fast, fast = timed(lambda: score_pairs(images, pairs, model, tau=TAU, progress=False, fast_cpu=True))
-        line("score, fast CPU mode (int8)", t_fast, t_naive, f"  ({t_score.wall / t_fast.wall:.2f}x vs float32)")
-        t_setup, fast_runner = timed(lambda: pair_runner(model, fast_cpu=True))
-        t_steady, _ = timed(lambda: _logits(fast_runner, images, pairs))
-        line("  steady state (runner built)", t_steady, t_naive,
-             f"  ({t_score.wall / t_steady.wall:.2f}x vs float32; one-time costs per run: int8 copy "
-             f"{t_setup.wall:.1f} s + float32 probe of {PROBE_PAIRS} pairs)")
-        print(score_deviation("vs float32", np.array([s.score for s in fast]), exact)
-              + f"; guard bound {MAX_SCORE_DEVIATION}")
-        reference_deviation()
-    if not args.skip_pairwise:
-        t_base = t_naive + t_match
         print()
-        line("naive forward + matching", t_base, extra=f"  (matching {t_match.wall:.1f} s = "
-                                                        f"{t_match.wall / t_naive.wall:.1%} of the forward; "
-                                                        f"{matches} matches on {len(subset)} pairs)")
-        pairwise(model, files, images, pairs, t_base, args.skip_fast)
-
-
-def pairwise(model, files, images, pairs, t_base: Timing, skip_fast: bool) -> None:
-    """The stage with geometry for every pair against naive forward + matching (``t_base``)."""
-    for label, fast in (("pairwise stage, float32", False), ("pairwise stage, fast CPU mode", True))[:2 - skip_fast]:
-        with tempfile.TemporaryDirectory() as tmp:
-            config = PairwiseConfig(tau=TAU, geometry="all", fast_cpu=fast)
-            t, (arts, stats) = timed(lambda tmp=tmp, config=config: run_pairwise(
-                files, pairs, model, "random", ArtefactStore(Path(tmp)), config,
-                PreprocessConfig(size=images[0].shape[1]), progress=False, prepared=images))
-        line(label, t, t_base, f"  ({stats.with_geometry} pairs with geometry, "
-                               f"{sum(len(a.geometry['xy_i']) for a in arts)} matches)")
+        reference_deviation()
+    if args.kernels:
+        attention_kernels(model, PreprocessConfig(size=args.size).load(discover_images(EXAMPLE_IMAGES)[0].path))
 
 
 if __name__ == "__main__":

@@ -5,19 +5,27 @@ linear layers of the encoder, the decoders and the Doppelgangers++ feed-forward 
 dynamic-quantised linears (:func:`backbone.quantize.quantized_copy`); everything else stays float32.
 
 Bound and check: int8 rounding moves scores by an amount that depends on the weights and the images,
-so it is measured on the run's own data before it is used. The first :data:`PROBE_PAIRS` pairs are
-scored in both precisions; the fast mode is used only if every probed score moves by at most
-:data:`MAX_SCORE_DEVIATION` **and** no probed pair changes side of tau. Otherwise the run falls back to
+so it is measured on the run's own data before it is used. :func:`probe_count` pairs (:data:`PROBE_FRACTION` of
+the run, at least :data:`PROBE_MIN`, all of them for small runs), spread evenly over the run's pair list
+(:func:`probe_pairs`), are scored in both precisions; the fast mode is used only if every probed score moves by at
+most :data:`MAX_SCORE_DEVIATION` **and** no probed pair changes side of tau. Otherwise the run falls back to
 float32 with a warning (the float32 encodings of the probe are kept). The mode is CPU-only: asking for it
 with another device, or together with autocast, is an error.
 
-The bound holds for the probed pairs; the others are not re-checked (that would cost the float32 run the
-mode saves). Measured: the reference pair with the tiny reference checkpoint moves by 1e-3 (224) and 4e-3
-(512); the full-size architecture with random weights moved 3 example pairs at 224x224 by up to 1.1e-2.
+What the guard promises: the bound holds on the probed pairs. The other pairs are not re-checked (that would
+cost the float32 run the mode saves); their deviation is of the same order but can exceed the bound (the
+scoring benchmark prints the largest deviation over all its pairs next to it). Measured: the reference pair
+with the tiny reference checkpoint moves by 1e-3 (224) and 4e-3 (512); the full-size architecture with random
+weights moved 12 example pairs at 512x384 by up to 1.3e-2, while the first 2 of them (the probe before) moved
+less than 1e-2. The probe's cost: each probed pair is decoded in both precisions and its images encoded in
+float32 too, about 1.5-2x a pair of the run in float32 when its images are shared by no other probed pair
+(``examples/benchmarks/scoring.py`` prints the probe's seconds): 5 % of the pairs costs some 10 % of a float32
+run, a good part of what the int8 mode saves (about 20 % at full size).
 """
 from __future__ import annotations
 
 import logging
+import math
 from collections.abc import Callable, Hashable, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -35,8 +43,10 @@ log = logging.getLogger(__name__)
 
 MAX_SCORE_DEVIATION = 0.01
 """Largest accepted |score(int8) - score(float32)| on a probed pair."""
-PROBE_PAIRS = 2
-"""Pairs scored in both precisions before the fast mode is accepted."""
+PROBE_FRACTION = 0.05
+"""Share of a run's pairs scored in both precisions before the fast mode is accepted."""
+PROBE_MIN = 4
+"""Fewest probed pairs (every pair of a run with fewer)."""
 
 Loader = Callable[[Hashable], Any]
 """Image id -> prepared image (anything :meth:`PairInference.encode_images` takes)."""
@@ -79,6 +89,21 @@ def pair_runner(model: MASt3R, *, device: str | None = None, batch_size: int = 4
     return PairInference(quantized_copy(model.cpu()), device="cpu", batch_size=batch_size, progress=False)
 
 
+def probe_count(num_pairs: int) -> int:
+    """Pairs probed in a run of ``num_pairs``: :data:`PROBE_FRACTION` of them (rounded up), at least
+    :data:`PROBE_MIN`, at most all."""
+    return min(num_pairs, max(PROBE_MIN, math.ceil(PROBE_FRACTION * num_pairs)))
+
+
+def probe_pairs(pairs: Sequence[tuple[Hashable, Hashable]]) -> list[tuple[Hashable, Hashable]]:
+    """The :func:`probe_count` pairs of ``pairs`` the guard checks, evenly spread over the list (first and last
+    included), so that the probe sees images from the whole run rather than its first few."""
+    n = probe_count(len(pairs))
+    if n == 0:
+        return []
+    return [pairs[k] for k in sorted({round(x) for x in np.linspace(0, len(pairs) - 1, n)})]
+
+
 def probe_scores(runner: PairInference, load: Loader, pairs: Sequence[tuple[Hashable, Hashable]],
                  score: ScoreFn) -> np.ndarray:
     """(P,) scores of ``pairs`` with ``runner`` (encoding the images it lacks, from ``load``)."""
@@ -103,8 +128,8 @@ def guarded_runner(model: MASt3R, load: Loader, pairs: Sequence[tuple[Hashable, 
     """The runner for a run over ``pairs`` (image ids; ``load(id)`` gives the prepared image) and, in fast mode,
     the guard's outcome.
 
-    Without ``fast_cpu`` this is the plain float32 (or autocast) runner and ``None``. With it, the first
-    :data:`PROBE_PAIRS` pairs are probed (:func:`check_fast_mode`) and the int8 runner is returned if they pass,
+    Without ``fast_cpu`` this is the plain float32 (or autocast) runner and ``None``. With it, the pairs of
+    :func:`probe_pairs` are probed (:func:`check_fast_mode`) and the int8 runner is returned if they pass,
     else the float32 one (with a warning). Without DG heads there is no score to check: the fast mode is refused.
     ``exact``: a float32 runner to use (and to probe with), e.g. one that already holds encodings.
     """
@@ -114,7 +139,7 @@ def guarded_runner(model: MASt3R, load: Loader, pairs: Sequence[tuple[Hashable, 
         raise UserError("the fast CPU mode is checked on classifier scores: it needs Doppelgangers++ weights")
     fast = pair_runner(model, device=device, batch_size=batch_size, autocast=autocast, fast_cpu=True)
     exact = exact or pair_runner(model, device="cpu", batch_size=batch_size)
-    check = check_fast_mode(fast, exact, load, list(pairs[:PROBE_PAIRS]), score, tau)
+    check = check_fast_mode(fast, exact, load, probe_pairs(list(pairs)), score, tau)
     if check.accepted:
         exact.forget(list(exact.encodings))
         log.info("fast CPU mode (int8): probe of %d pairs, max score deviation %.2g (bound %.2g), none across tau",

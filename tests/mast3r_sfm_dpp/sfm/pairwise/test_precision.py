@@ -9,6 +9,7 @@ quantized modules (or the guard's log line), not by a changed score.
 from __future__ import annotations
 
 import logging
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -164,3 +165,63 @@ def test_pairwise_stage_fast_cpu(model, reference, manifest, tmp_path, caplog):
         out[fast] = np.array([a.score for a in arts])
     assert np.abs(out[True] - out[False]).max() <= precision.MAX_SCORE_DEVIATION
     # whether int8 changes the scores at all depends on the CPU's kernels: not asserted
+
+
+# ---------------------------------------------------------------------------------------------- probe choice
+class _StubRunner:
+    """A runner whose (2, 2, 2) logits per pair come from ``logit(pair)`` (positive class of every head)."""
+
+    def __init__(self, logit):
+        self.logit, self.encodings, self.model = logit, {}, None
+
+    def encode_images(self, images):
+        self.encodings.update(images)
+
+    def forget(self, ids):
+        for key in list(ids):
+            self.encodings.pop(key, None)
+
+    def run_pairs(self, pairs):
+        out = []
+        for pair in pairs:
+            logits = torch.zeros(2, 2, 2)
+            logits[..., 1] = self.logit(pair)
+            out.append(SimpleNamespace(logits=logits))
+        return out
+
+
+def _guard_with(monkeypatch, pairs, moved: dict, tau: float = 0.99):
+    """The guard on ``pairs`` when int8 moves the pairs of ``moved`` (pair -> logit change) and no other."""
+    exact, fast = _StubRunner(lambda p: 0.0), _StubRunner(lambda p: moved.get(p, 0.0))
+    monkeypatch.setattr(precision, "pair_runner", lambda model, fast_cpu=False, **kwargs: fast if fast_cpu else exact)
+    model = SimpleNamespace(has_dg_heads=True)
+    runner, check = precision.guarded_runner(model, lambda i: torch.zeros(1, 3, 16, 16), pairs, score=_four,
+                                             tau=tau, fast_cpu=True)
+    return runner is fast, check
+
+
+def test_probe_count_and_spread():
+    assert [precision.probe_count(n) for n in (0, 1, 3, 4, 10, 80, 81, 1000)] == [0, 1, 3, 4, 4, 4, 5, 50]
+    pairs = [(k, k + 1) for k in range(100)]
+    probed = precision.probe_pairs(pairs)
+    assert len(probed) == precision.probe_count(100) == 5
+    assert probed[0] == pairs[0] and probed[-1] == pairs[-1]  # the whole run, not its first pairs
+    assert probed == sorted(set(probed))
+    assert precision.probe_pairs(pairs[:3]) == pairs[:3]
+
+
+def test_guard_refuses_a_deviation_beyond_the_first_pairs(monkeypatch):
+    """A pair far from the start of the run that int8 moves by 0.05 is probed, and the run stays float32."""
+    pairs = [(k, k + 1) for k in range(40)]
+    assert pairs[-1] in precision.probe_pairs(pairs) and pairs[-1] not in pairs[:2]
+    used_fast, check = _guard_with(monkeypatch, pairs, {pairs[-1]: 0.2})  # 0.5 -> 0.55
+    assert not used_fast and not check.accepted
+    assert check.probed == precision.probe_count(40) and check.max_deviation == pytest.approx(0.0498, abs=1e-3)
+
+
+def test_guard_accepts_deviations_within_the_bound(monkeypatch):
+    pairs = [(k, k + 1) for k in range(40)]
+    used_fast, check = _guard_with(monkeypatch, pairs, {p: 0.02 for p in pairs})  # 0.5 -> 0.505
+    assert used_fast and check.accepted and 0.004 < check.max_deviation <= precision.MAX_SCORE_DEVIATION
+    used_fast, check = _guard_with(monkeypatch, pairs, {p: 0.02 for p in pairs}, tau=0.502)  # all cross tau
+    assert not used_fast and check.flipped == check.probed
