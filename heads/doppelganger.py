@@ -39,7 +39,7 @@ def encoder_layer(layer: nn.TransformerEncoderLayer, x: torch.Tensor) -> torch.T
     qkv = F.linear(x, attn.in_proj_weight, attn.in_proj_bias).view(B, T, 3, heads, D // heads).permute(2, 0, 3, 1, 4)
     mixed = F.scaled_dot_product_attention(qkv[0], qkv[1], qkv[2]).transpose(1, 2).reshape(B, T, D)
     x = layer.norm1(x + attn.out_proj(mixed))
-    return layer.norm2(x + layer.linear2(F.relu(layer.linear1(x))))
+    return layer.norm2(x + layer.linear2(layer.linear1(x).relu_()))  # in place: one (B, T, 2048) tensor less
 
 
 class DoppelgangerHead(nn.Module):

@@ -11,6 +11,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import functools
+import resource
 import sys
 import time
 from collections import Counter
@@ -31,6 +32,9 @@ class Part:
     cpu: float = 0.0
     """Process CPU seconds, likewise."""
     calls: int = 0
+    fresh_mb: float = 0.0
+    """Memory the part touched for the first time (minor page faults x page size, exclusive): large tensors are
+    mapped fresh on every allocation, and each first touch of a page costs a kernel fault."""
     gflop: float = 0.0
     """Filled by :meth:`PartProfiler.count_flops`."""
 
@@ -57,16 +61,16 @@ class Profile:
 
     def scaled(self, factor: float) -> Profile:
         """The profile of ``factor`` times the work (a measured subset of pairs extrapolated)."""
-        parts = {k: Part(p.seconds * factor, p.cpu * factor, round(p.calls * factor), p.gflop * factor)
-                 for k, p in self.parts.items()}
+        parts = {k: Part(p.seconds * factor, p.cpu * factor, round(p.calls * factor), p.fresh_mb * factor,
+                         p.gflop * factor) for k, p in self.parts.items()}
         return Profile(self.total.scaled(factor), parts)
 
     def __add__(self, other: Profile) -> Profile:
         parts = {k: dataclasses.replace(p) for k, p in self.parts.items()}
         for k, p in other.parts.items():
             q = parts.setdefault(k, Part())
-            q.seconds, q.cpu, q.calls, q.gflop = q.seconds + p.seconds, q.cpu + p.cpu, q.calls + p.calls, \
-                q.gflop + p.gflop
+            q.seconds, q.cpu, q.calls = q.seconds + p.seconds, q.cpu + p.cpu, q.calls + p.calls
+            q.fresh_mb, q.gflop = q.fresh_mb + p.fresh_mb, q.gflop + p.gflop
         return Profile(self.total + other.total, parts)
 
 
@@ -85,13 +89,19 @@ def signature(value: Any) -> Any:
     return type(value).__name__
 
 
+PAGE = resource.getpagesize()
+
+
+def _faults() -> int:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+
+
 class PartProfiler:
     """Collects :class:`Part` timings from wrapped functions (see :meth:`patch` and :meth:`run`)."""
 
     def __init__(self) -> None:
         self.parts: dict[str, Part] = {}
-        self._children: list[float] = []  # per open call: wall seconds spent in wrapped callees
-        self._children_cpu: list[float] = []
+        self._children: list[list[float]] = []  # per open call: wall, CPU seconds and faults in wrapped callees
         self._examples: dict[tuple[str, Any], tuple[Callable, tuple, dict]] = {}
         self._calls: Counter = Counter()
         self.count = True
@@ -103,19 +113,18 @@ class PartProfiler:
 
         @functools.wraps(fn)
         def timed_call(*args, **kwargs):
-            self._children.append(0.0)
-            self._children_cpu.append(0.0)
-            w0, c0 = time.perf_counter(), time.process_time()
+            self._children.append([0.0, 0.0, 0])
+            w0, c0, f0 = time.perf_counter(), time.process_time(), _faults()
             try:
                 return fn(*args, **kwargs)
             finally:
-                wall, cpu = time.perf_counter() - w0, time.process_time() - c0
-                inner, inner_cpu = self._children.pop(), self._children_cpu.pop()
+                own = [time.perf_counter() - w0, time.process_time() - c0, _faults() - f0]
+                inner = self._children.pop()
                 if self._children:
-                    self._children[-1] += wall
-                    self._children_cpu[-1] += cpu
+                    self._children[-1] = [a + b for a, b in zip(self._children[-1], own)]
                 p = self.parts.setdefault(part, Part())
-                p.seconds, p.cpu, p.calls = p.seconds + wall - inner, p.cpu + cpu - inner_cpu, p.calls + 1
+                p.seconds, p.cpu, p.calls = p.seconds + own[0] - inner[0], p.cpu + own[1] - inner[1], p.calls + 1
+                p.fresh_mb += (own[2] - inner[2]) * PAGE / 2**20
                 if flops:
                     key = (part, signature((args, kwargs)))
                     self._calls[key] += 1

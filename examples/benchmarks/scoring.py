@@ -97,6 +97,9 @@ def table(title: str, sides: Mapping[str, Profile]) -> None:
     print(f"{'outside the parts':32s}" + "".join(f" | {cell(s.outside, 0)}" for s in sides.values()))
     print(f"{'total (effective rate)':32s}" + "".join(f" | {cell(s.total.wall, s.gflop)}" for s in sides.values()))
     print(f"{'  CPU share of the total':32s}" + "".join(f" | {s.total.share:9.2f}{'':19s}" for s in sides.values()))
+    for name, s in sides.items():
+        fresh = sorted(((p.fresh_mb, k) for k, p in s.parts.items() if p.fresh_mb >= 1), reverse=True)
+        print(f"  memory touched fresh (page faults), {name}: " + ", ".join(f"{k} {mb:.0f} MiB" for mb, k in fresh))
 
 
 def comparison(ours: Profile, theirs: Profile, label: str) -> None:
