@@ -51,7 +51,7 @@ def apply_rope(x: torch.Tensor, tables: RopeTables) -> torch.Tensor:
     cos, sin = tables.cos.to(x.dtype), tables.sin.to(x.dtype)
     # partner of channel i inside each half is i +- D/2: swap the two quarters of each half
     swapped = x.unflatten(-1, (2, 2, -1)).flip(-2).flatten(-3)
-    return torch.addcmul(x * cos, swapped, sin)
+    return (x * cos).addcmul_(swapped, sin)  # the addcmul kernel, in place: one (B, heads, N, hd) tensor less
 
 
 def rope_2d(x: torch.Tensor, pos: torch.Tensor, base: float = 100.0) -> torch.Tensor:

@@ -25,18 +25,16 @@ from measure import Timing, gflop_of  # same folder
 
 @dataclass
 class Part:
-    """What one part did in a run."""
+    """What one part did in a run: wall and CPU ``seconds`` and ``cpu`` (exclusive of the parts it called), its
+    ``calls``, ``fresh_mb`` (memory it touched for the first time: minor page faults x page size, exclusive; large
+    tensors are mapped fresh on every allocation and each first touch of a page costs a kernel fault) and its
+    ``gflop`` (filled by :meth:`PartProfiler.count_flops`)."""
 
     seconds: float = 0.0
-    """Wall seconds, exclusive of the parts it called."""
     cpu: float = 0.0
-    """Process CPU seconds, likewise."""
     calls: int = 0
     fresh_mb: float = 0.0
-    """Memory the part touched for the first time (minor page faults x page size, exclusive): large tensors are
-    mapped fresh on every allocation, and each first touch of a page costs a kernel fault."""
     gflop: float = 0.0
-    """Filled by :meth:`PartProfiler.count_flops`."""
 
 
 @dataclass
