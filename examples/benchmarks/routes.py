@@ -25,6 +25,7 @@ from parts import PartProfiler, Profile, module_bindings  # same folder
 from backbone.inference import PairGeometry, PairResult, ViewGeometry
 from backbone.model import MASt3R
 from backbone.preprocess import PreprocessConfig, PreprocessedImage
+from backbone.quantize import quantized_copy
 from heads.vote import DEFAULT_TAU, keep, vote_probs
 from mast3r_sfm_dpp.classifier.score_cache import ScoreCache
 from mast3r_sfm_dpp.classifier.scoring import PairScore, read_scores_csv, write_scores_csv
@@ -38,8 +39,8 @@ from mast3r_sfm_dpp.sfm.pairwise.matching import match_pair_symmetric
 from mast3r_sfm_dpp.sfm.pairwise.precision import positive_probs
 from mast3r_sfm_dpp.sfm.scene_graph.graphs import write_pairs_file
 
-PARTS = ("read + preprocess", "image checks + hashing", "encoder", "decoders", "DG heads", "3D/desc heads",
-         "matching", "artefact assembly", "writing (CSV, cache, artefacts)")
+PARTS = ("read + preprocess", "image checks + hashing", "int8 copy (fast mode)", "encoder", "decoders", "DG heads",
+         "3D/desc heads", "matching", "artefact assembly", "writing (CSV, cache, artefacts)")
 """The parts, in the order of a run."""
 
 
@@ -47,7 +48,8 @@ def part_targets(flops: bool = True) -> list[tuple]:
     """``(owner, name, part, flops)`` of every function that makes up a part. Network parts are patched on the
     class, so that the int8 copy of the fast mode is timed too; FLOP are counted for the leaf parts only."""
     bound = [(m, n, "image checks + hashing", False) for f in (check_image, file_sha256) for m, n in module_bindings(f)]
-    return [(PreprocessConfig, "load", "read + preprocess", False), *bound,
+    int8 = [(m, n, "int8 copy (fast mode)", False) for m, n in module_bindings(quantized_copy)]
+    return [(PreprocessConfig, "load", "read + preprocess", False), *bound, *int8,
             (MASt3R, "encode", "encoder", flops), (MASt3R, "decode", "decoders", flops),
             (MASt3R, "classify", "DG heads", flops), (MASt3R, "head_3d", "3D/desc heads", flops),
             *[(m, n, "matching", flops) for m, n in module_bindings(match_pair_symmetric)],

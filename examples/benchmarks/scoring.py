@@ -99,7 +99,8 @@ def table(title: str, sides: Mapping[str, Profile]) -> None:
     print(f"{'  CPU share of the total':32s}" + "".join(f" | {s.total.share:9.2f}{'':19s}" for s in sides.values()))
     for name, s in sides.items():
         fresh = sorted(((p.fresh_mb, k) for k, p in s.parts.items() if p.fresh_mb >= 1), reverse=True)
-        print(f"  memory touched fresh (page faults), {name}: " + ", ".join(f"{k} {mb:.0f} MiB" for mb, k in fresh))
+        if fresh:
+            print(f"  memory touched fresh (page faults), {name}: " + ", ".join(f"{k} {mb:.0f} MiB" for mb, k in fresh))
 
 
 def comparison(ours: Profile, theirs: Profile, label: str) -> None:

@@ -17,10 +17,13 @@ cost the float32 run the mode saves); their deviation is of the same order but c
 scoring benchmark prints the largest deviation over all its pairs next to it). Measured: the reference pair
 with the tiny reference checkpoint moves by 1e-3 (224) and 4e-3 (512); the full-size architecture with random
 weights moved 12 example pairs at 512x384 by up to 1.3e-2, while the first 2 of them (the probe before) moved
-less than 1e-2. The probe's cost: each probed pair is decoded in both precisions and its images encoded in
-float32 too, about 1.5-2x a pair of the run in float32 when its images are shared by no other probed pair
-(``examples/benchmarks/scoring.py`` prints the probe's seconds): 5 % of the pairs costs some 10 % of a float32
-run, a good part of what the int8 mode saves (about 20 % at full size).
+less than 1e-2 (issue 26). The probe's cost, which sets :data:`PROBE_FRACTION`: a probed pair is scored in both
+precisions with its images encoded in both (the run reuses the int8 encodings and decodes the pair again), so
+it costs about 1.4 float32 pairs of the run plus an int8 one at full size (FLOP split of issue 26: 0.48 TFLOP
+per encoding, 1.64 for both decoder passes and the DG heads); on the scoring benchmark's small network at 224
+the probe of 4 pairs took 26 s where the float32 run of the same 4 pairs took 14 s (loaded machine). At 5 % the
+probe costs some 7-10 % of a float32 run, a third to a half of what the int8 mode saves at full size on an
+AVX2 CPU (about 20 %): checking more pairs would leave no saving.
 """
 from __future__ import annotations
 
