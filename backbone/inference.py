@@ -298,8 +298,10 @@ class PairInference:
     def _heads_3d(self, call: _Call, positions: list[int]) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]:
         """3D/descriptor heads of both branches on the rows ``positions`` of a decoder call."""
         index = torch.tensor(positions, device=self.device)
+        every_row = positions == list(range(len(call.rows)))  # e.g. geometry for all pairs: no copy of the lists
         with self._no_autocast():
-            return tuple(self.model.head_3d(b, [t.index_select(0, index) for t in call.lists[b - 1]],
+            return tuple(self.model.head_3d(b, call.lists[b - 1] if every_row else
+                                            [t.index_select(0, index) for t in call.lists[b - 1]],
                                             call.shapes[b - 1]) for b in (1, 2))
 
     def _export(self, t: torch.Tensor) -> torch.Tensor:
