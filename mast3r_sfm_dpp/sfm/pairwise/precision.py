@@ -12,9 +12,12 @@ most :data:`MAX_SCORE_DEVIATION` **and** no probed pair changes side of tau. Oth
 float32 with a warning (the float32 encodings of the probe are kept). The mode is CPU-only: asking for it
 with another device, or together with autocast, is an error.
 
-What the guard promises: the bound holds on the probed pairs. The other pairs are not re-checked (that would
-cost the float32 run the mode saves); their deviation is of the same order but can exceed the bound (the
-scoring benchmark prints the largest deviation over all its pairs next to it). Measured: the reference pair
+What the guard promises: the bound holds on the probed pairs as the probe scored them. The other pairs are not
+re-checked (that would cost the float32 run the mode saves); their deviation is of the same order but can exceed
+the bound (the scoring benchmark prints the largest deviation over all its pairs next to it). Even a probed pair
+is scored again by the run, and int8 activations are quantised per batch, so its score depends on the pairs it
+is batched with: on the benchmark's small network at 64x48 a probed pair moved by at most 7.3e-3 in the probe and
+by 1.08e-2 in the run. Measured: the reference pair
 with the tiny reference checkpoint moves by 1e-3 (224) and 4e-3 (512); the full-size architecture with random
 weights moved 12 example pairs at 512x384 by up to 1.3e-2, while the first 2 of them (the probe before) moved
 less than 1e-2 (issue 26). The probe's cost, which sets :data:`PROBE_FRACTION`: a probed pair is scored in both
