@@ -12,7 +12,6 @@ import logging
 import os
 import sys
 
-from backbone.allocator import keep_freed_memory
 from mast3r_sfm_dpp.cli.options import add_deprecated_aliases
 from mast3r_sfm_dpp.cli.outputs import check_outputs
 from mast3r_sfm_dpp.core import __version__
@@ -93,7 +92,6 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return 1
     configure_logging(args.verbose, args.quiet)
-    keep_freed_memory()  # the network's large activations reuse pages (backbone/allocator.py)
     try:
         check_outputs(args.command, args)
         return int(args._run(args) or 0)
