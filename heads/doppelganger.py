@@ -8,7 +8,7 @@ LayerNorm eps 1e-5. We follow the code: a pre-LN head would not reproduce the re
 In evaluation mode the three layers run through :func:`encoder_layer`, the same arithmetic written with
 :func:`torch.nn.functional.scaled_dot_product_attention`: on the CPU PyTorch's fused inference kernel
 for ``nn.TransformerEncoderLayer`` computes this attention over 4N = 3,072 tokens noticeably slower than
-the SDPA kernel (``examples/benchmarks/scoring.py --kernels`` prints both). Training mode (dropout) uses the
+the SDPA kernel (``examples/benchmarks/scoring.py`` compares both on request). Training mode (dropout) uses the
 ``nn.TransformerEncoder`` module itself.
 """
 from __future__ import annotations
