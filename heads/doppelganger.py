@@ -8,7 +8,7 @@ LayerNorm eps 1e-5. We follow the code: a pre-LN head would not reproduce the re
 In evaluation mode the three layers run through :func:`encoder_layer`, the same arithmetic written with
 :func:`torch.nn.functional.scaled_dot_product_attention`: on the CPU PyTorch's fused inference kernel
 for ``nn.TransformerEncoderLayer`` computes this attention over 4N = 3,072 tokens noticeably slower than
-the SDPA kernel (``examples/benchmarks/scoring.py`` prints both). Training mode (dropout) uses the
+the SDPA kernel (``examples/benchmarks/scoring.py`` compares both on request). Training mode (dropout) uses the
 ``nn.TransformerEncoder`` module itself.
 """
 from __future__ import annotations
@@ -39,7 +39,7 @@ def encoder_layer(layer: nn.TransformerEncoderLayer, x: torch.Tensor) -> torch.T
     qkv = F.linear(x, attn.in_proj_weight, attn.in_proj_bias).view(B, T, 3, heads, D // heads).permute(2, 0, 3, 1, 4)
     mixed = F.scaled_dot_product_attention(qkv[0], qkv[1], qkv[2]).transpose(1, 2).reshape(B, T, D)
     x = layer.norm1(x + attn.out_proj(mixed))
-    return layer.norm2(x + layer.linear2(F.relu(layer.linear1(x))))
+    return layer.norm2(x + layer.linear2(layer.linear1(x).relu_()))  # in place: one (B, T, 2048) tensor less
 
 
 class DoppelgangerHead(nn.Module):
