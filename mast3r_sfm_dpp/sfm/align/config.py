@@ -112,13 +112,12 @@ class AlignConfig:
     converged coarse stage here, and 150 reach the accuracy of 300 on the §8.2 scenes at half the cost. Bundle
     adjustment: the most Levenberg-Marquardt iterations per round (it usually stops earlier, on a relative
     cost decrease below 1e-6, as Ceres)."""
-    fine_solver: Literal["ba", "adam"] = "adam"
-    """'ba': bundle adjustment over multi-view tracks with free 3D points, second order
-    (:mod:`mast3r_sfm_dpp.sfm.align.refine`); 'adam' (default): the first-order reprojection stage on frozen
-    canonical depths. Measured: at 256x192 'ba' is better on the open 'mild' rings (16 cameras ATE_rel 0.79 % vs
-    1.00 %, 48 cameras 0.60 % vs 0.68 %; COLMAP 1.11 % and 0.99 %), but on small images it is worse (the 48-camera
-    96x72 ring: 0.052-0.081 over seeds 0-4, against 0.027-0.045) and it degrades the coarse result of the 'hard'
-    8-camera arc; so it is not the default yet."""
+    fine_solver: Literal["ba", "adam"] = "ba"
+    """'ba' (default): bundle adjustment over multi-view tracks with free 3D points, second order
+    (:mod:`mast3r_sfm_dpp.sfm.align.refine`), with the point maps' depths as a prior on small images
+    (:attr:`ba_depth_sigma`, :attr:`ba_depth_focal_px`); 'adam': the earlier first-order reprojection stage on
+    frozen canonical depths, kept for comparison. Measured (ATE_rel, 48-camera open 'mild' rings, see
+    :attr:`ba_depth_focal_px`): the bundle adjustment is better at every size measured."""
     ba_rounds: int = 3
     """Bundle-adjustment rounds; between rounds the observations with a reprojection error above
     :attr:`ba_max_error_px` are dropped (the tracks re-filtered, as COLMAP's mapper does)."""
@@ -149,19 +148,27 @@ class AlignConfig:
     ba_focal_prior: float = 0.001
     """Std of the Gaussian prior on log focal around the point maps' estimate in the bundle adjustment.
     Measured on the synthetic 'mild' rings at 256x192: 0.01 lets the focal drift by 0.6 % and ATE_rel triple
-    (the point-map focal is far better than what the reprojections of a narrow ring constrain)."""
+    (the point-map focal is far better than what the reprojections of a narrow ring constrain). Caveat: on the
+    synthetic scenes the point-map focal is nearly exact (relative error about 1e-5); on real photographs it is off
+    by more, and this prior then holds it there; loosen it (or give EXIF focals) when the focal is in doubt."""
     exif_focal_sigma: float = 0.05
     """Std of the log-focal prior around an EXIF focal (``ImageMeta.focal_prior``), which replaces the point-map
     prior of that image (EXIF focals are typically within a few percent: lens rounding, crops, focus breathing)."""
     ba_pp_prior: float = 0.001
     """Std of the prior on the principal point (fraction of the image size) in the bundle adjustment."""
-    ba_depth_sigma: float = 0.0
+    ba_depth_sigma: float = 0.05
     """Relative depth error assumed for the point maps' depth prior in the bundle adjustment (one free scale
-    per image, Cauchy kernel at 3 sigmas); 0 (default) disables it: plain bundle adjustment, as COLMAP, with our
-    tracks, initialisation and focal. Measured on the open 'mild' rings at 256x192 (ATE_rel), 16 cameras: none
-    0.79 %, 0.05: 0.95 %, 0.1: 0.77 %, 0.2: 0.71 %; 48 cameras: none 0.60 %, 0.5: 0.79 %, 0.2: 1.20 % (COLMAP
-    on the same matches: 1.11 % and 0.99 %). The canonical depths carry a bias that a prior pulls the cameras
-    towards; not yet understood."""
+    per image, Cauchy kernel at 3 sigmas), used on components whose focal is below :attr:`ba_depth_focal_px`;
+    0 disables it (plain bundle adjustment, as COLMAP, with our tracks, initialisation and focal). Measured on
+    the 48-camera open 'mild' ring at 96x72, seeds 0-3 (ATE_rel): no prior 4.8-6.9 %, sigma 0.02 3.7-4.0 %, 0.03
+    3.0-3.3 %, 0.05 2.2-2.8 %, 0.1 3.6-4.4 %; the Adam stage 3.1-5.1 %."""
+    ba_depth_focal_px: float = 160.0
+    """The depth prior applies to a component whose median focal (px, network resolution) is below this. Measured on
+    the 48-camera open 'mild' ring (ATE_rel, seeds 0 / 1; focal = 0.87 x width), with the prior / without / the Adam
+    stage: width 96 (83 px) 3.30 % (sigma 0.03) / 5.79 % / 3.88 % (seeds 1-3 at sigma 0.05: 2.2-2.8 % / 4.8-6.9 % /
+    3.1-5.1 %); 128 (111 px) 1.64 / 1.99 %, 2.32 / - %, 2.01 / 1.85 %; 160 (139 px) 1.39 / 1.76 %, 2.35 / 1.89 %,
+    1.40 / 1.91 %; 192 (166 px) 1.08 / 1.40 %, 1.29 / 1.04 %, 1.10 / 1.04 %; 256 (222 px) 1.19 %, 0.65 %, 0.93 %.
+    Network images of 512 (about 440 px) and 224 (about 195 px) are above it."""
     fine_loss: str = "cauchy"
     """Robust kernel of the reprojection errors (px). The official rho_0.5 ('gamma-0.5') is available;
     measured on the §8.2 scenes, a Cauchy kernel (quadratic for inliers) gives better poses."""
@@ -222,6 +229,7 @@ class AlignConfig:
         for name in ("ba_focal_prior", "ba_pp_prior", "exif_focal_sigma"):
             check_finite(name, "a positive prior std", getattr(self, name), 1e-9, 10.0)
         check_finite("ba_depth_sigma", "a non-negative relative depth error", self.ba_depth_sigma, 0.0, 10.0)
+        check_finite("ba_depth_focal_px", "a focal length in pixels", self.ba_depth_focal_px, 0.0, 1e9)
         for name in ("niter1", "niter2"):
             check_int(name, "optimisation iterations", getattr(self, name), 0, 10**7)
         check_int("subsample", "point-map sampling stride", self.subsample, 1, 1024)

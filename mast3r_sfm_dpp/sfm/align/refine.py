@@ -52,6 +52,14 @@ class Refined:
     known poses put it in the user's frame."""
 
 
+def depth_prior_sigma(cfg: AlignConfig, focal: np.ndarray) -> float:
+    """The point-map depth prior's sigma for a component of these focals (px): :attr:`AlignConfig.ba_depth_sigma`
+    when their median is below :attr:`AlignConfig.ba_depth_focal_px`, else 0 (no prior). A pixel is an angle of
+    ``1 / focal``: on small images triangulation fixes a point's depth far worse than the point maps do, on large
+    ones the point maps' smooth depth errors would bias the cameras more than they add."""
+    return cfg.ba_depth_sigma if float(np.median(focal)) < cfg.ba_depth_focal_px else 0.0
+
+
 def _options(cfg: AlignConfig, root: int) -> BundleOptions:
     intrinsics = "fixed" if cfg.known_intrinsics else "shared" if cfg.shared_intrinsics else "per_image"
     return BundleOptions(pixel_sigma=cfg.pixel_sigma, loss_scale=cfg.fine_scale, depth_sigma=cfg.ba_depth_sigma,
@@ -111,7 +119,8 @@ def refine(prob: Problem, cfg: AlignConfig) -> tuple[Refined, dict]:
     state = BundleState(rotation=rot, translation=-np.einsum("nij,nj->ni", rot, centers),
                         log_scale=np.zeros(len(rot)), log_focal=np.log(cams.focal.double().cpu().numpy()),
                         pp=cams.pp.double().cpu().numpy(), points=_mean_by_track(tracks, sides.world[tracks.source]))
-    opt = _options(cfg, prob.model.root)
+    opt = replace(_options(cfg, prob.model.root), depth_sigma=depth_prior_sigma(cfg, np.exp(state.log_focal)))
+    stats["ba_depth_sigma"] = opt.depth_sigma
     exif = np.array([np.nan if m.focal_prior is None else m.focal_prior for m in prob.metas], np.float64)
     if np.isfinite(exif).any():
         opt = replace(opt, focal_prior=(np.where(np.isfinite(exif), np.log(np.where(np.isfinite(exif), exif, 1.0)),
@@ -136,7 +145,7 @@ def refine(prob: Problem, cfg: AlignConfig) -> tuple[Refined, dict]:
         history += report.history
         err, z = state.reprojection_errors(tracks)
         keep = (err <= cfg.ba_max_error_px) & (z > 0)
-        if cfg.ba_depth_sigma <= 0:
+        if opt.depth_sigma <= 0:
             angle = triangulation_angle(tracks, state.points, state.centers)
             keep &= angle[tracks.track] >= cfg.ba_min_angle_deg
         log.info("bundle adjustment round %d: %d iterations in %.1f s, cost %.6g -> %.6g, %d tracks, %d "
@@ -148,12 +157,13 @@ def refine(prob: Problem, cfg: AlignConfig) -> tuple[Refined, dict]:
         tracks, survivors = tracks.select(keep)
         state.points = state.points[survivors]
     err, _ = state.reprojection_errors(tracks)
-    if cfg.ba_depth_sigma > 0 and cfg.ba_depth_scale == "image":
+    if opt.depth_sigma > 0 and cfg.ba_depth_scale == "image":
         depth_scale = np.exp(state.log_scale)
     else:
         # per image, the median ratio of refined to coarse depths (one sort, not a pass per image)
         depth_scale = np.exp(group_scales(state, tracks, sides.log_depth[tracks.source], tracks.image, len(rot)))
     stats.update(fine_iters=iterations, fine_seconds=time.perf_counter() - t0, fine_cost_history=history,
+                 fine_objective_start=history[0], fine_objective_end=report.cost_end,
                  tracks_final=tracks.num_tracks, observations_final=len(tracks),
                  mean_track_length=float(len(tracks) / max(tracks.num_tracks, 1)),
                  reprojection_error_px_median=float(np.median(err)) if len(err) else None,

@@ -139,9 +139,9 @@ def run_known_cameras(config: RunConfig, images: list[ImageFile], recorded: dict
                         now["path"], kind, str(before.get("sha256"))[:12], now["sha256"][:12])
     if config.poses is not None and config.align.known_poses == "none":
         log.warning("%s: known poses given but align.known_poses is 'none': they are ignored", config.poses)
-    if config.exif_focal_prior and config.align.fine_solver != "ba":
-        log.warning("--exif-focal-prior is used by the bundle adjustment only (--fine-solver ba): ignored with the "
-                    "'%s' fine stage", config.align.fine_solver)
+    if config.exif_focal_prior and config.align.fine_solver == "adam":
+        log.warning("--exif-focal-prior is used by the bundle adjustment only (--fine-solver ba or auto): ignored "
+                    "with the 'adam' fine stage")
     return known
 
 

@@ -99,7 +99,7 @@ def test_fine_stage_never_worsens_its_objective_and_says_what_it_did(scene_cfg):
                                  progress=False)
     st = res["refine"].stats
     print(f"\nexact scene {scene_cfg}: fine objective {st['fine_objective_start']:.6g} -> "
-          f"{st['fine_objective_end']:.6g} (best iterate {st['fine_best_iter']}), stage {st['stage']}")
+          f"{st['fine_objective_end']:.6g} ({st['fine_iters']} iterations), stage {st['stage']}")
     assert st["fine_objective_end"] <= st["fine_objective_start"]
     assert st["stage"] == ("refine" if st["fine_kept"] else "coarse") and res["coarse"].stats["stage"] == "coarse"
     if not st["fine_kept"]:

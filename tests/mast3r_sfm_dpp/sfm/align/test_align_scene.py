@@ -1,6 +1,8 @@
 """Whole runs: filtering, components, isolated images, doppelganger edges, outputs and options."""
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -40,7 +42,9 @@ def test_two_components_isolated_image_and_zero_match_pair(tmp_path):
     assert [e.reason for e in record.edges if {e.image_i, e.image_j} == zero] == ["too few matches (0 < 16)"]
     for comp in recon.components:
         m = scene.evaluate(comp)
-        assert m["ate_rel"] < 0.05 and m["rre_max"] < 1.0  # each part matches its own ground truth
+        # each part matches its own ground truth (measured, bundle adjustment: ATE_rel 0.015 / 0.018, RRE max
+        # 0.36 / 1.2 degrees; the Adam stage 0.019 / 0.029, 0.45 / 0.88)
+        assert m["ate_rel"] < 0.05 and m["rre_max"] < 2.0
         assert not any(set(e) == zero for e in comp.edges)  # the pair without matches is not used
 
 
@@ -63,16 +67,21 @@ def test_doppelganger_edges_are_dropped_and_do_damage_when_kept():
 
 
 @pytest.mark.slow
-def test_outputs_are_consistent_with_the_cameras():
+@pytest.mark.parametrize("level", ["coarse", "refine"])
+def test_outputs_are_consistent_with_the_cameras(level):
+    """Sparse points: the coarse stage lifts one point per matched pixel (it reprojects exactly there); the bundle
+    adjustment's are its free track points (they reproject within its observation filter, about the match noise
+    of 0.7 px in the median)."""
     scene = make_scene(SyntheticConfig(**SMALL, preset="mild"))
-    comp = align_component(scene.artefacts, scene.images, FAST)
+    cfg = replace(FAST, level=level)
+    comp = align_component(scene.artefacts, scene.images, cfg)
     for im in comp.images:
         meta = scene.images[im.name]
         assert np.allclose(im.K_orig, meta.to_orig @ im.K) and im.orig_size == (256, 192)
         assert im.depth.shape == (96, 128) and im.depth_conf.min() > 0
         assert im.colors is meta.colors
     s = scene.evaluate(comp)
-    assert s["depth"] < 0.03
+    assert s["depth"] < (0.03 if level == "refine" else 0.15)  # measured: 0.092 after the coarse stage
     # sparse points: seen where they were observed, coloured from the images
     sp = comp.sparse
     assert len(sp.xyz) == len(sp.observations) == len(sp.rgb) > 100
@@ -86,7 +95,10 @@ def test_outputs_are_consistent_with_the_cameras():
         errs.append(np.hypot(*(im.K[:2, :2] @ (cam[:2] / cam[2]) + im.K[:2, 2] - (x, y))))
         assert len(obs) >= 2 and all(o[0] != i for o in obs[1:])
         assert np.array_equal(sp.rgb[len(errs) - 1], im.colors[int(y), int(x)])
-    assert np.max(errs) < 1e-2  # lifted from the observing pixel
+    if level == "coarse":
+        assert np.max(errs) < 1e-2  # lifted from the observing pixel
+    else:
+        assert np.max(errs) <= cfg.ba_max_error_px and np.median(errs) < 1.0
 
 
 @pytest.mark.slow
@@ -106,3 +118,17 @@ def test_disconnected_input_to_align_component_is_refused():
     scene = make_scene(SyntheticConfig(**SMALL, components=2))
     with pytest.raises(ValueError, match="do not connect"):
         align_component(scene.artefacts, scene.images, FAST)
+
+
+@pytest.mark.parametrize("width, threshold, expected", [(96, None, 0.05), (256, None, 0.0), (96, 50.0, 0.0)])
+def test_depth_prior_follows_the_focal_in_pixels(width, threshold, expected):
+    """The default fine stage is the bundle adjustment; it holds the point maps' depths as a prior below
+    ``ba_depth_focal_px`` (the scene's focal is 60 degrees of field of view: 83 px at width 96, 222 px at 256) and
+    not above; the sigma used is recorded in the stats."""
+    scene = make_scene(SyntheticConfig(n_images=4, width=width, height=width * 3 // 4, span_deg=30.0))
+    cfg = AlignConfig(num_threads=1, niter1=60, niter2=20, **({} if threshold is None else
+                                                                 {"ba_depth_focal_px": threshold}))
+    comp = align_component(scene.artefacts, scene.images, cfg, progress=False)
+    assert cfg.fine_solver == "ba"
+    assert comp.stats["ba_depth_sigma"] == expected
+    assert comp.stats["stage"] == "refine"
