@@ -103,7 +103,11 @@ def test_interrupted_score_leaves_no_csv(tiny_checkpoint, tower, tmp_path):
     deadline = time.time() + 300
     seen = ""
     while time.time() < deadline and "score:" not in seen:  # wait until pairs are being scored
-        seen += proc.stderr.read(64)
+        # what is there now (a buffered read(64) would wait for more output, and the run could finish meanwhile)
+        chunk = os.read(proc.stderr.fileno(), 4096).decode(errors="replace")
+        if not chunk:
+            break
+        seen += chunk
     proc.send_signal(signal.SIGKILL)
     proc.wait(timeout=60)
     assert "score:" in seen, "the run never reached the scoring loop"
