@@ -2,16 +2,13 @@
 Levenberg-Marquardt step (:mod:`mast3r_sfm_dpp.sfm.align.bundle` linearises; this module eliminates and solves)."""
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+from typing import Protocol
 
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from mast3r_sfm_dpp.sfm.align.tracks import Tracks
-
-if TYPE_CHECKING:
-    from mast3r_sfm_dpp.sfm.align.bundle import _Linearisation
 
 BLOCK = 10
 """Unknowns per image in the full parametrisation: rotation (3), translation (3), log depth scale, log focal,
@@ -65,7 +62,22 @@ class SchurPattern:
                              shape=(BLOCK * self.n, BLOCK * self.n))
 
 
-def solve_step(lin: _Linearisation, pattern: SchurPattern, tracks: Tracks, A: sp.csr_matrix, prior_h: np.ndarray,
+class NormalBlocks(Protocol):
+    """The blocks of the linearised normal equations (the bundle adjustment's linearisation provides them)."""
+
+    V: np.ndarray
+    """(T, 3, 3) point blocks."""
+    U: np.ndarray
+    """(n, 10, 10) camera blocks."""
+    W: np.ndarray
+    """(O, 10, 3) camera-point blocks of every observation."""
+    gc: np.ndarray
+    """(n, 10) camera gradients."""
+    gp: np.ndarray
+    """(T, 3) point gradients."""
+
+
+def solve_step(lin: NormalBlocks, pattern: SchurPattern, tracks: Tracks, A: sp.csr_matrix, prior_h: np.ndarray,
                prior_g: np.ndarray, mu: float) -> tuple[np.ndarray, np.ndarray] | None:
     """LM step (camera step in full unknowns (n, 10), point step (T, 3)) for damping ``mu``; ``None`` if singular."""
     V = lin.V + mu * np.einsum("tii->ti", lin.V)[:, :, None] * np.eye(3) + 1e-12 * np.eye(3)
