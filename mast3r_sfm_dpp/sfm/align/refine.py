@@ -60,9 +60,10 @@ def depth_prior_sigma(cfg: AlignConfig, focal: np.ndarray) -> float:
     return cfg.ba_depth_sigma if float(np.median(focal)) < cfg.ba_depth_focal_px else 0.0
 
 
-def _options(cfg: AlignConfig, root: int) -> BundleOptions:
+def _options(cfg: AlignConfig, root: int, focal: np.ndarray) -> BundleOptions:
     intrinsics = "fixed" if cfg.known_intrinsics else "shared" if cfg.shared_intrinsics else "per_image"
-    return BundleOptions(pixel_sigma=cfg.pixel_sigma, loss_scale=cfg.fine_scale, depth_sigma=cfg.ba_depth_sigma,
+    return BundleOptions(pixel_sigma=cfg.pixel_sigma, loss_scale=cfg.fine_scale,
+                         depth_sigma=depth_prior_sigma(cfg, focal),
                          depth_cells=cfg.ba_depth_cells,
                          focal_sigma=cfg.ba_focal_prior, pp_sigma=cfg.ba_pp_prior, intrinsics=intrinsics,
                          optimize_pp=cfg.opt_pp, max_iterations=cfg.niter2, root=root)
@@ -119,7 +120,7 @@ def refine(prob: Problem, cfg: AlignConfig) -> tuple[Refined, dict]:
     state = BundleState(rotation=rot, translation=-np.einsum("nij,nj->ni", rot, centers),
                         log_scale=np.zeros(len(rot)), log_focal=np.log(cams.focal.double().cpu().numpy()),
                         pp=cams.pp.double().cpu().numpy(), points=_mean_by_track(tracks, sides.world[tracks.source]))
-    opt = replace(_options(cfg, prob.model.root), depth_sigma=depth_prior_sigma(cfg, np.exp(state.log_focal)))
+    opt = _options(cfg, prob.model.root, np.exp(state.log_focal))
     stats["ba_depth_sigma"] = opt.depth_sigma
     exif = np.array([np.nan if m.focal_prior is None else m.focal_prior for m in prob.metas], np.float64)
     if np.isfinite(exif).any():
