@@ -20,11 +20,12 @@ import torch
 
 from mast3r_sfm_dpp.core.types import GREY, SparsePoints
 from mast3r_sfm_dpp.sfm.align import losses
-from mast3r_sfm_dpp.sfm.align.bundle import BundleOptions, BundleState, adjust, group_scales, sum_by
+from mast3r_sfm_dpp.sfm.align.bundle import BundleOptions, BundleState, adjust, group_scales
 from mast3r_sfm_dpp.sfm.align.config import AlignConfig
 from mast3r_sfm_dpp.sfm.align.known_poses import given_poses, known_images, pose_prior, to_user_frame
 from mast3r_sfm_dpp.sfm.align.model import Cameras, lift, pixel_depth
 from mast3r_sfm_dpp.sfm.align.problem import Problem
+from mast3r_sfm_dpp.sfm.align.schur import sum_by
 from mast3r_sfm_dpp.sfm.align.tracks import Tracks, build_tracks, triangulation_angle
 
 log = logging.getLogger(__name__)
