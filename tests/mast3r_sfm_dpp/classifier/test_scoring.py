@@ -98,8 +98,15 @@ def test_score_cli_writes_complete_csv(tiny_checkpoint, tower, tmp_path):
 
 @pytest.mark.slow
 def test_interrupted_score_leaves_no_csv(tiny_checkpoint, tower, tmp_path):
+    # Six links to each photo: 42 images, 861 pairs, minutes of scoring, so the kill lands mid-run on any machine
+    # (7 images were scored before a fast machine saw the first progress line).
+    folder = tmp_path / "imgs"
+    folder.mkdir()
+    for copy in range(6):
+        for photo in sorted(tower.iterdir()):
+            (folder / f"c{copy}_{photo.name}").symlink_to(photo.resolve())
     out = tmp_path / "scores.csv"
-    proc = _cli("score", tower, "--weights", tiny_checkpoint, "--size", 224, "--out", out)
+    proc = _cli("score", folder, "--weights", tiny_checkpoint, "--size", 224, "--out", out)
     deadline = time.time() + 300
     seen = ""
     while time.time() < deadline and "score:" not in seen:  # wait until pairs are being scored
@@ -110,7 +117,8 @@ def test_interrupted_score_leaves_no_csv(tiny_checkpoint, tower, tmp_path):
         seen += chunk
     proc.send_signal(signal.SIGKILL)
     proc.wait(timeout=60)
-    assert "score:" in seen, "the run never reached the scoring loop"
+    assert "score:" in seen, f"the run never reached the scoring loop: {seen[-2000:]}"
+    assert proc.returncode == -signal.SIGKILL, f"the run ended before the kill (rc {proc.returncode}): {seen[-2000:]}"
     assert not out.exists()
 
 
