@@ -121,6 +121,13 @@ class AlignConfig:
     ba_rounds: int = 3
     """Bundle-adjustment rounds; between rounds the observations with a reprojection error above
     :attr:`ba_max_error_px` are dropped (the tracks re-filtered, as COLMAP's mapper does)."""
+    ba_loss_scale: float = 1.5
+    """Scale (px) of the bundle adjustment's Cauchy kernel on every reprojection error (the Adam stage's is
+    :attr:`fine_scale`). Measured (ATE_rel, 48-camera open rings, one coarse result per row, 3.0 px -> 1.5 px):
+    256x192 'mild' 0.596 -> 0.514 % (1.0 px: 0.510 %), 25 % outlier matches 0.870 -> 0.648 %, 'hard' 1.83 ->
+    1.69 %; 96x72 'mild' 3.11 -> 3.07 % (median rotation error 1.62 -> 1.40 degrees); 512x384 'mild' 0.282 ->
+    0.294 % (the one size where it costs a little). A looser focal prior does not help: ``ba_focal_prior`` 1e-2
+    gives 0.94 % and 1e-1 1.06 % on the 256x192 'mild' ring."""
     ba_max_error_px: float = 4.0
     """Observations whose reprojection error exceeds this (px) after a round are dropped (COLMAP: 4 px)."""
     ba_min_angle_deg: float = 1.5
@@ -173,7 +180,8 @@ class AlignConfig:
     """Robust kernel of the reprojection errors (px). The official rho_0.5 ('gamma-0.5') is available;
     measured on the §8.2 scenes, a Cauchy kernel (quadratic for inliers) gives better poses."""
     fine_scale: float = 3.0
-    """Scale (px) of the fine kernel when it is 'cauchy' or 'geman-mcclure'."""
+    """Scale (px) of the Adam fine stage's kernel when it is 'cauchy' or 'geman-mcclure' (the bundle
+    adjustment's: :attr:`ba_loss_scale`)."""
     fine_depth_weight: float = 0.0
     """Weight of the depth-consistency term in the fine objective
     (:func:`~mast3r_sfm_dpp.sfm.align.losses.depth_residuals`: the disagreement of a match's two lifts
@@ -239,7 +247,7 @@ class AlignConfig:
             check_finite(name, "a positive alignment parameter", getattr(self, name), 1e-12, 1e6)
         check_finite("epipolar_depth_sigma", "a non-negative alignment parameter", self.epipolar_depth_sigma,
                      0.0, 1e6)
-        for name in ("coarse_scale", "fine_scale", "focal_prior", "pp_prior", "depth_prior"):
+        for name in ("coarse_scale", "fine_scale", "ba_loss_scale", "focal_prior", "pp_prior", "depth_prior"):
             check_finite(name, "a positive alignment parameter", getattr(self, name), 1e-12, 1e6)
         check_finite("coarse_anneal", "initial/final coarse kernel scale", self.coarse_anneal, 1.0, 1e6)
         check_finite("fine_depth_weight", "a non-negative alignment weight", self.fine_depth_weight, 0.0, 1e6)

@@ -63,7 +63,7 @@ def depth_prior_sigma(cfg: AlignConfig, focal: np.ndarray) -> float:
 
 def _options(cfg: AlignConfig, root: int, focal: np.ndarray) -> BundleOptions:
     intrinsics = "fixed" if cfg.known_intrinsics else "shared" if cfg.shared_intrinsics else "per_image"
-    return BundleOptions(pixel_sigma=cfg.pixel_sigma, loss_scale=cfg.fine_scale,
+    return BundleOptions(pixel_sigma=cfg.pixel_sigma, loss_scale=cfg.ba_loss_scale,
                          depth_sigma=depth_prior_sigma(cfg, focal),
                          depth_cells=cfg.ba_depth_cells,
                          focal_sigma=cfg.ba_focal_prior, pp_sigma=cfg.ba_pp_prior, intrinsics=intrinsics,
