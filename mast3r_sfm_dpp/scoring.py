@@ -1,4 +1,8 @@
-"""Compatibility path: scoring lives in :mod:`mast3r_sfm_dpp.classifier.scoring` (same names)."""
+"""Deprecated compatibility path (warns on import): scoring lives in :mod:`mast3r_sfm_dpp.classifier.scoring`."""
+from __future__ import annotations
+
+import warnings
+
 from mast3r_sfm_dpp.classifier.scoring import (
     CSV_COLUMNS,
     PairScore,
@@ -8,3 +12,6 @@ from mast3r_sfm_dpp.classifier.scoring import (
 )
 
 __all__ = ["CSV_COLUMNS", "PairScore", "read_scores_csv", "score_pairs", "write_scores_csv"]
+
+warnings.warn("mast3r_sfm_dpp.scoring is deprecated: import from mast3r_sfm_dpp.classifier.scoring (or the top "
+              "level: from mast3r_sfm_dpp import score_pairs)", DeprecationWarning, stacklevel=2)

@@ -2,6 +2,9 @@
 from __future__ import annotations
 
 import importlib
+import re
+import subprocess
+import sys
 
 import pytest
 
@@ -18,10 +21,24 @@ NEW_HOMES = {"mast3r_sfm_dpp.pipeline": "mast3r_sfm_dpp.sfm.pipeline",
 
 
 @pytest.mark.parametrize("path", OLD_PATHS)
-def test_earlier_paths_still_import_the_same_objects(path):
-    old, new = importlib.import_module(path), importlib.import_module(NEW_HOMES[path])
+def test_earlier_paths_warn_and_still_import_the_same_objects(path, monkeypatch):
+    monkeypatch.delitem(sys.modules, path, raising=False)  # the warning comes with the first import
+    with pytest.warns(DeprecationWarning, match=re.escape(f"{path} is deprecated: import from {NEW_HOMES[path]}")):
+        old = importlib.import_module(path)
+    new = importlib.import_module(NEW_HOMES[path])
     for name in OLD_PATHS[path]:
         assert getattr(old, name) is getattr(new, name), f"{path}.{name}"
+
+
+def test_the_top_level_names_do_not_warn():
+    code = ("import warnings\n"
+            "with warnings.catch_warnings(record=True) as caught:\n"
+            "    warnings.simplefilter('always')\n"
+            "    import mast3r_sfm_dpp as m\n"
+            "    [getattr(m, name) for name in m.__all__]\n"
+            "print([str(w.message) for w in caught if 'mast3r_sfm_dpp' in str(w.message)])")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert done.stdout.strip() == "[]"
 
 
 def test_top_level_api():
@@ -34,8 +51,6 @@ def test_top_level_api():
 
 
 def test_importing_the_package_is_cheap():
-    import subprocess
-    import sys
     code = "import sys, mast3r_sfm_dpp; print('torch' in sys.modules)"
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert done.stdout.strip() == "False"
