@@ -4,7 +4,7 @@ Prints, for the official setup (8 images, swin-2-noncyclic) and then per image c
 pairs and matches, seconds per coarse and fine iteration, the total alignment time and the peak-RSS
 growth of the alignment, and the ratio of the coarse seconds per iteration to the official figure
 (about 0.15 s per coarse iteration for 8 images / 13 pairs / 33k matches on these 2-core CPUs,
-docs/method.md §8.2 and docs/performance.md), also per match.
+docs/method.md §8.2 and shared/docs/performance.md), also per match.
 
     python examples/benchmarks/align.py                    # 8, 32, 128 images, default iterations (300 + 150)
     python examples/benchmarks/align.py --sizes 8 32 --threads 1 --device cuda
