@@ -28,12 +28,48 @@ def rotation_angle_deg(rot: np.ndarray) -> np.ndarray:
     return np.degrees(2.0 * np.arcsin(np.clip(dist / (2.0 * np.sqrt(2.0)), 0.0, 1.0)))
 
 
+def skew(v: np.ndarray) -> np.ndarray:
+    """(..., 3, 3) cross-product matrices ``[v]x`` of vectors ``v`` (..., 3): ``[v]x @ w = v x w``."""
+    out = np.zeros(v.shape[:-1] + (3, 3))
+    out[..., 0, 1], out[..., 0, 2], out[..., 1, 2] = -v[..., 2], v[..., 1], -v[..., 0]
+    out[..., 1, 0], out[..., 2, 0], out[..., 2, 1] = v[..., 2], -v[..., 1], v[..., 0]
+    return out
+
+
 def rotation_about_axis(axis: np.ndarray, angle_rad: float) -> np.ndarray:
     """(3, 3) rotation of ``angle_rad`` about the (not necessarily unit) ``axis`` (Rodrigues)."""
     axis = np.asarray(axis, np.float64)
-    axis = axis / np.linalg.norm(axis)
-    k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    k = skew(axis / np.linalg.norm(axis))
     return np.eye(3) + np.sin(angle_rad) * k + (1 - np.cos(angle_rad)) * k @ k
+
+
+def exp_so3(w: np.ndarray) -> np.ndarray:
+    """(n, 3, 3) rotation matrices of rotation vectors ``w`` (n, 3) (Rodrigues, also near zero)."""
+    theta = np.linalg.norm(w, axis=-1)[:, None, None]
+    k = skew(w)
+    small = theta < 1e-12
+    a = np.where(small, 1.0, np.sin(theta) / np.where(small, 1.0, theta))
+    b = np.where(small, 0.5, (1 - np.cos(theta)) / np.where(small, 1.0, theta**2))
+    return np.eye(3) + a * k + b * k @ k
+
+
+def log_so3(R: np.ndarray) -> np.ndarray:
+    """(n, 3) rotation vectors of rotation matrices ``R`` (n, 3, 3) (angles below pi): the inverse of
+    :func:`exp_so3`."""
+    cos = np.clip((np.trace(R, axis1=1, axis2=2) - 1) / 2, -1.0, 1.0)
+    theta = np.arccos(cos)
+    vee = np.stack([R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0], R[:, 1, 0] - R[:, 0, 1]], 1)
+    small = theta < 1e-8
+    factor = np.where(small, 0.5, theta / (2 * np.sin(np.where(small, 1.0, theta))))
+    return vee * factor[:, None]
+
+
+def nearest_rotation(m: np.ndarray) -> np.ndarray:
+    """The rotations nearest (Frobenius) to the (..., 3, 3) matrices ``m`` (SVD, determinant +1)."""
+    u, _, vt = np.linalg.svd(m)
+    d = np.sign(np.linalg.det(u @ vt))
+    u[..., :, 2] *= d[..., None]
+    return u @ vt
 
 
 def qvec_to_rotmat(qvec: np.ndarray) -> np.ndarray:

@@ -25,7 +25,7 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from mast3r_sfm_dpp.core.geometry import rotation_angle_deg
+from mast3r_sfm_dpp.core.geometry import nearest_rotation, rotation_angle_deg
 
 log = logging.getLogger(__name__)
 
@@ -126,14 +126,6 @@ def _laplacian_solve(n: int, i: np.ndarray, j: np.ndarray, w: np.ndarray, blocks
     return x.reshape(n, D, K)
 
 
-def _project_so3(m: np.ndarray) -> np.ndarray:
-    """Nearest rotations (Frobenius) of (n, 3, 3) matrices."""
-    u, _, vt = np.linalg.svd(m)
-    d = np.sign(np.linalg.det(u @ vt))
-    u[:, :, 2] *= d[:, None]
-    return u @ vt
-
-
 def average_rotations(n: int, edges: EdgePoses, root: int, rounds: int = IRLS_ROUNDS,
                       scale_deg: float = ROTATION_SCALE_DEG) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Camera-to-world rotations with ``R_root = I`` from the relative rotations of ``edges``.
@@ -150,7 +142,7 @@ def average_rotations(n: int, edges: EdgePoses, root: int, rounds: int = IRLS_RO
     for _ in range(rounds + 1):
         # unknowns: per camera the 3 rows of R as column vectors -> x (n, 3 (coords), 3 (rows))
         x = _laplacian_solve(n, edges.i, edges.j, w, Bt, rhs, root, np.eye(3))
-        rot = _project_so3(np.swapaxes(x, 1, 2))  # x[k][:, r] is row r of R_k
+        rot = nearest_rotation(np.swapaxes(x, 1, 2))  # x[k][:, r] is row r of R_k
         res = rotation_angle_deg(np.swapaxes(rot[edges.i] @ edges.rotation, 1, 2) @ rot[edges.j])
         w = w0 * _cauchy(res, scale_deg)
     return rot, res, w / w0

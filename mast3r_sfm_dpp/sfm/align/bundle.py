@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.sparse as sp
 
+from mast3r_sfm_dpp.core.geometry import exp_so3, log_so3, skew
 from mast3r_sfm_dpp.sfm.align.schur import BLOCK, SchurPattern, apply_rows, solve_step, sum_by
 from mast3r_sfm_dpp.sfm.align.tracks import Tracks
 
@@ -132,33 +133,6 @@ class BundleReport:
     history: list[float] = field(default_factory=list)
 
 
-def _skew(v: np.ndarray) -> np.ndarray:
-    out = np.zeros(v.shape[:-1] + (3, 3))
-    out[..., 0, 1], out[..., 0, 2], out[..., 1, 2] = -v[..., 2], v[..., 1], -v[..., 0]
-    out[..., 1, 0], out[..., 2, 0], out[..., 2, 1] = v[..., 2], -v[..., 1], v[..., 0]
-    return out
-
-
-def _exp_so3(w: np.ndarray) -> np.ndarray:
-    """(n, 3, 3) rotation matrices of rotation vectors ``w`` (n, 3) (Rodrigues)."""
-    theta = np.linalg.norm(w, axis=-1)[:, None, None]
-    k = _skew(w)
-    small = theta < 1e-12
-    a = np.where(small, 1.0, np.sin(theta) / np.where(small, 1.0, theta))
-    b = np.where(small, 0.5, (1 - np.cos(theta)) / np.where(small, 1.0, theta**2))
-    return np.eye(3) + a * k + b * k @ k
-
-
-def _log_so3(R: np.ndarray) -> np.ndarray:
-    """(n, 3) rotation vectors of rotation matrices ``R`` (n, 3, 3) (angles below pi)."""
-    cos = np.clip((np.trace(R, axis1=1, axis2=2) - 1) / 2, -1.0, 1.0)
-    theta = np.arccos(cos)
-    vee = np.stack([R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0], R[:, 1, 0] - R[:, 0, 1]], 1)
-    small = theta < 1e-8
-    factor = np.where(small, 0.5, theta / (2 * np.sin(np.where(small, 1.0, theta))))
-    return vee * factor[:, None]
-
-
 class _Linearisation:
     """Residuals, IRLS-weighted Jacobians and their normal-equation blocks at one state."""
 
@@ -204,7 +178,7 @@ class _Linearisation:
             sw = np.concatenate([np.repeat(sw, 2, 1), np.sqrt(1.0 / (1.0 + ed**2 / cd2))[:, None]], 1)
         else:
             sw = np.repeat(sw, 2, 1)
-        Jc[:, :, 0:3] = -dxc @ _skew(rx)
+        Jc[:, :, 0:3] = -dxc @ skew(rx)
         Jc[:, :, 3:6] = dxc
         Jp = dxc @ R
         Jc *= sw[:, :, None]
@@ -288,7 +262,7 @@ def _prior(state: BundleState, init: BundleState, A: sp.csr_matrix, opt: BundleO
     pp = opt.pose_prior
     if pp is not None and len(pp.images):
         # R = exp(phi) R_prior: phi is the rotation step's coordinate; t directly
-        phi = _log_so3(state.rotation[pp.images] @ pp.rotation.transpose(0, 2, 1))
+        phi = log_so3(state.rotation[pp.images] @ pp.rotation.transpose(0, 2, 1))
         dt = state.translation[pp.images] - pp.translation
         for k in range(3):
             h[pp.images * BLOCK + k] += 1.0 / pp.rotation_sigma**2
@@ -317,7 +291,7 @@ def group_scales(state: BundleState, tracks: Tracks, log_depth: np.ndarray, grou
 
 def _apply(state: BundleState, dc: np.ndarray, dp: np.ndarray) -> BundleState:
     new = state.copy()
-    new.rotation = _exp_so3(dc[:, 0:3]) @ state.rotation
+    new.rotation = exp_so3(dc[:, 0:3]) @ state.rotation
     new.translation = state.translation + dc[:, 3:6]
     new.log_scale = state.log_scale + dc[:, 6]
     new.log_focal = state.log_focal + dc[:, 7]

@@ -6,6 +6,7 @@ import logging
 
 import numpy as np
 
+from mast3r_sfm_dpp.core.geometry import nearest_rotation
 from mast3r_sfm_dpp.sfm.align.bundle import BundleState, PosePrior
 from mast3r_sfm_dpp.sfm.align.config import AlignConfig
 from mast3r_sfm_dpp.sfm.align.inputs import ImageMeta
@@ -26,8 +27,7 @@ def to_user_frame(state: BundleState, metas: list[ImageMeta], known: np.ndarray,
     unit in the input's units, with fewer than two), translation from their centres."""
     c2w = np.stack([np.asarray(metas[i].cam2world, np.float64) for i in known])
     est_rot = state.rotation[known].transpose(0, 2, 1)  # camera-to-world
-    u, _, vt = np.linalg.svd((c2w[:, :3, :3] @ est_rot.transpose(0, 2, 1)).sum(0))
-    rot = u @ np.diag([1, 1, np.sign(np.linalg.det(u @ vt))]) @ vt
+    rot = nearest_rotation((c2w[:, :3, :3] @ est_rot.transpose(0, 2, 1)).sum(0))
     est_c, given_c = state.centers[known], c2w[:, :3, 3]
     spread_est = np.sqrt(((est_c - est_c.mean(0)) ** 2).sum(1).mean())
     spread_given = np.sqrt(((given_c - given_c.mean(0)) ** 2).sum(1).mean())

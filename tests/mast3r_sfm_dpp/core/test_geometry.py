@@ -7,8 +7,11 @@ from scipy.spatial.transform import Rotation
 
 from mast3r_sfm_dpp.core.geometry import (
     apply_homography,
+    exp_so3,
     intrinsics_matrix,
     lift,
+    log_so3,
+    nearest_rotation,
     pixel_grid,
     pixel_rays,
     pose_inverse,
@@ -17,6 +20,7 @@ from mast3r_sfm_dpp.core.geometry import (
     rotation_about_axis,
     rotation_angle_deg,
     rotmat_to_qvec,
+    skew,
     transform,
     transform_points,
     umeyama,
@@ -48,6 +52,28 @@ def test_rotation_angle_is_accurate_near_zero():
     angles = np.array([1e-5, 0.01, 1.0, 90.0, 179.0])
     rots = np.stack([rotation_about_axis(np.array([0.3, -1, 0.2]), np.radians(a)) for a in angles])
     assert np.allclose(rotation_angle_deg(rots), angles, rtol=1e-6, atol=1e-9)
+
+def test_so3_exponential_and_logarithm():
+    rng = np.random.default_rng(1)
+    axes = rng.standard_normal((20, 3))
+    w = axes / np.linalg.norm(axes, axis=1, keepdims=True) * np.geomspace(1e-10, 3.0, 20)[:, None]  # below pi
+    w[0] = 0.0
+    R = exp_so3(w)
+    np.testing.assert_allclose(R, Rotation.from_rotvec(w).as_matrix(), atol=1e-12)
+    np.testing.assert_allclose(log_so3(R), w, atol=1e-9)
+    v, x = rng.standard_normal((5, 3)), rng.standard_normal((5, 3))
+    np.testing.assert_allclose((skew(v) @ x[..., None])[..., 0], np.cross(v, x), atol=1e-12)
+
+
+def test_nearest_rotation_of_a_noisy_rotation_and_of_a_reflection():
+    R = np.stack([Rotation.random(random_state=seed).as_matrix() for seed in range(4)])
+    noisy = R + 1e-3 * np.random.default_rng(2).standard_normal(R.shape)
+    near = nearest_rotation(noisy)
+    assert np.allclose(np.linalg.det(near), 1.0) and np.abs(near - R).max() < 5e-3
+    assert np.abs(near - noisy).max() < np.abs(R - noisy).max() + 1e-12  # no farther than the rotation it came from
+    flipped = nearest_rotation(R[0] @ np.diag([1.0, 1.0, -1.0]))  # a reflection: still a rotation, det +1
+    assert np.allclose(flipped @ flipped.T, np.eye(3)) and np.linalg.det(flipped) == pytest.approx(1.0)
+
 
 def test_quaternion_convention():
     # COLMAP: (w, x, y, z); 90 degrees about z
