@@ -26,12 +26,12 @@ Not run in this repository (no datasets, no full-size weights offline): it is do
 from __future__ import annotations
 
 import argparse
-import json
 import re
 from pathlib import Path
 
 from mast3r_sfm_dpp.classifier.evaluate import EvalConfig, evaluate
 from mast3r_sfm_dpp.classifier.metrics import METRICS
+from mast3r_sfm_dpp.core.jsonsafe import write_json
 
 DEFAULT_MODELS = [("DG++ (DG)", "dgpp-dg"), ("DG++ (DG+Visym)", "dgpp")]
 
@@ -70,8 +70,7 @@ def main() -> None:
     table = "\n".join(lines) + "\n"
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "table1.md").write_text(table)
-    (args.out / "table1.json").write_text(json.dumps(
-        [{"model": m, "test_set": t, **s} for m, t, s in rows], indent=1))
+    write_json(args.out / "table1.json", [{"model": m, "test_set": t, **s} for m, t, s in rows])
     print(table)
 
 

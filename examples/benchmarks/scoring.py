@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import json
 import logging
 import os
 import time
@@ -49,6 +48,7 @@ from backbone.config import DGPP_VITL_512
 from backbone.preprocess import PreprocessConfig, PreprocessedImage
 from heads.doppelganger import encoder_layer
 from mast3r_sfm_dpp.classifier.scoring import score_pairs
+from mast3r_sfm_dpp.core.jsonsafe import read_json
 from mast3r_sfm_dpp.sfm.images import discover_images, validate_images
 from mast3r_sfm_dpp.sfm.pairwise import precision
 from mast3r_sfm_dpp.sfm.pairwise.stage import PairwiseConfig
@@ -184,7 +184,7 @@ def reference_scores(variants: Mapping[str, dict]) -> dict[str, dict[str, float]
     empty without the reference set."""
     if not (REFERENCE / "manifest.json").is_file():
         return {}
-    manifest = json.loads((REFERENCE / "manifest.json").read_text())
+    manifest = read_json(REFERENCE / "manifest.json", "reference manifest")
     tiny = load_model(REFERENCE / manifest["checkpoint"])
     out = {}
     for case in manifest["cases"]:

@@ -5,7 +5,7 @@ One policy for every JSON file the package writes (:func:`write_json`): the valu
 cannot hold its ``str``), is written with :data:`INDENT` and never as ``NaN`` / ``Infinity``, atomically (a
 temporary file, fsync, rename: a failed write leaves the previous file). Every JSON file read
 (:func:`read_json`) is size-checked first and fails with :class:`JsonFileError` naming the file and the
-problem, never with a traceback.
+problem, never with a traceback; a caller that reads the text itself parses it with :func:`parse_json`.
 """
 from __future__ import annotations
 
@@ -78,9 +78,20 @@ def read_json(path: str | os.PathLike, what: str = "JSON file", max_bytes: int =
     if size > max_bytes or len(data) > max_bytes:
         raise JsonFileError(f"{path}: {what} of {max(size, len(data))} bytes, more than the {max_bytes} read")
     try:
-        return json.loads(data.decode("utf-8"))
+        text = data.decode("utf-8")
     except UnicodeDecodeError:
         raise JsonFileError(f"{path}: {what} is not UTF-8 text") from None
+    return parse_json(text, path, what)
+
+
+def parse_json(text: str, path: str | os.PathLike, what: str = "JSON file") -> Any:
+    """The JSON value of ``text``, the content of ``path`` (for a caller that reads the file itself).
+
+    Raises:
+        JsonFileError: not valid JSON (naming the file and the line) or nested too deeply.
+    """
+    try:
+        return json.loads(text)
     except json.JSONDecodeError as exc:
         raise JsonFileError(f"{path}:{exc.lineno}: {what} is not valid JSON ({exc.msg})") from None
     except RecursionError:

@@ -30,6 +30,7 @@ import numpy as np
 
 from mast3r_sfm_dpp.core.errors import UserError
 from mast3r_sfm_dpp.core.geometry import pose_inverse, qvec_to_rotmat
+from mast3r_sfm_dpp.core.jsonsafe import parse_json
 from mast3r_sfm_dpp.sfm.export.colmap_types import CAMERA_MODELS
 
 log = logging.getLogger(__name__)
@@ -190,10 +191,7 @@ def parse_colmap_images(path: str | os.PathLike) -> dict[str, ColmapImage]:
 
 def _json_object(path: Path, what: str) -> tuple[dict, str]:
     text = read_text(path, what)
-    try:
-        data = json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise UserError(f"{path}:{exc.lineno}: {what} is not valid JSON ({exc.msg})") from None
+    data = parse_json(text, path, what)
     if not isinstance(data, dict):
         raise UserError(f"{path}:1: {what} must be a JSON object of image name -> entry")
     return data, text

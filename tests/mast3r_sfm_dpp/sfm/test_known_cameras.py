@@ -189,6 +189,8 @@ def test_an_image_without_intrinsics_is_named(scene, tmp_path):
 @pytest.mark.parametrize("content, message", [
     ('{\n "a.png": [[1, 0, 0]\n', r"K\.json:3: intrinsics file is not valid JSON"),
     ('[1, 2]', r"K\.json:1: intrinsics file must be a JSON object"),
+    pytest.param("[" * 100_000 + "]" * 100_000, r"K\.json: intrinsics file is nested too deeply",
+                 id="nested"),  # a clear error, not a RecursionError
     ('{\n\n "{a}": [[1, 0, 0], [0, 1, 0]]}', r"K\.json:3: K of '{a}' must be a 3x3 array"),
     ('{\n "{a}": [[100, 1, 0], [0, 100, 0], [0, 0, 1]]}', r"K\.json:2: K of '{a}' must be .* \(no skew\)"),
     ('{\n "{a}": {"K": [[100, 0, 0], [0, 100, 0], [0, 0, 1]], "w": 3}}', r"K\.json:2: entry '{a}' must hold 'K'"),
