@@ -112,11 +112,12 @@ def cached_path(name: str, cache_dir: str | os.PathLike | None = None) -> Path:
 
 
 def resolve_weights(name_or_path: str | os.PathLike, cache_dir: str | os.PathLike | None = None,
-                    download: bool = True) -> Path:
+                    download: bool = True, progress: bool = True) -> Path:
     """Path of the weights given by a known name (cached, downloaded on first use) or by a file path.
 
     Known names take precedence over files of the same name in the working directory. With
-    ``download=False`` a known name that is not cached is an error saying where to put the file.
+    ``download=False`` a known name that is not cached is an error saying where to put the file. ``progress``:
+    the download's progress bar.
     """
     key = str(name_or_path)
     if key not in KNOWN_WEIGHTS:
@@ -140,7 +141,7 @@ def resolve_weights(name_or_path: str | os.PathLike, cache_dir: str | os.PathLik
     if not download:
         raise DownloadError(f"weights {key!r} are not in the cache: download {url} by hand and put it at "
                             f"{target} {hint}")
-    path = download_file(url, target, size=spec.size, sha256=spec.sha256, hint=hint)
+    path = download_file(url, target, size=spec.size, sha256=spec.sha256, hint=hint, progress=progress)
     if spec.sha256 is not None:
         _record_verified(path, spec.sha256.lower())
     return path
@@ -192,13 +193,15 @@ def cached_file_problem(path: Path, spec: KnownWeights) -> str | None:
 
 
 def download_file(url: str, target: str | os.PathLike, size: int | None = None, sha256: str | None = None,
-                  tries: int = 3, timeout: float = 60.0, backoff: float = 1.0, hint: str = "") -> Path:
+                  tries: int = 3, timeout: float = 60.0, backoff: float = 1.0, hint: str = "",
+                  progress: bool = True) -> Path:
     """Download ``url`` to ``target`` through a temporary file in the same folder.
 
     The transfer is checked against the server's Content-Length (or Content-Range) and the
     known ``size``; a short transfer is resumed with an HTTP Range request (or restarted when the
     server ignores ranges), at most ``tries`` attempts ``backoff * attempt`` seconds apart. The
-    file appears under ``target`` only when complete and, if ``sha256`` is given, verified.
+    file appears under ``target`` only when complete and, if ``sha256`` is given, verified. ``progress``: the
+    progress bar of the transfer.
     """
     target = Path(target)
     target.parent.mkdir(parents=True, exist_ok=True)
@@ -207,7 +210,7 @@ def download_file(url: str, target: str | os.PathLike, size: int | None = None, 
     log.info("downloading %s -> %s", url, target)
     try:
         with os.fdopen(fd, "wb") as out:
-            _transfer(url, out, target, size, tries, timeout, backoff, hint)
+            _transfer(url, out, target, size, tries, timeout, backoff, hint, progress)
             out.flush()
             os.fsync(out.fileno())
         digest = file_sha256(tmp)
@@ -223,7 +226,7 @@ def download_file(url: str, target: str | os.PathLike, size: int | None = None, 
 
 
 def _transfer(url: str, out, target: Path, size: int | None, tries: int, timeout: float, backoff: float,
-              hint: str) -> None:
+              hint: str, progress: bool) -> None:
     """Fill the open file ``out`` with the body of ``url``, resuming short transfers."""
     manual = f"download {url} by hand and put it at {target} {hint}".rstrip()
     failure = ""
@@ -243,7 +246,7 @@ def _transfer(url: str, out, target: Path, size: int | None, tries: int, timeout
                     out.truncate()
                 if size is not None and total is not None and total != size:
                     raise DownloadError(f"{url}: the server offers {total} bytes, expected {size}; {manual}")
-                _copy_body(resp, out, start, total, target.name)
+                _copy_body(resp, out, start, total, target.name, progress)
         except urllib.error.HTTPError as exc:
             if exc.code == 416 and have:  # our partial file is unusable: start again
                 out.seek(0)
@@ -284,9 +287,9 @@ def _body_span(resp, have: int) -> tuple[int, int | None]:
     return 0, int(length) if length is not None else None
 
 
-def _copy_body(resp, out, start: int, total: int | None, label: str) -> None:
+def _copy_body(resp, out, start: int, total: int | None, label: str, progress: bool) -> None:
     with progress_bar(total=total, initial=start, unit="B", unit_scale=True, unit_divisor=1024, desc=label,
-              leave=False) as bar:
+                      leave=False, enabled=progress) as bar:
         while chunk := resp.read(_CHUNK):
             out.write(chunk)
             bar.update(len(chunk))

@@ -60,11 +60,11 @@ def content_fingerprint(path: Path) -> str | None:
 
 
 def load_network(weights: str | os.PathLike = DEFAULT_WEIGHTS, require_dg_heads: bool = True,
-                 device: str = "cpu") -> tuple[MASt3R, str]:
+                 device: str = "cpu", progress: bool = True) -> tuple[MASt3R, str]:
     """The model (eval mode) and its weights id, from a known weights name or a file path.
 
-    Known names are downloaded into the cache on first use.
+    Known names are downloaded into the cache on first use (``progress``: the download's progress bar).
     """
-    path = resolve_weights(weights)
+    path = resolve_weights(weights, progress=progress)
     model = load_model(path, device=device, require_dg_heads=require_dg_heads)
     return model, weights_id(path)

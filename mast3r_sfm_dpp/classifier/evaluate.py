@@ -77,11 +77,12 @@ class EvalConfig:
         return PreprocessConfig(frontend=self.frontend, size=self.size)
 
 
-def evaluate(config: EvalConfig) -> dict:
-    """Score every pair of ``config.data`` and write the report, scores and curves; returns the report."""
+def evaluate(config: EvalConfig, progress: bool = True) -> dict:
+    """Score every pair of ``config.data`` and write the report, scores and curves; returns the report.
+    ``progress``: the progress bars (weights download, encoding, scoring)."""
     pair_sets = load_pair_sets(config.data, config.image_roots)
-    model, weights_id = load_network(config.weights, require_dg_heads=True)
-    scores = _score_all(pair_sets, model, config)
+    model, weights_id = load_network(config.weights, require_dg_heads=True, progress=progress)
+    scores = _score_all(pair_sets, model, config, progress)
     out = Path(config.out_dir)
     out.mkdir(parents=True, exist_ok=True)
 
@@ -114,7 +115,8 @@ def evaluate(config: EvalConfig) -> dict:
     return report
 
 
-def _score_all(pair_sets: list[PairSet], model, config: EvalConfig) -> dict[tuple[Path, Path], PairScore]:
+def _score_all(pair_sets: list[PairSet], model, config: EvalConfig,
+               progress: bool) -> dict[tuple[Path, Path], PairScore]:
     """Score of every distinct ordered pair (image1, image2) of the sets, in chunks of ``chunk_pairs``."""
     ordered = list(dict.fromkeys((p.image1, p.image2) for s in pair_sets for p in s.pairs))
     scores = {}
@@ -124,7 +126,8 @@ def _score_all(pair_sets: list[PairSet], model, config: EvalConfig) -> dict[tupl
         index = {path: k for k, path in enumerate(images)}
         results = score_pairs(images, [(index[a], index[b]) for a, b in chunk], model,
                               names=[str(p) for p in images], vote=config.vote, batch_size=config.batch_size,
-                              device=config.device, autocast=config.autocast, preprocess=config.preprocess)
+                              device=config.device, autocast=config.autocast, preprocess=config.preprocess,
+                              progress=progress)
         scores.update(zip(chunk, results))
         log.info("scored %d / %d pairs", min(start + config.chunk_pairs, len(ordered)), len(ordered))
     return scores

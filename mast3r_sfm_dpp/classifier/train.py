@@ -160,8 +160,7 @@ class TrainConfig:
 
     @classmethod
     def from_dict(cls, values: dict) -> TrainConfig:
-        known = {f.name for f in fields(cls)}
-        return cls(**{k: v for k, v in values.items() if k in known})
+        return cls(**{k: v for k, v in values.items() if k in {f.name for f in fields(cls)}})
 
 
 def pair_loss(logits: torch.Tensor, labels: torch.Tensor, loss: str = "ce", gamma: float = 2.0) -> torch.Tensor:
@@ -259,11 +258,12 @@ def _read_training_state(path: Path) -> dict:
     return state
 
 
-def _build_model(config: TrainConfig, device: torch.device, resume_from: Path | None) -> tuple[MASt3R, dict | None]:
+def _build_model(config: TrainConfig, device: torch.device, resume_from: Path | None,
+                 progress: bool) -> tuple[MASt3R, dict | None]:
     if resume_from is not None:
         state = _read_training_state(resume_from)
         return load_model(state, device=device, require_dg_heads=True), state
-    model = load_model(resolve_weights(config.weights), device=device, require_dg_heads=False)
+    model = load_model(resolve_weights(config.weights, progress=progress), device=device, require_dg_heads=False)
     if not model.has_dg_heads or config.reinit_heads:
         log.info("starting from freshly initialised classifier heads (seed %d)", config.seed)
         model = _add_fresh_heads(model, config.seed)
@@ -287,7 +287,7 @@ def train(config: TrainConfig, progress: bool = True) -> Path:
     pair_sets = load_pair_sets(config.data, config.image_roots)
     pairs = [p for s in pair_sets for p in s.pairs]
     device = resolve_device(config.device)
-    model, state = _build_model(config, device, resume_from)
+    model, state = _build_model(config, device, resume_from, progress)
     params = _set_trainable(model)
     optimizer = torch.optim.Adam(params, lr=config.lr)
     start_epoch, history, log_rows = 0, [], []

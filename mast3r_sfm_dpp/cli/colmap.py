@@ -98,7 +98,7 @@ def run(args: argparse.Namespace) -> int:
                           seed=args.colmap_seed, num_threads=args.threads)
     scoring = scoring_config(args, SIZE_OPTIONS)
     with folder_lock(args.out, "colmap"):  # a busy folder stops before the network loads
-        model, weights_id = load_network(args.weights)
+        model, weights_id = load_network(args.weights, progress=not getattr(args, "quiet", False))
         config = ColmapRunConfig(colmap=colmap, scoring=scoring, weights_id=weights_id,
                                  also_unfiltered=args.also_unfiltered, viewer=not args.no_viewer,
                                  export_splat=args.export_splat)

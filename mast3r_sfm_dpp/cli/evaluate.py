@@ -35,7 +35,7 @@ def run(args: argparse.Namespace) -> int:
     config = EvalConfig(data=args.data, out_dir=args.out, image_roots=args.image_root, weights=args.weights,
                         vote=args.vote, frontend=args.frontend, size=args.size, batch_size=args.batch_size,
                         device=args.device, autocast=args.autocast, chunk_pairs=args.chunk_pairs)
-    report = evaluate(config)
+    report = evaluate(config, progress=not args.quiet)
     for name, summary in report["subsets"].items():
         values = ", ".join(f"{k} {'n/a' if summary[k] is None else f'{summary[k]:.4f}'}" for k in METRICS)
         print(f"{name}: {summary['num_pairs']} pairs ({summary['num_pos']} true, {summary['num_neg']} "

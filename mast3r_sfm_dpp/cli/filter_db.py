@@ -31,7 +31,7 @@ def run(args: argparse.Namespace) -> int:
     if args.scores is None:
         if args.images is None:
             raise UserError("filter-db needs --images (to score the pairs) or --scores (a scores CSV)")
-        model, _ = load_network(args.weights)
+        model, _ = load_network(args.weights, progress=not getattr(args, "quiet", False))
     result = filter_db(args.database, args.out, scoring_config(args, SIZE_OPTIONS), scores_csv=args.scores,
                        images=args.images, model=model, progress=not getattr(args, "quiet", False))
     if args.kept_pairs:

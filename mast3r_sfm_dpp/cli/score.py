@@ -67,7 +67,7 @@ def run(args: argparse.Namespace) -> int:
     validate_images([files[i] for i in used], on_error="fail", preprocess=config.preprocess)
     paths = [f.path for f in files]
     with distributed_session(args.device) as session:  # one process unless started by torchrun
-        model, wid = load_network(args.weights)
+        model, wid = load_network(args.weights, progress=not args.quiet)
         on_device = replace(config, pairwise=replace(config.pairwise, device=str(session.device)))
         precision = "int8" if config.pairwise.fast_cpu else config.pairwise.autocast  # fast-mode scores: cached apart
         producer = ScoreCache.producer_id(wid, config.preprocess, precision)

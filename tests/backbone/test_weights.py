@@ -184,6 +184,14 @@ def test_download_on_first_use_then_cache_hit(serve, payload, cache, monkeypatch
     assert server.requests == [None]
 
 
+def test_download_without_progress_bar(serve, payload, cache, monkeypatch, capsys):
+    """``progress=False`` (``-q``, the library's ``progress`` options) silences the download's bar."""
+    server = serve(payload)
+    monkeypatch.setenv("MAST3R_SFM_DPP_URL_DGPP", server.url)
+    assert resolve_weights("dgpp", progress=False).read_bytes() == payload
+    assert FILENAME not in capsys.readouterr().err and server.requests == [None]
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("ranges", [True, False])
 def test_truncated_transfer_is_detected_and_resumed(serve, payload, cache, monkeypatch, ranges):

@@ -16,6 +16,7 @@ from backbone.checkpoint import load_model
 from backbone.inference import PairInference
 from backbone.preprocess import PreprocessConfig
 from mast3r_sfm_dpp import RunConfig, reconstruct, score_pairs
+from mast3r_sfm_dpp.classifier.evaluate import EvalConfig, evaluate
 from mast3r_sfm_dpp.sfm.align.config import AlignConfig
 from mast3r_sfm_dpp.sfm.scene_graph.retrieval import AsmkRetriever
 from mast3r_sfm_dpp.sfm.video import VideoConfig, extract_frames
@@ -79,6 +80,17 @@ def test_score_pairs_and_pair_inference(model, tmp_path, bars, capsys):
     runner = PairInference(model, device="cpu")  # the control: the same bars are shown by default
     runner.encode_images({k: pre.load(p) for k, p in enumerate(paths)})
     assert bars[-1] == ("encode", False)
+
+
+def test_evaluate(tiny_checkpoint, tmp_path, bars, capsys):
+    rng = np.random.default_rng(1)
+    for k in range(2):
+        Image.fromarray(rng.integers(0, 255, (48, 64, 3), dtype=np.uint8)).save(tmp_path / f"{k}.png")
+    (tmp_path / "pairs.csv").write_text("image1,image2,label\n0.png,1.png,1\n1.png,0.png,0\n")
+    config = EvalConfig(data=[str(tmp_path / "pairs.csv")], out_dir=str(tmp_path / "eval"),
+                        weights=str(tiny_checkpoint), size=96)
+    assert evaluate(config, progress=False)["subsets"]
+    assert_silenced(bars, capsys, "encode", "score")
 
 
 def test_extract_frames(write_video, tmp_path, bars, capsys):

@@ -209,7 +209,7 @@ def _run(job: PairwiseJob, session: Session) -> PairwiseOutput | None:
     else:
         read_pairs_file(run.pairs_file, [f.name for f in files])  # so does a pairs file naming an unknown image
     with stage_timer("network"):
-        model, wid = _load_network(run.weights, session)
+        model, wid = _load_network(run.weights, session, progress)
     config = replace(run.pairwise, device=str(session.device))
     runner = PairInference(model, device=session.device, batch_size=config.batch_size,
                            autocast_dtype=autocast_dtype(config.autocast), progress=False)
@@ -268,12 +268,12 @@ def build_pairs(files: Sequence[ImageFile], job: PairwiseJob, runner: PairInfere
     return pairs, graph
 
 
-def _load_network(weights: str, session: Session):
+def _load_network(weights: str, session: Session, progress: bool):
     """The model and its weights id; one process per machine downloads and hashes first, then the others."""
     if session.info.local_rank == 0:
-        weights_id(resolve_weights(weights))
+        weights_id(resolve_weights(weights, progress=progress))
     session.all_gather(None)
-    return load_network(weights)
+    return load_network(weights, progress=progress)
 
 
 def _descriptors(runner: PairInference, prepared: Sequence, indices: list[int], progress: bool,
