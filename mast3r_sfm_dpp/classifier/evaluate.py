@@ -28,6 +28,7 @@ from mast3r_sfm_dpp.core.checks import check_batch_size, check_int
 from mast3r_sfm_dpp.core.device import resolve_device
 from mast3r_sfm_dpp.core.files import atomic_write_bytes
 from mast3r_sfm_dpp.core.jsonsafe import write_json
+from mast3r_sfm_dpp.core.timing import stage_timer
 from mast3r_sfm_dpp.network import DEFAULT_WEIGHTS, load_network
 
 log = logging.getLogger(__name__)
@@ -81,8 +82,10 @@ def evaluate(config: EvalConfig, progress: bool = True) -> dict:
     """Score every pair of ``config.data`` and write the report, scores and curves; returns the report.
     ``progress``: the progress bars (weights download, encoding, scoring)."""
     pair_sets = load_pair_sets(config.data, config.image_roots)
-    model, weights_id = load_network(config.weights, require_dg_heads=True, progress=progress)
-    scores = _score_all(pair_sets, model, config, progress)
+    with stage_timer("network"):
+        model, weights_id = load_network(config.weights, require_dg_heads=True, progress=progress)
+    with stage_timer("scoring"):
+        scores = _score_all(pair_sets, model, config, progress)
     out = Path(config.out_dir)
     out.mkdir(parents=True, exist_ok=True)
 

@@ -21,6 +21,7 @@ from mast3r_sfm_dpp.cli.common import (
     scoring_config,
 )
 from mast3r_sfm_dpp.core.errors import UserError
+from mast3r_sfm_dpp.core.timing import stage_timer
 from mast3r_sfm_dpp.distributed import distributed_session
 from mast3r_sfm_dpp.integrations.pair_lists import read_pair_list
 from mast3r_sfm_dpp.network import load_network
@@ -64,16 +65,19 @@ def run(args: argparse.Namespace) -> int:
                         len(files) * (len(files) - 1) // 2, len(files))
         pairs = list(combinations(range(len(files)), 2))
     used = sorted({i for p in pairs for i in p})
-    validate_images([files[i] for i in used], on_error="fail", preprocess=config.preprocess)
+    with stage_timer("images"):
+        validate_images([files[i] for i in used], on_error="fail", preprocess=config.preprocess)
     paths = [f.path for f in files]
     with distributed_session(args.device) as session:  # one process unless started by torchrun
-        model, wid = load_network(args.weights, progress=not args.quiet)
+        with stage_timer("network"):
+            model, wid = load_network(args.weights, progress=not args.quiet)
         on_device = replace(config, pairwise=replace(config.pairwise, device=str(session.device)))
         precision = "int8" if config.pairwise.fast_cpu else config.pairwise.autocast  # fast-mode scores: cached apart
         producer = ScoreCache.producer_id(wid, config.preprocess, precision)
         cache = ScoreCache.beside(args.out, producer, session.info.rank)
-        scores = session.map_pairs(pairs, lambda share: on_device.score(
-            paths, share, model, names=names, progress=session.is_main and not args.quiet, cache=cache))
+        with stage_timer("scoring"):
+            scores = session.map_pairs(pairs, lambda share: on_device.score(
+                paths, share, model, names=names, progress=session.is_main and not args.quiet, cache=cache))
     if not session.is_main:
         return 0
     write_scores_csv(args.out, scores)

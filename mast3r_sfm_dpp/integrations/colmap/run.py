@@ -358,10 +358,12 @@ def filter_db(database: str | os.PathLike, out: str | os.PathLike, scoring: Scor
     else:
         if images is None or model is None:
             raise UserError("without a scores CSV, filtering needs the image folder and the network")
-        computed = score_verified_pairs(images, contents.pairs, model, scoring, progress) if contents.pairs else []
+        with stage_timer("scoring"):
+            computed = score_verified_pairs(images, contents.pairs, model, scoring, progress) if contents.pairs else []
         path = Path(out).with_name(Path(out).stem + ".scores.csv")
         if computed:
             write_scores_csv(path, computed)
         scores = {frozenset((s.image1, s.image2)): s.score for s in computed}
         source = str(path)
-    return filter_database(database, out, decide_pairs(contents.pairs, scores, scoring.tau, source))
+    with stage_timer("filter"):
+        return filter_database(database, out, decide_pairs(contents.pairs, scores, scoring.tau, source))

@@ -69,9 +69,10 @@ def test_hand_made_doppelgangers_are_removed_exactly(database, tmp_path, caplog)
     scores = {p: (0.05 if p in doppelgangers else 0.95) for p in verified if p != unscored}
     scores[frozenset(("0010.jpg", "not_in_db.jpg"))] = 0.0  # ignored: no such pair
     write_scores(tmp_path / "scores.csv", scores)
-    with caplog.at_level(logging.WARNING):
+    with caplog.at_level(logging.INFO, logger="mast3r_sfm_dpp"):
         assert main(["filter-db", str(db), "--scores", str(tmp_path / "scores.csv"),
                      "--out", str(tmp_path / "filtered.db")]) == 0
+    assert "stage filter:" in caplog.text and "peak RSS" in caplog.text  # the stage logs its time and memory
     assert digest(db) == before
     assert table_pairs(tmp_path / "filtered.db", "two_view_geometries") == set(verified) - doppelgangers
     assert table_pairs(tmp_path / "filtered.db", "matches") == table_pairs(db, "matches") - doppelgangers
