@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+from dataclasses import replace
 
 from mast3r_sfm_dpp.cli.common import (
     add_device_options,
@@ -12,18 +13,14 @@ from mast3r_sfm_dpp.cli.common import (
     add_weights_option,
     scoring_config,
 )
+from mast3r_sfm_dpp.cli.options import add_config_options, apply_options
 from mast3r_sfm_dpp.core.lock import folder_lock
 from mast3r_sfm_dpp.integrations.colmap.database import require_pycolmap
 from mast3r_sfm_dpp.integrations.colmap.run import (
     ColmapRunConfig,
     run_colmap,
 )
-from mast3r_sfm_dpp.integrations.colmap.stages import (
-    CAMERA_MODES,
-    MAPPERS,
-    ColmapConfig,
-    set_colmap_verbosity,
-)
+from mast3r_sfm_dpp.integrations.colmap.stages import ColmapConfig, set_colmap_verbosity
 from mast3r_sfm_dpp.network import load_network
 
 HELP = ("COLMAP (pycolmap) features and matching, drop verified pairs scored < tau from a copy of the "
@@ -31,6 +28,12 @@ HELP = ("COLMAP (pycolmap) features and matching, drop verified pairs scored < t
 
 SIZE_OPTIONS = ["preprocess.size"]
 """The network image size is the only preprocessing option here (the frontend stays the default)."""
+COLMAP_OPTIONS = [*(f"colmap.{name}" for name in ("overlap", "max_image_size", "max_num_features", "camera_mode",
+                                                   "mapper", "min_model_size", "seed", "num_threads")),
+                  "also_unfiltered"]
+"""Extraction, matching and mapping (:class:`ColmapConfig` fields of :class:`ColmapRunConfig`)."""
+OUTPUT_OPTIONS = ["viewer", "export_splat"]
+"""What else is written (:class:`ColmapRunConfig` fields)."""
 
 log = logging.getLogger(__name__)
 
@@ -58,50 +61,34 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", required=True, help="output folder (database.db, scores.csv, database_filtered.db, "
                                                 "sparse/0, 1, ..., report.json, ...)")
     m = p.add_argument_group("COLMAP")
+    # which pairs are matched: three fields of ColmapConfig (matcher, pairs_file, scene_graph) as one choice
     how = m.add_mutually_exclusive_group()
-    how.add_argument("--matcher", choices=("exhaustive", "sequential"), default="exhaustive",
-                     help="exhaustive: every pair (default); sequential: each image with the next --overlap")
+    how.add_argument("--matcher", choices=("exhaustive", "sequential"), default=d.matcher,
+                     help=f"exhaustive: every pair; sequential: each image with the next --overlap "
+                          f"(default: {d.matcher})")
     how.add_argument("--pairs", metavar="PAIRS", help="match only the pairs of this file ('name1 name2' per line)")
     how.add_argument("--graph", "--scene-graph", dest="scene_graph", metavar="GRAPH",
                      help="match only the pairs of a scene graph: complete, swin-N, logwin-N, oneref-K, or "
                           "retrieval-Na-k (our retrieval on the encoder features; no O(N^2) matching)")
-    m.add_argument("--overlap", type=int, default=d.overlap, metavar="N",
-                   help=f"sequential matching window (default: {d.overlap})")
-    m.add_argument("--max-image-size", type=int, default=d.max_image_size, metavar="PX",
-                   help=f"SIFT on images downscaled to this long side (default: {d.max_image_size})")
-    m.add_argument("--max-features", type=int, default=d.max_num_features, metavar="N",
-                   help=f"SIFT features per image (default: {d.max_num_features})")
-    m.add_argument("--camera-mode", choices=CAMERA_MODES, default=d.camera_mode,
-                   help="auto: images of equal size and EXIF share a camera (default)")
-    m.add_argument("--mapper", choices=MAPPERS, default=d.mapper, help="COLMAP mapper (default: incremental)")
-    m.add_argument("--min-model-size", type=int, default=d.min_model_size, metavar="N",
-                   help=f"discard models with fewer images (default: {d.min_model_size})")
-    m.add_argument("--colmap-seed", type=int, default=d.seed, metavar="N",
-                   help=f"random seed of COLMAP (default: {d.seed})")
-    m.add_argument("--threads", type=int, default=d.num_threads, metavar="N",
-                   help="CPU threads of COLMAP (default: -1, all)")
-    m.add_argument("--also-unfiltered", action="store_true",
-                   help="also map the unfiltered database into OUT/unfiltered, for comparison")
-    p.add_argument("--no-viewer", action="store_true", help="do not write viewer.html")
-    p.add_argument("--export-splat", action="store_true",
-                   help="also write components/NNN/splat/ (undistorted photos, PINHOLE sparse/0, nerfstudio "
-                        "transforms.json) for 3DGS, gsplat and nerfstudio")
+    add_config_options(m, ColmapRunConfig, COLMAP_OPTIONS)
+    add_config_options(p, ColmapRunConfig, OUTPUT_OPTIONS)
     add_scoring_options(p)
+
+
+def run_config(args: argparse.Namespace) -> ColmapRunConfig:
+    """The configuration the options ask for (its ``weights_id`` is set once the network is loaded)."""
+    matcher = "pairs" if args.pairs else "scene-graph" if args.scene_graph else args.matcher
+    base = ColmapRunConfig(colmap=ColmapConfig(matcher=matcher, pairs_file=args.pairs, scene_graph=args.scene_graph),
+                           scoring=scoring_config(args, SIZE_OPTIONS))
+    return apply_options(base, args, COLMAP_OPTIONS + OUTPUT_OPTIONS, only_given=False)
 
 
 def run(args: argparse.Namespace) -> int:
     prepare(args)
-    matcher = "pairs" if args.pairs else "scene-graph" if args.scene_graph else args.matcher
-    colmap = ColmapConfig(matcher=matcher, overlap=args.overlap, pairs_file=args.pairs, scene_graph=args.scene_graph,
-                          max_image_size=args.max_image_size, max_num_features=args.max_features,
-                          camera_mode=args.camera_mode, mapper=args.mapper, min_model_size=args.min_model_size,
-                          seed=args.colmap_seed, num_threads=args.threads)
-    scoring = scoring_config(args, SIZE_OPTIONS)
+    config = run_config(args)
     with folder_lock(args.out, "colmap"):  # a busy folder stops before the network loads
         model, weights_id = load_network(args.weights, progress=not getattr(args, "quiet", False))
-        config = ColmapRunConfig(colmap=colmap, scoring=scoring, weights_id=weights_id,
-                                 also_unfiltered=args.also_unfiltered, viewer=not args.no_viewer,
-                                 export_splat=args.export_splat)
+        config = replace(config, weights_id=weights_id)
         result = run_colmap(args.images, args.out, model, config, progress=not getattr(args, "quiet", False))
     s = result.summary
     print(f"{s['verified_pairs']} verified pairs: {s['kept_pairs']} kept, {s['dropped_pairs']} dropped "

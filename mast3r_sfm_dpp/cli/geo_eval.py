@@ -4,6 +4,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from mast3r_sfm_dpp.cli.options import add_config_options, apply_options
 from mast3r_sfm_dpp.core.errors import UserError
 from mast3r_sfm_dpp.geo.evaluate import REPORT_JSON, REPORT_PNG, geo_eval
 from mast3r_sfm_dpp.geo.geotags import read_geotags_csv, read_geotags_exif
@@ -11,10 +12,11 @@ from mast3r_sfm_dpp.geo.sim3 import Sim3RansacConfig
 from mast3r_sfm_dpp.sfm.layout import OutputLayout
 
 HELP = "geo-evaluate a reconstruction: Sim(3) RANSAC of camera centres onto geotags, weighted inlier ratio"
+RANSAC_OPTIONS = ["threshold", "max_iterations", "seed"]
+"""The :class:`Sim3RansacConfig` fields of the command."""
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    defaults = Sim3RansacConfig()
     parser.add_argument("recon", type=Path, metavar="RECON",
                         help="a `run` output folder, a COLMAP sparse model, or a folder of numbered models "
                              "(0/, 1/, ...)")
@@ -23,13 +25,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="geotags as CSV name,lat,lon[,alt] (WGS84 degrees, metres)")
     source.add_argument("--from-exif", type=Path, metavar="IMAGES",
                         help="read geotags from the EXIF GPS of the images in this folder")
-    parser.add_argument("--threshold", type=float, default=defaults.threshold, metavar="M",
-                        help="inlier distance in metres; use one value for all methods compared on a scene "
-                             "(default: %(default)s)")
-    parser.add_argument("--max-iterations", type=int, default=defaults.max_iterations, metavar="N",
-                        help="RANSAC hypotheses at most (default: %(default)s)")
-    parser.add_argument("--seed", type=int, default=defaults.seed, metavar="N",
-                        help="RANSAC seed (default: %(default)s)")
+    add_config_options(parser, Sim3RansacConfig, RANSAC_OPTIONS)
     parser.add_argument("--out", type=Path, default=None, metavar="DIR",
                         help=f"output folder for {REPORT_JSON} and {REPORT_PNG} "
                              "(default: RECON/geo for a `run` output folder)")
@@ -49,7 +45,7 @@ def run(args: argparse.Namespace) -> int:
     if args.max_iterations < 1:
         raise UserError(f"--max-iterations must be at least 1, got {args.max_iterations}")
     geotags = read_geotags_csv(args.geotags) if args.geotags else read_geotags_exif(args.from_exif)
-    config = Sim3RansacConfig(threshold=args.threshold, max_iterations=args.max_iterations, seed=args.seed)
+    config = apply_options(Sim3RansacConfig(), args, RANSAC_OPTIONS)
     evaluation = geo_eval(args.recon, geotags, out, config)
     for comp in evaluation.components:
         state = (f"{comp.num_inliers}/{comp.num_geotagged} inliers" if comp.evaluated

@@ -1,10 +1,10 @@
 """Command-line options generated from the config dataclasses (one source of truth for names, defaults, help).
 
 A command lists the dotted fields of its root config that it exposes (``"tau"``, ``"pairwise.vote"``,
-``"align.level"``); each becomes ``--name`` (the last part, dashes for underscores, or a rename) with the
-field's type, its ``Literal`` choices, its docstring as help and its default shown. Parsed values are set on
-a base config (the defaults, or a saved ``config.json``) only where the user gave the option, so
-``run --config OUT/config.json --tau 0.9`` changes tau and nothing else.
+``"align.level"``); each becomes ``--name`` (the last part, dashes for underscores, or the root's rename in
+:data:`OPTION_NAMES`) with the field's type, its ``Literal`` choices, its docstring as help and its default
+shown. Parsed values are set on a base config (the defaults, or a saved ``config.json``) only where the user
+gave the option, so ``run --config OUT/config.json --tau 0.9`` changes tau and nothing else.
 
 One spelling per concept across the commands (``--size``, ``--mapper``, ``--threads``, ``--autocast``, metavar
 ``PAIRS``); the spellings of earlier releases in :data:`DEPRECATED` keep working for one release, with a
@@ -30,14 +30,22 @@ from mast3r_sfm_dpp.core.config import (
 T = TypeVar("T")
 log = logging.getLogger(__name__)
 
-OPTION_NAMES = {"pairs_file": "pairs", "filter_enabled": "filter", "timeout_s": "dist-timeout-s",
-                "align.device": "align-device", "align.num_threads": "threads", "tsdf_voxel": "tsdf",
-                "seed": "retrieval-seed"}
-"""Fields whose option is not named after the field (``--pairs``, ``--filter/--no-filter``, ...)."""
+OPTION_NAMES: dict[str, dict[str, str]] = {
+    "RunConfig": {"pairs_file": "pairs", "filter_enabled": "filter", "timeout_s": "dist-timeout-s",
+                  "align.device": "align-device", "align.num_threads": "threads", "tsdf_voxel": "tsdf",
+                  "seed": "retrieval-seed"},
+    "ColmapRunConfig": {"colmap.max_num_features": "max-features", "colmap.seed": "colmap-seed",
+                        "colmap.num_threads": "threads"},
+}
+"""Per root config class: the fields (dotted path, else the last part) whose option is not named after the field
+(``--pairs``, ``--filter/--no-filter``, ``colmap --colmap-seed``, ...)."""
+DEFAULT_ROOT = "RunConfig"
+"""The root config whose names :func:`option_name` gives when it is not told one."""
 
 METAVARS = {"pairs_file": "PAIRS", "timeout_s": "SECONDS", "tsdf_voxel": "VOXEL", "ba_depth_sigma": "SIGMA",
             "encoding_budget_mb": "MIB", "size": "PX", "weights": "NAME", "masks": "DIR", "intrinsics": "FILE",
-            "poses": "FILE", "blur_ratio": "RATIO", "device": "DEVICE", "graph": "GRAPH", "tau": "TAU"}
+            "poses": "FILE", "blur_ratio": "RATIO", "device": "DEVICE", "graph": "GRAPH", "tau": "TAU",
+            "max_image_size": "PX", "threshold": "M"}
 """Field name -> metavar, where the type's (``N`` for integers, ``VALUE`` otherwise) says too little."""
 
 DEPRECATED: dict[str, tuple[str, ...]] = {
@@ -55,16 +63,17 @@ GIVEN = "_given_options"
 """Namespace attribute: the destinations of the generated options the user gave."""
 
 
-def option_name(path: str, prefix: str = "") -> str:
-    """``"pairwise.batch_size"`` -> ``"batch-size"`` (see :data:`OPTION_NAMES`); ``prefix`` goes in front
-    (``"colmap-"``: options of a second config on the same command)."""
+def option_name(path: str, prefix: str = "", root: type | None = None) -> str:
+    """``"pairwise.batch_size"`` -> ``"batch-size"`` (renames of ``root``, default :data:`DEFAULT_ROOT`, in
+    :data:`OPTION_NAMES`); ``prefix`` goes in front (``"colmap-"``: options of a second config on a command)."""
+    names = OPTION_NAMES.get(DEFAULT_ROOT if root is None else root.__name__, {})
     leaf = path.rpartition(".")[2]
-    return prefix + OPTION_NAMES.get(path, OPTION_NAMES.get(leaf, leaf.replace("_", "-")))
+    return prefix + names.get(path, names.get(leaf, leaf.replace("_", "-")))
 
 
-def dest_of(path: str, prefix: str = "") -> str:
+def dest_of(path: str, prefix: str = "", root: type | None = None) -> str:
     """The argparse destination of a field path (the option name with underscores: ``args.batch_size``)."""
-    return option_name(path, prefix).replace("-", "_")
+    return option_name(path, prefix, root).replace("-", "_")
 
 
 def _mark(namespace: argparse.Namespace, dest: str) -> None:
@@ -97,7 +106,7 @@ def add_config_options(parser: argparse.ArgumentParser | argparse._ArgumentGroup
         default = _default(owner, name)
         tp = field_types(owner)[name]
         doc = plain_text(field_docs(owner).get(name, ""))
-        kwargs: dict[str, Any] = {"dest": dest_of(path, prefix), "default": default, "action": _StoreGiven}
+        kwargs: dict[str, Any] = {"dest": dest_of(path, prefix, root), "default": default, "action": _StoreGiven}
         base, optional = _unwrap_optional(tp)
         if base is bool:
             kwargs["action"] = _BooleanGiven
@@ -112,7 +121,7 @@ def add_config_options(parser: argparse.ArgumentParser | argparse._ArgumentGroup
             shown = "none" if default is None else f"{default:g}" if isinstance(default, float) else str(default)
             kwargs["metavar"] = None if "choices" in kwargs else metavar(name, base)
         kwargs["help"] = f"{doc} (default: {shown})".replace("%", "%%").strip()
-        flag = option_name(path, prefix)
+        flag = option_name(path, prefix, root)
         parser.add_argument(f"--{flag}", **kwargs)
         if optional and "choices" in kwargs:  # --autocast bf16 / --no-autocast
             parser.add_argument(f"--no-{flag}", dest=kwargs["dest"], action=_StoreNoneGiven,
@@ -162,15 +171,16 @@ def add_deprecated_aliases(parser: argparse.ArgumentParser | argparse._ArgumentG
 def apply_options(config: T, args: argparse.Namespace, paths: Sequence[str], only_given: bool = True,
                   prefix: str = "") -> T:
     """``config`` with the options of ``paths`` set: those the user gave (``only_given``) or all of them."""
+    root = type(config)
     for path in paths:
-        if not only_given or given(args, path, prefix):
-            config = replace_path(config, path, getattr(args, dest_of(path, prefix)))
+        if not only_given or given(args, path, prefix, root):
+            config = replace_path(config, path, getattr(args, dest_of(path, prefix, root)))
     return config
 
 
-def given(args: argparse.Namespace, path: str, prefix: str = "") -> bool:
-    """Whether the option of ``path`` was given on the command line."""
-    return dest_of(path, prefix) in getattr(args, GIVEN, set())
+def given(args: argparse.Namespace, path: str, prefix: str = "", root: type | None = None) -> bool:
+    """Whether the option of ``path`` (a field of ``root``, default :data:`DEFAULT_ROOT`) was given."""
+    return dest_of(path, prefix, root) in getattr(args, GIVEN, set())
 
 
 def plain_text(doc: str) -> str:

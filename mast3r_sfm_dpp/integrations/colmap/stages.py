@@ -7,6 +7,7 @@ import shutil
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal, get_args
 
 from mast3r_sfm_dpp.core.checks import check_int
 from mast3r_sfm_dpp.core.errors import UserError
@@ -21,9 +22,10 @@ from mast3r_sfm_dpp.sfm.scene_graph.graphs import parse_graph
 log = logging.getLogger(__name__)
 
 
-MATCHERS = ("exhaustive", "sequential", "pairs", "scene-graph")
-MAPPERS = ("incremental", "global")
-CAMERA_MODES = ("auto", "single", "per_folder", "per_image")
+Matcher = Literal["exhaustive", "sequential", "pairs", "scene-graph"]
+Mapper = Literal["incremental", "global"]
+CameraMode = Literal["auto", "single", "per_folder", "per_image"]
+MATCHERS, MAPPERS, CAMERA_MODES = get_args(Matcher), get_args(Mapper), get_args(CameraMode)
 
 
 def set_colmap_verbosity(verbose: bool, quiet: bool = False) -> None:
@@ -37,27 +39,28 @@ def set_colmap_verbosity(verbose: bool, quiet: bool = False) -> None:
 class ColmapConfig:
     """How COLMAP (through pycolmap) extracts, matches and maps."""
 
-    matcher: str = "exhaustive"
-    """'exhaustive' (every pair, default), 'sequential' (each image with the next ``overlap`` in name
-    order), 'pairs' (the pairs of ``pairs_file``) or 'scene-graph' (the pairs of ``scene_graph``)."""
+    matcher: Matcher = "exhaustive"
+    """'exhaustive' (every pair), 'sequential' (each image with the next ``overlap`` in name order), 'pairs'
+    (the pairs of ``pairs_file``) or 'scene-graph' (the pairs of ``scene_graph``)."""
     overlap: int = 10
-    """Sequential matching: how many following images each image is matched with (default 10)."""
+    """Sequential matching: how many following images each image is matched with."""
     pairs_file: str | None = None
     """'pairs' matching: a pairs file ('name1 name2' per line, names relative to the image folder)."""
     scene_graph: str | None = None
     """'scene-graph' matching: a graph string of :mod:`mast3r_sfm_dpp.sfm.scene_graph.graphs` (complete, swin-N,
     logwin-N, oneref-K over the images in name order, or retrieval-Na-k on the network's encoder features)."""
     max_image_size: int = 3200
-    """SIFT extraction: images are downscaled to this longest side first (COLMAP's default 3200)."""
+    """SIFT extraction: images are downscaled to this longest side first (as in COLMAP)."""
     max_num_features: int = 8192
-    """SIFT extraction: at most this many features per image (COLMAP's default 8192)."""
-    camera_mode: str = "auto"
-    """'auto' (images of the same size and EXIF focal share a camera, COLMAP's default), 'single',
-    'per_folder' or 'per_image'."""
-    mapper: str = "incremental"
-    """'incremental' (COLMAP's mapper, default) or 'global' (GLOMAP-style global mapping)."""
+    """SIFT extraction: at most this many features per image (as in COLMAP)."""
+    camera_mode: CameraMode = "auto"
+    """Which images share a camera: 'auto' (those of the same size and EXIF focal, as in COLMAP),
+    'single', 'per_folder' or 'per_image'."""
+    mapper: Mapper = "incremental"
+    """'incremental' (COLMAP's mapper) or 'global' (GLOMAP-style global mapping, where the installed pycolmap
+    has it)."""
     min_model_size: int = 3
-    """Models with fewer registered images are discarded (COLMAP's incremental default is 10; 3 keeps
+    """Models with fewer registered images are discarded (COLMAP's incremental mapper uses 10; 3 keeps
     the small models that a filtered graph falls apart into)."""
     seed: int = 0
     """Random seed of COLMAP's RANSAC and mapping (for repeatable runs)."""

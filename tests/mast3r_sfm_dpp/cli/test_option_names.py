@@ -11,8 +11,14 @@ import pytest
 
 from mast3r_sfm_dpp.classifier.scoring import CSV_COLUMNS, read_scores_csv
 from mast3r_sfm_dpp.cli import app
-from mast3r_sfm_dpp.cli.options import DEPRECATED
+from mast3r_sfm_dpp.cli import colmap as colmap_cli
+from mast3r_sfm_dpp.cli import geo_eval as geo_eval_cli
+from mast3r_sfm_dpp.cli.options import DEPRECATED, apply_options, dest_of, plain_text
+from mast3r_sfm_dpp.core.config import field_docs, resolve_path
 from mast3r_sfm_dpp.core.pair_columns import PAIR_COLUMNS
+from mast3r_sfm_dpp.geo.sim3 import Sim3RansacConfig
+from mast3r_sfm_dpp.integrations.colmap.run import ColmapRunConfig
+from mast3r_sfm_dpp.integrations.colmap.stages import ColmapConfig
 from mast3r_sfm_dpp.integrations.pair_lists import read_pair_list
 from mast3r_sfm_dpp.sfm.filter import SCENE_GRAPH_COLUMNS, EdgeRecord, SceneGraphRecord
 
@@ -123,3 +129,31 @@ def test_readers_accept_the_old_scene_graph_header(tmp_path):
                    "a.png,b.png,0.9,0.8,0.7,0.6,0.75,four,20,0,score < tau\n")
     assert read_scores_csv(old) == {frozenset(("a.png", "b.png")): 0.75}
     assert read_pair_list(old, ["a.png", "b.png"]) == [(0, 1)]
+
+
+@pytest.mark.parametrize(("command", "root", "paths"), [
+    ("colmap", ColmapRunConfig, colmap_cli.COLMAP_OPTIONS + colmap_cli.OUTPUT_OPTIONS),
+    ("geo-eval", Sim3RansacConfig, geo_eval_cli.RANSAC_OPTIONS),
+])
+def test_options_of_colmap_and_geo_eval_are_generated_from_their_configs(command, root, paths):
+    """Help from the field docstring, the default from the dataclass (not typed a second time)."""
+    sub = _subparser(command)
+    for path in paths:
+        owner, name = resolve_path(root, path)
+        action = next(a for a in sub._actions if a.dest == dest_of(path, root=root))
+        assert action.default == getattr(owner(), name), path
+        assert action.help.startswith(plain_text(field_docs(owner)[name])[:40]), path
+
+
+def test_colmap_and_geo_eval_options_set_their_config_fields():
+    args = _parse(["colmap", "IMAGES", "--out", "OUT", "--matcher", "sequential", "--overlap", "4", "--max-features",
+                   "100", "--camera-mode", "single", "--mapper", "global", "--colmap-seed", "3", "--threads", "2",
+                   "--also-unfiltered", "--no-viewer", "--export-splat", "--tau", "0.6"])
+    config = colmap_cli.run_config(args)
+    assert config.colmap == ColmapConfig(matcher="sequential", overlap=4, max_num_features=100, camera_mode="single",
+                                         mapper="global", seed=3, num_threads=2)
+    assert config.also_unfiltered and not config.viewer and config.export_splat and config.scoring.tau == 0.6
+    assert colmap_cli.run_config(_parse(["colmap", "IMAGES", "--out", "OUT"])) == ColmapRunConfig()
+    args = _parse(["geo-eval", "RECON", "--geotags", "tags.csv", "--threshold", "5", "--seed", "2"])
+    assert apply_options(Sim3RansacConfig(), args, geo_eval_cli.RANSAC_OPTIONS) == Sim3RansacConfig(threshold=5.0,
+                                                                                                     seed=2)
