@@ -34,20 +34,16 @@ import io
 import logging
 import math
 import time
-from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
-from typing import Literal
 
 import torch
 import torch.nn.functional as F
 
 from backbone.checkpoint import SAFE_GLOBALS, load_model, save_checkpoint
 from backbone.model import MASt3R
-from backbone.preprocess import PreprocessConfig
 from backbone.weights import resolve_weights
 from heads.doppelganger import DoppelgangerHead
 from mast3r_sfm_dpp.classifier.datasets import (
-    AugmentConfig,
     PairDataset,
     PairSample,
     load_pair_sets,
@@ -59,7 +55,7 @@ from mast3r_sfm_dpp.classifier.features import (
     compute_features,
     head_logits,
 )
-from mast3r_sfm_dpp.core.checks import check_batch_size, check_finite, check_int
+from mast3r_sfm_dpp.classifier.train_config import TrainConfig, current
 from mast3r_sfm_dpp.core.device import resolve_device
 from mast3r_sfm_dpp.core.errors import UserError
 from mast3r_sfm_dpp.core.files import atomic_write_bytes
@@ -72,95 +68,8 @@ CHECKPOINT_NAME = "checkpoint-last.pth"
 CONFIG_NAME = "train_config.json"
 LOSS_LOG_NAME = "loss_log.csv"
 HISTORY_NAME = "history.json"
-LOSSES = ("ce", "focal")
 RESUMABLE_CHANGES = {"epochs", "resume", "device", "num_workers", "cache_dir"}
 """Options that may differ between a run and its resumption."""
-
-
-@dataclass(frozen=True)
-class TrainConfig:
-    """Everything a training run depends on (written to ``train_config.json``)."""
-
-    data: list[str]
-    """Pair files (``.npy`` / ``.csv``, see :mod:`mast3r_sfm_dpp.classifier.datasets`), pooled for training."""
-    out_dir: str
-    """Run folder (config, checkpoints, logs)."""
-    image_roots: list[str] = field(default_factory=list)
-    """Image folders: none (each pair file's folder), one for all, or one per pair file."""
-    weights: str = "mast3r"
-    """Starting weights: ``'mast3r'`` (plain MASt3R, fresh heads), ``'dgpp'`` (fine-tune the released heads)
-    or a checkpoint path. Default ``'mast3r'``."""
-    reinit_heads: bool = False
-    """Start from freshly initialised heads even if the weights have some. Default False."""
-    epochs: int = 5
-    """Number of epochs (the paper's 5). Default 5."""
-    batch_size: int = 8
-    """Pairs per optimiser step (each pair gives 4 predictions). Default 8."""
-    lr: float = 1e-4
-    """Adam learning rate (constant). Default 1e-4."""
-    loss: str = "ce"
-    """``'ce'`` (cross-entropy, the paper) or ``'focal'`` (the authors' code). Default ``'ce'``."""
-    focal_gamma: float = 2.0
-    """Focusing parameter of the focal loss ``-(1 - p_t)^gamma log p_t``. Default 2."""
-    seed: int = 0
-    """Seed of head initialisation, shuffling, augmentations and dropout. Default 0."""
-    frontend: str = "loader"
-    """Image front-end, see :class:`backbone.preprocess.PreprocessConfig`. Default ``'loader'``."""
-    size: int = 512
-    """Network image size (long side). Default 512."""
-    random_crop: bool = False
-    """Augmentation: random crop among the training aspect ratios (:class:`AugmentConfig`). Default False."""
-    color_jitter: bool = False
-    """Augmentation: colour jitter (:class:`AugmentConfig`). Default False."""
-    cache_dir: str | None = None
-    """Folder of the frozen-backbone feature cache; ``None`` (default) = no cache."""
-    cache_dtype: str = "float32"
-    """``'float32'`` (exact) or ``'float16'`` (half the disk) for cached features. Default float32."""
-    device: str | None = None
-    """Compute device; ``None`` (default) = CUDA, then MPS, then CPU."""
-    amp: bool = True
-    """On CUDA, run the frozen backbone under :attr:`autocast`; the heads always train in float32. Ignored
-    elsewhere. Default True."""
-    autocast: Literal["bf16", "fp16"] = "bf16"
-    """Autocast dtype of the frozen backbone when :attr:`amp`: ``bf16`` (``fp16`` on a GPU without bf16) or
-    ``fp16``. Default bf16."""
-    num_workers: int = 0
-    """DataLoader worker processes (image decoding, cache reads). Default 0."""
-    resume: bool = False
-    """Continue from ``out_dir/checkpoint-last.pth``. Default False (an existing one is an error)."""
-
-    def __post_init__(self) -> None:
-        if not self.data:
-            raise UserError("no pair files given (--data)")
-        if self.loss not in LOSSES:
-            raise UserError(f"unknown loss {self.loss!r}; choose from {', '.join(LOSSES)}")
-        if self.cache_dtype not in ("float32", "float16"):
-            raise UserError(f"cache_dtype must be 'float32' or 'float16', got {self.cache_dtype!r}")
-        check_int("epochs", "passes over the training pairs", self.epochs, 1, 10**6)
-        check_batch_size(self.batch_size)
-        check_finite("lr", "Adam learning rate", self.lr, 1e-12, 10.0)
-        check_finite("focal_gamma", "focal loss exponent", self.focal_gamma, 0.0, 100.0)
-        check_int("num_workers", "data loader worker processes", self.num_workers, 0, 1024)
-        resolve_device(self.device)
-        if self.cache_dir and self.augment.enabled:
-            raise UserError("the feature cache cannot be combined with augmentations (random crop / colour "
-                            "jitter change the features every epoch); drop --cache-dir or the augmentations")
-        _ = self.preprocess  # validates front-end and size
-
-    @property
-    def preprocess(self) -> PreprocessConfig:
-        return PreprocessConfig(frontend=self.frontend, size=self.size)
-
-    @property
-    def augment(self) -> AugmentConfig:
-        return AugmentConfig(random_crop=self.random_crop, color_jitter=self.color_jitter)
-
-    def to_dict(self) -> dict:
-        return asdict(self)
-
-    @classmethod
-    def from_dict(cls, values: dict) -> TrainConfig:
-        return cls(**{k: v for k, v in values.items() if k in {f.name for f in fields(cls)}})
 
 
 def pair_loss(logits: torch.Tensor, labels: torch.Tensor, loss: str = "ce", gamma: float = 2.0) -> torch.Tensor:
@@ -204,7 +113,7 @@ def _collate(items: list) -> list:
 
 # ---------------------------------------------------------------------- the run
 def _autocast_dtype(config: TrainConfig, device: torch.device) -> torch.dtype | None:
-    if not config.amp or device.type != "cuda":
+    if config.autocast is None or device.type != "cuda":
         return None
     if config.autocast == "fp16":
         return torch.float16
@@ -235,7 +144,7 @@ def _prepare_out_dir(config: TrainConfig) -> Path | None:
     if not ckpt.is_file():
         raise UserError(f"{ckpt}: nothing to resume from (no checkpoint in {out})")
     if saved.is_file():
-        before = read_json(saved, "training configuration")
+        before = current(read_json(saved, "training configuration"))
         changed = sorted(k for k, v in config.to_dict().items()
                          if k not in RESUMABLE_CHANGES and k in before and before[k] != v)
         if changed:

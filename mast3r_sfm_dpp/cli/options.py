@@ -45,7 +45,7 @@ DEFAULT_ROOT = "RunConfig"
 METAVARS = {"pairs_file": "PAIRS", "timeout_s": "SECONDS", "tsdf_voxel": "VOXEL", "ba_depth_sigma": "SIGMA",
             "encoding_budget_mb": "MIB", "size": "PX", "weights": "NAME", "masks": "DIR", "intrinsics": "FILE",
             "poses": "FILE", "blur_ratio": "RATIO", "device": "DEVICE", "graph": "GRAPH", "tau": "TAU",
-            "max_image_size": "PX", "threshold": "M"}
+            "max_image_size": "PX", "threshold": "M", "cache_dir": "DIR"}
 """Field name -> metavar, where the type's (``N`` for integers, ``VALUE`` otherwise) says too little."""
 
 DEPRECATED: dict[str, tuple[str, ...]] = {

@@ -24,9 +24,11 @@ from backbone.config import ModelConfig
 from mast3r_sfm_dpp.classifier.evaluate import EvalConfig, evaluate
 from mast3r_sfm_dpp.classifier.train import (
     CHECKPOINT_NAME,
+    CONFIG_NAME,
     HISTORY_NAME,
     LOSS_LOG_NAME,
     TrainConfig,
+    _prepare_out_dir,
     _read_history,
     pair_loss,
     train,
@@ -179,6 +181,22 @@ def test_run_folder_and_option_errors(runs, tmp_path):
         TrainConfig(out_dir=str(tmp_path), random_crop=True, **common)
     with pytest.raises(UserError, match="unknown loss"):
         TrainConfig(data=["x.csv"], out_dir=str(tmp_path), loss="hinge")
+
+
+def test_the_earlier_amp_switch_is_autocast_none(tmp_path):
+    with pytest.warns(DeprecationWarning, match="autocast=None"):
+        old = TrainConfig(data=["x.csv"], out_dir=str(tmp_path), amp=False)
+    assert old.autocast is None and "amp" not in old.to_dict()
+    with pytest.warns(DeprecationWarning):
+        assert TrainConfig(data=["x.csv"], out_dir=str(tmp_path), amp=True).autocast == "bf16"
+    saved = {**TrainConfig(["x.csv"], str(tmp_path)).to_dict(), "amp": False}  # an earlier release's float32 run
+    assert TrainConfig.from_dict(saved) == TrainConfig(["x.csv"], str(tmp_path), autocast=None)
+    (tmp_path / CHECKPOINT_NAME).write_bytes(b"x")
+    (tmp_path / CONFIG_NAME).write_text(json.dumps(saved))
+    with pytest.raises(UserError, match="cannot resume with different options: autocast"):  # not resumed in bf16
+        _prepare_out_dir(TrainConfig(["x.csv"], str(tmp_path), resume=True))
+    assert _prepare_out_dir(TrainConfig(["x.csv"], str(tmp_path), resume=True, autocast=None)) == \
+        tmp_path / CHECKPOINT_NAME
 
 
 @pytest.mark.parametrize("content, message", [

@@ -10,9 +10,11 @@ import re
 import pytest
 
 from mast3r_sfm_dpp.classifier.scoring import CSV_COLUMNS, read_scores_csv
+from mast3r_sfm_dpp.classifier.train import TrainConfig
 from mast3r_sfm_dpp.cli import app
 from mast3r_sfm_dpp.cli import colmap as colmap_cli
 from mast3r_sfm_dpp.cli import geo_eval as geo_eval_cli
+from mast3r_sfm_dpp.cli import train as train_cli
 from mast3r_sfm_dpp.cli.options import DEPRECATED, apply_options, dest_of, plain_text
 from mast3r_sfm_dpp.core.config import field_docs, resolve_path
 from mast3r_sfm_dpp.core.pair_columns import PAIR_COLUMNS
@@ -131,21 +133,26 @@ def test_readers_accept_the_old_scene_graph_header(tmp_path):
     assert read_pair_list(old, ["a.png", "b.png"]) == [(0, 1)]
 
 
+REQUIRED = {TrainConfig: {"data": ["P"], "out_dir": "OUT"}}
+"""Fields without a default, for a default instance."""
+
+
 @pytest.mark.parametrize(("command", "root", "paths"), [
     ("colmap", ColmapRunConfig, colmap_cli.COLMAP_OPTIONS + colmap_cli.OUTPUT_OPTIONS),
     ("geo-eval", Sim3RansacConfig, geo_eval_cli.RANSAC_OPTIONS),
+    ("train", TrainConfig, train_cli.TRAIN_OPTIONS),
 ])
-def test_options_of_colmap_and_geo_eval_are_generated_from_their_configs(command, root, paths):
+def test_options_of_colmap_geo_eval_and_train_are_generated_from_their_configs(command, root, paths):
     """Help from the field docstring, the default from the dataclass (not typed a second time)."""
     sub = _subparser(command)
     for path in paths:
         owner, name = resolve_path(root, path)
         action = next(a for a in sub._actions if a.dest == dest_of(path, root=root))
-        assert action.default == getattr(owner(), name), path
+        assert action.default == getattr(owner(**REQUIRED.get(owner, {})), name), path
         assert action.help.startswith(plain_text(field_docs(owner)[name])[:40]), path
 
 
-def test_colmap_and_geo_eval_options_set_their_config_fields():
+def test_colmap_geo_eval_and_train_options_set_their_config_fields():
     args = _parse(["colmap", "IMAGES", "--out", "OUT", "--matcher", "sequential", "--overlap", "4", "--max-features",
                    "100", "--camera-mode", "single", "--mapper", "global", "--colmap-seed", "3", "--threads", "2",
                    "--also-unfiltered", "--no-viewer", "--export-splat", "--tau", "0.6"])
@@ -157,3 +164,9 @@ def test_colmap_and_geo_eval_options_set_their_config_fields():
     args = _parse(["geo-eval", "RECON", "--geotags", "tags.csv", "--threshold", "5", "--seed", "2"])
     assert apply_options(Sim3RansacConfig(), args, geo_eval_cli.RANSAC_OPTIONS) == Sim3RansacConfig(threshold=5.0,
                                                                                                      seed=2)
+    args = _parse(["train", "--data", "P", "--out", "OUT", "--epochs", "2", "--loss", "focal", "--no-autocast",
+                   "--reinit-heads", "--cache-dir", "C", "--size", "224", "--seed", "4"])
+    assert train_cli.train_config(args) == TrainConfig(data=["P"], out_dir="OUT", epochs=2, loss="focal",
+                                                       autocast=None, reinit_heads=True, cache_dir="C", size=224,
+                                                       seed=4)
+    assert train_cli.train_config(_parse(["train", "--data", "P", "--out", "OUT"])) == TrainConfig(["P"], "OUT")
