@@ -65,7 +65,7 @@ class EvalConfig:
     """``'bf16'`` / ``'fp16'``: reduced-precision encoder/decoder on CUDA (heads stay float32). Default None."""
     chunk_pairs: int = 512
     """Pairs scored per call: bounds the number of encodings held in memory (an image shared by two chunks
-    is encoded twice). Default 512."""
+    is encoded twice)."""
 
     def __post_init__(self) -> None:
         check_batch_size(self.batch_size)

@@ -11,6 +11,7 @@ from mast3r_sfm_dpp.cli.common import (
     add_vote_option,
     add_weights_option,
 )
+from mast3r_sfm_dpp.cli.options import add_config_options
 
 HELP = "evaluate classifier weights on labelled pair sets (the paper's metrics, JSON report, PR/ROC curves)"
 
@@ -27,8 +28,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_vote_option(p)
     add_device_options(p)
     add_preprocess_options(p)
-    p.add_argument("--chunk-pairs", type=int, default=EvalConfig.chunk_pairs, metavar="N",
-                   help="pairs scored per batch of encodings held in memory (default: %(default)s)")
+    add_config_options(p, EvalConfig, ["chunk_pairs"])
 
 
 def run(args: argparse.Namespace) -> int:

@@ -45,9 +45,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_config_file_option(p)
     add_option_groups(p, OPTIONS)
     group = p.add_argument_group("back end")
-    group.add_argument("--backend", choices=BACKENDS, default="mast3r",
-                       help="mast3r: MASt3R-SfM alignment (default); colmap: COLMAP (pycolmap) maps our matches; "
-                            "both: mast3r into OUT, colmap into OUT/colmap, report.json compares them")
+    group.add_argument("--backend", choices=BACKENDS, default=BACKENDS[0],
+                       help="mast3r: MASt3R-SfM alignment; colmap: COLMAP (pycolmap) maps our matches; both: mast3r "
+                            f"into OUT, colmap into OUT/colmap, report.json compares them (default: {BACKENDS[0]})")
     add_config_options(group, ColmapBackendConfig, MAPPER_OPTIONS)
     add_config_options(group, ColmapBackendConfig, COLMAP_OPTIONS, prefix="colmap-")
 
