@@ -85,16 +85,16 @@ def photo_sets() -> Path:
 
 @pytest.fixture(scope="session")
 def photo_subset(photo_sets, tmp_path_factory):
-    """``make(name, n, size=None)``: a new folder with the first ``n`` photos of set ``name`` (in name order),
-    resized to ``size`` = (W, H) when given (EXIF kept); skips when the set is absent."""
-    def make(name: str, n: int, size: tuple[int, int] | None = None) -> Path:
+    """``make(name, n, size=None, first=0)``: a new folder with ``n`` photos of set ``name`` in name order from
+    the ``first``, resized to ``size`` = (W, H) when given (EXIF kept); skips when the set is absent."""
+    def make(name: str, n: int, size: tuple[int, int] | None = None, first: int = 0) -> Path:
         from PIL import Image
 
         src = photo_sets / name / "images"
         if not src.is_dir():
             pytest.skip(f"{src} missing")
         folder = tmp_path_factory.mktemp(name)
-        for path in sorted(src.iterdir())[:n]:
+        for path in sorted(src.iterdir())[first:first + n]:
             if size is None:
                 shutil.copy(path, folder / path.name)
                 continue

@@ -27,20 +27,17 @@ N_IMAGES = 4
 
 
 @pytest.fixture(scope="module")
-def photos(photo_sets, tmp_path_factory):
-    src = photo_sets / "yan2017_cup" / "images"
-    if not src.is_dir():
-        pytest.skip(f"{src} missing")
-    folder = tmp_path_factory.mktemp("cup")
-    for p in sorted(src.glob("*.jpg"))[:N_IMAGES]:
-        shutil.copy(p, folder / p.name)
+def photos(photo_subset):
+    folder = photo_subset("yan2017_cup", N_IMAGES)
     (folder / "notes.txt").write_text("not an image")
     return folder
 
 
 def command(photos, out, checkpoint):
+    """The run of these tests; one alignment thread, so that two runs on the same artefacts give the same cameras
+    (threaded sums in another order moved them by up to 3e-2 on a loaded 2-core machine)."""
     return [sys.executable, "-m", "mast3r_sfm_dpp", "run", str(photos), "--out", str(out), "--weights",
-            str(checkpoint), "--size", str(SIZE), "--tau", "0", "--level", "coarse", "--glb"]
+            str(checkpoint), "--size", str(SIZE), "--tau", "0", "--level", "coarse", "--glb", "--threads", "1"]
 
 
 def run(cmd, **kw):
@@ -110,16 +107,19 @@ def test_interrupted_run_resumes_without_recomputing(photos, checkpoint, finishe
     assert proc.returncode == 0, proc.stderr
     assert all(p.stat().st_mtime_ns == t for p, t in done.items())  # finished pairs were not recomputed
     assert f"{len(done)} of {N_IMAGES * (N_IMAGES - 1) // 2} pairs cached" in proc.stderr
+    worst = 0.0
     for comp in sorted((finished / "components").iterdir()):  # same result as the uninterrupted run, up to
         ours = json.loads((out / "components" / comp.name / "cameras.json").read_text())["images"]
         ref = json.loads((comp / "cameras.json").read_text())["images"]  # float noise of other batch layouts
         assert [c["name"] for c in ours] == [c["name"] for c in ref]
         for a, b in zip(ours, ref):
             for key in ("K", "cam2world"):
-                # the random network's pairs disagree with each other; the global initialisation weighs all of
-                # them (the spanning tree only 3), so that noise moves the cameras by up to ~5e-3 (measured), and
-                # by 1.3e-2 once on a loaded machine (threaded float sums in another order)
-                np.testing.assert_allclose(a[key], b[key], rtol=2e-2, atol=2e-2)
+                # with one alignment thread the resumed run gave the same cameras bit for bit (2 pairs cached);
+                # the margin is for CPUs whose kernels round differently with the batch layout (the random
+                # network's pairs disagree, and the global initialisation weighs all of them)
+                np.testing.assert_allclose(a[key], b[key], rtol=5e-3, atol=5e-3)
+                worst = max(worst, float(np.abs(np.subtract(a[key], b[key])).max()))
+    print(f"\n{len(done)} pairs cached before the kill; largest camera difference {worst:.2g}")
 
 
 @pytest.mark.slow
@@ -153,7 +153,7 @@ def test_colmap_backend_on_the_same_artefacts(photos, checkpoint, finished, tmp_
     out = tmp_path / "out"
     shutil.copytree(finished, out)
     done = {p: p.stat().st_mtime_ns for p in (out / "artefacts").glob("*/*.npz")}
-    proc = run(command(photos, out, checkpoint)[:-1] + ["--backend", "colmap"])
+    proc = run([arg for arg in command(photos, out, checkpoint) if arg != "--glb"] + ["--backend", "colmap"])
     assert all(p.stat().st_mtime_ns == t for p, t in done.items())  # the pairwise stage was not run again
     kept = [line.split() for line in (finished / "pairs.txt").read_text().splitlines()]
     db = pycolmap.Database.open(str(out / "database.db"))

@@ -12,7 +12,6 @@ import sqlite3
 from contextlib import closing
 
 import pytest
-from PIL import Image
 
 from mast3r_sfm_dpp.cli import main
 
@@ -35,15 +34,10 @@ def digest(path) -> str:
 
 
 @pytest.fixture(scope="module")
-def database(photo_sets, tmp_path_factory):
+def database(photo_subset):
     """(image folder, database) of 4 consecutive cup photos at 640x480."""
-    src = photo_sets / "yan2017_cup" / "images"
-    if not src.is_dir():
-        pytest.skip(f"{src} not found")
-    folder = tmp_path_factory.mktemp("cup")
-    for name in NAMES:
-        with Image.open(src / name) as im:
-            im.resize((640, 480), Image.LANCZOS).save(folder / name, quality=92)
+    folder = photo_subset("yan2017_cup", len(NAMES), (640, 480), first=10)
+    assert sorted(p.name for p in folder.iterdir()) == list(NAMES)
     db = folder.parent / "colmap.db"
     build_database(folder, db, list(NAMES), ColmapConfig(max_image_size=640))
     verified = table_pairs(db, "two_view_geometries")

@@ -15,7 +15,6 @@ from contextlib import closing
 
 import numpy as np
 import pytest
-from PIL import Image
 
 from mast3r_sfm_dpp.cli import main
 from mast3r_sfm_dpp.core.errors import UserError
@@ -52,14 +51,8 @@ def sha256(path) -> str:
 
 
 @pytest.fixture(scope="module")
-def cup_run(photo_sets, tiny_checkpoint, tmp_path_factory):
-    src = photo_sets / "yan2017_cup" / "images"
-    if not src.is_dir():
-        pytest.skip(f"{src} not found")
-    images = tmp_path_factory.mktemp("cup4")
-    for name in ("0000.jpg", "0001.jpg", "0002.jpg", "0003.jpg"):
-        with Image.open(src / name) as im:
-            im.resize((640, 480), Image.LANCZOS).save(images / name, quality=92, exif=im.info.get("exif", b""))
+def cup_run(photo_subset, tiny_checkpoint, tmp_path_factory):
+    images = photo_subset("yan2017_cup", 4, (640, 480))  # 0000.jpg .. 0003.jpg
     out = tmp_path_factory.mktemp("colmap_out")
     with pytest.MonkeyPatch.context() as mp:
         mp.setenv("MAST3R_SFM_DPP_CACHE", str(tmp_path_factory.mktemp("cache")))
