@@ -176,11 +176,17 @@ def test_missing_plotly_is_a_clear_error(demo, monkeypatch, tmp_path):
         write_viewer(out.root, tmp_path / "x.html")
 
 
-@pytest.mark.slow
-def test_renders_in_headless_chromium_without_errors_or_requests(demo, tmp_path):
+@pytest.fixture
+def chromium():
+    """Skips a browser test where playwright or Chromium is missing (the QuickJS test still checks the page's JS)."""
     pytest.importorskip("playwright", reason="browser test needs playwright (pip install playwright)")
     if find_browser() is None:
         pytest.skip("browser test needs Chromium (apt-get install chromium)")
+
+
+@pytest.mark.slow
+@pytest.mark.usefixtures("chromium")
+def test_renders_in_headless_chromium_without_errors_or_requests(demo, tmp_path):
     _, html = demo
     shot = tmp_path / "shot.png"
     result = render_in_browser(html, shot, timeout_s=60)
@@ -222,10 +228,8 @@ def _names(record):
 
 
 @pytest.mark.slow
+@pytest.mark.usefixtures("chromium")
 def test_tau_slider_recounts_kept_edges_and_components_like_filter_graph(demo, tmp_path):
-    pytest.importorskip("playwright", reason="browser test needs playwright (pip install playwright)")
-    if find_browser() is None:
-        pytest.skip("browser test needs Chromium (apt-get install chromium)")
     from mast3r_sfm_dpp.integrations.viewer.browser import slider_states
     from mast3r_sfm_dpp.sfm.export.viewer import COMPONENT_COLOURS
     from mast3r_sfm_dpp.sfm.export.viewer_tau import ALONE_COLOUR
