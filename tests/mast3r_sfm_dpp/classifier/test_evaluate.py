@@ -48,14 +48,18 @@ def _rows(out_dir):
         return list(csv.DictReader(f))
 
 
-@pytest.mark.slow
-def test_four_score_cli_matches_the_reference(tmp_path, reference, manifest, tiny_checkpoint):
-    # the smallest case only: the network's fidelity at every size is tested in tests/backbone and
-    # tests/heads; here it is the evaluation path around it
+@pytest.fixture
+def smallest(tmp_path, reference, manifest):
+    """(case, tolerance, its npz, the two pair files) of the smallest reference case: the network's fidelity at
+    every size is tested in tests/backbone and tests/heads; here it is the evaluation path around it."""
     case = min(manifest["cases"], key=lambda c: c["size"])
-    tol = manifest.get("tolerance", {}).get("logits_scores_abs", TOL)
-    ref = np.load(reference / case["npz"])
-    pq, qp = _pair_files(tmp_path, case)
+    return (case, manifest.get("tolerance", {}).get("logits_scores_abs", TOL), np.load(reference / case["npz"]),
+            *_pair_files(tmp_path, case))
+
+
+@pytest.mark.slow
+def test_four_score_cli_matches_the_reference(tmp_path, reference, smallest, tiny_checkpoint):
+    case, tol, ref, pq, qp = smallest
     out = tmp_path / "eval"
     assert cli_main(["evaluate", "--data", str(pq), str(qp), "--image-root", str(reference), "--weights",
                      str(tiny_checkpoint), "--out", str(out), "--size", str(case["size"]), "-q"]) == 0
@@ -86,11 +90,8 @@ def test_four_score_cli_matches_the_reference(tmp_path, reference, manifest, tin
 
 
 @pytest.mark.slow
-def test_two_score_vote_matches_the_reference(tmp_path, reference, manifest, tiny_checkpoint):
-    case = min(manifest["cases"], key=lambda c: c["size"])
-    tol = manifest.get("tolerance", {}).get("logits_scores_abs", TOL)
-    ref = np.load(reference / case["npz"])
-    pq, qp = _pair_files(tmp_path, case)
+def test_two_score_vote_matches_the_reference(tmp_path, reference, smallest, tiny_checkpoint):
+    case, tol, ref, pq, qp = smallest
     report = evaluate(EvalConfig(data=[str(pq), str(qp)], out_dir=str(tmp_path / "two"), image_roots=[str(reference)],
                                  weights=str(tiny_checkpoint), vote="two", size=case["size"]))
     rows = _rows(tmp_path / "two")
