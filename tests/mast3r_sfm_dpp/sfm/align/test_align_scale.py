@@ -118,9 +118,10 @@ def test_small_baseline_ring_keeps_its_epipolar_information(seed):
     parallax weight (seeds 1, 2: 0.0390 / 0.0418 before, 0.0322 / 0.0319 after). At 24-32 cameras the
     two are within noise of each other (32: 0.033-0.037 before, 0.033-0.035 after), hence 48.
 
-    The bound holds over seeds 0-4 (measured after: 0.0272, 0.0322, 0.0319, 0.0310, 0.0446; all five are
-    the slow tier), so one seed alone no longer tells the former discount from the parallax weight: it
-    catches a breakdown of the fine stage on small baselines, not a few per cent of accuracy."""
+    The bound holds over seeds 0-4, all five in the slow tier (measured with the default bundle-adjustment fine
+    stage: 0.0418, 0.0286, 0.0244, 0.0351, 0.0310; with the Adam stage: 0.0272, 0.0322, 0.0319, 0.0310, 0.0446),
+    so one seed alone no longer tells the former discount from the parallax weight: it catches a breakdown of the
+    fine stage on small baselines, not a few per cent of accuracy."""
     scene = make_scene(SyntheticConfig(n_images=48, span_deg=360.0, graph="swin-3-noncyclic", width=96, height=72,
                                        preset="mild", dtype="float16", seed=seed))
     comp = align_component(scene.artefacts, scene.images, AlignConfig(), progress=False)

@@ -175,8 +175,9 @@ def test_a_focal_prior_pulls_the_focal_to_its_value():
 @pytest.mark.slow
 def test_open_ring_bundle_adjustment_beats_colmap_on_the_same_matches(tmp_path):
     """The 16-camera open 'mild' ring at 256x192 (examples/benchmarks/cameras.py): the bundle adjustment's cameras
-    against the truth, and against COLMAP's incremental mapper on the same kept pairs and matches. Measured: ours
-    ATE_rel 0.79 %, COLMAP 1.13 %; the bounds leave a margin for other seeds and BLAS builds."""
+    against the truth, and against COLMAP's incremental mapper on the same kept pairs and matches (seed 0). The
+    bounds hold over seeds 0-4 with a margin (measured: ours ATE_rel 0.79, 0.67, 0.84, 0.63, 0.71 %; COLMAP 1.13,
+    1.04, 1.16, 2.23, 1.51 %; ratio 0.28-0.72)."""
     pytest.importorskip("pycolmap")
     from mast3r_sfm_dpp.integrations.colmap.backend import ColmapAligner, ColmapBackendConfig
     from mast3r_sfm_dpp.sfm.align.component import align_scene
