@@ -6,6 +6,8 @@ test sees the bars an entry point makes and whether they were silenced, and stde
 """
 from __future__ import annotations
 
+import logging
+
 import numpy as np
 import pytest
 from PIL import Image
@@ -82,15 +84,19 @@ def test_score_pairs_and_pair_inference(model, tmp_path, bars, capsys):
     assert bars[-1] == ("encode", False)
 
 
-def test_evaluate(tiny_checkpoint, tmp_path, bars, capsys):
+def test_evaluate(tiny_checkpoint, tmp_path, bars, capsys, caplog):
+    """Also: its stages log their time and peak memory (core.timing.stage_timer)."""
     rng = np.random.default_rng(1)
     for k in range(2):
         Image.fromarray(rng.integers(0, 255, (48, 64, 3), dtype=np.uint8)).save(tmp_path / f"{k}.png")
     (tmp_path / "pairs.csv").write_text("image1,image2,label\n0.png,1.png,1\n1.png,0.png,0\n")
     config = EvalConfig(data=[str(tmp_path / "pairs.csv")], out_dir=str(tmp_path / "eval"),
                         weights=str(tiny_checkpoint), size=96)
-    assert evaluate(config, progress=False)["subsets"]
+    with caplog.at_level(logging.INFO, logger="mast3r_sfm_dpp"):
+        assert evaluate(config, progress=False)["subsets"]
     assert_silenced(bars, capsys, "encode", "score")
+    assert [r.getMessage().split(":")[0] for r in caplog.records if r.getMessage().startswith("stage ")] == [
+        "stage network", "stage scoring"]
 
 
 def test_extract_frames(write_video, tmp_path, bars, capsys):

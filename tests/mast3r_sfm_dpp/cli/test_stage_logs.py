@@ -1,4 +1,5 @@
-"""The scoring commands log each stage's time and peak memory (``core.timing.stage_timer``), as the pipeline's do."""
+"""``score`` logs each stage's time and peak memory (``core.timing.stage_timer``), as the pipeline's stages do
+(``evaluate``'s: ``tests/mast3r_sfm_dpp/test_progress_option.py``; ``filter-db``'s: its own tests)."""
 from __future__ import annotations
 
 import logging
@@ -31,10 +32,3 @@ def test_score_logs_its_stages(images, tiny_checkpoint, tmp_path, caplog):
     assert _stages(caplog) == ["stage images", "stage network", "stage scoring"]
     assert all("peak RSS" in r.getMessage() for r in caplog.records if r.getMessage().startswith("stage "))
 
-
-def test_evaluate_logs_its_stages(images, tiny_checkpoint, tmp_path, caplog):
-    (images / "pairs.csv").write_text("image1,image2,label\n0.png,1.png,1\n")
-    with caplog.at_level(logging.INFO, logger="mast3r_sfm_dpp"):
-        assert main(["evaluate", "--data", str(images / "pairs.csv"), "--weights", str(tiny_checkpoint),
-                     "--size", "96", "--out", str(tmp_path / "eval"), "-q"]) == 0
-    assert _stages(caplog) == ["stage network", "stage scoring"]
