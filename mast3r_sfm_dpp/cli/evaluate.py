@@ -11,6 +11,7 @@ from mast3r_sfm_dpp.cli.common import (
     add_vote_option,
     add_weights_option,
 )
+from mast3r_sfm_dpp.cli.options import add_config_options
 
 HELP = "evaluate classifier weights on labelled pair sets (the paper's metrics, JSON report, PR/ROC curves)"
 
@@ -27,15 +28,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_vote_option(p)
     add_device_options(p)
     add_preprocess_options(p)
-    p.add_argument("--chunk-pairs", type=int, default=EvalConfig.chunk_pairs, metavar="N",
-                   help="pairs scored per batch of encodings held in memory (default: %(default)s)")
+    add_config_options(p, EvalConfig, ["chunk_pairs"])
 
 
 def run(args: argparse.Namespace) -> int:
     config = EvalConfig(data=args.data, out_dir=args.out, image_roots=args.image_root, weights=args.weights,
                         vote=args.vote, frontend=args.frontend, size=args.size, batch_size=args.batch_size,
                         device=args.device, autocast=args.autocast, chunk_pairs=args.chunk_pairs)
-    report = evaluate(config)
+    report = evaluate(config, progress=not args.quiet)
     for name, summary in report["subsets"].items():
         values = ", ".join(f"{k} {'n/a' if summary[k] is None else f'{summary[k]:.4f}'}" for k in METRICS)
         print(f"{name}: {summary['num_pairs']} pairs ({summary['num_pos']} true, {summary['num_neg']} "

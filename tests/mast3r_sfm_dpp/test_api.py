@@ -2,6 +2,9 @@
 from __future__ import annotations
 
 import importlib
+import re
+import subprocess
+import sys
 
 import pytest
 
@@ -18,10 +21,18 @@ NEW_HOMES = {"mast3r_sfm_dpp.pipeline": "mast3r_sfm_dpp.sfm.pipeline",
 
 
 @pytest.mark.parametrize("path", OLD_PATHS)
-def test_earlier_paths_still_import_the_same_objects(path):
-    old, new = importlib.import_module(path), importlib.import_module(NEW_HOMES[path])
+def test_earlier_paths_warn_and_still_import_the_same_objects(path, monkeypatch):
+    monkeypatch.delitem(sys.modules, path, raising=False)  # the warning comes with the first import
+    with pytest.warns(DeprecationWarning, match=re.escape(f"{path} is deprecated: import from {NEW_HOMES[path]}")):
+        old = importlib.import_module(path)
+    new = importlib.import_module(NEW_HOMES[path])
     for name in OLD_PATHS[path]:
         assert getattr(old, name) is getattr(new, name), f"{path}.{name}"
+
+
+def test_the_top_level_names_come_from_their_homes_not_the_warning_paths():
+    homes = set(mast3r_sfm_dpp._API.values())  # where each short name is imported from on first use
+    assert not homes & set(OLD_PATHS) and "mast3r_sfm_dpp.sfm.pipeline" in homes
 
 
 def test_top_level_api():
@@ -34,8 +45,6 @@ def test_top_level_api():
 
 
 def test_importing_the_package_is_cheap():
-    import subprocess
-    import sys
     code = "import sys, mast3r_sfm_dpp; print('torch' in sys.modules)"
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert done.stdout.strip() == "False"

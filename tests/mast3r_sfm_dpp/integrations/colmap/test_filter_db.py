@@ -12,7 +12,6 @@ import sqlite3
 from contextlib import closing
 
 import pytest
-from PIL import Image
 
 from mast3r_sfm_dpp.cli import main
 
@@ -35,15 +34,10 @@ def digest(path) -> str:
 
 
 @pytest.fixture(scope="module")
-def database(photo_sets, tmp_path_factory):
+def database(photo_subset):
     """(image folder, database) of 4 consecutive cup photos at 640x480."""
-    src = photo_sets / "yan2017_cup" / "images"
-    if not src.is_dir():
-        pytest.skip(f"{src} not found")
-    folder = tmp_path_factory.mktemp("cup")
-    for name in NAMES:
-        with Image.open(src / name) as im:
-            im.resize((640, 480), Image.LANCZOS).save(folder / name, quality=92)
+    folder = photo_subset("yan2017_cup", len(NAMES), (640, 480), first=10)
+    assert sorted(p.name for p in folder.iterdir()) == list(NAMES)
     db = folder.parent / "colmap.db"
     build_database(folder, db, list(NAMES), ColmapConfig(max_image_size=640))
     verified = table_pairs(db, "two_view_geometries")
@@ -69,9 +63,10 @@ def test_hand_made_doppelgangers_are_removed_exactly(database, tmp_path, caplog)
     scores = {p: (0.05 if p in doppelgangers else 0.95) for p in verified if p != unscored}
     scores[frozenset(("0010.jpg", "not_in_db.jpg"))] = 0.0  # ignored: no such pair
     write_scores(tmp_path / "scores.csv", scores)
-    with caplog.at_level(logging.WARNING):
+    with caplog.at_level(logging.INFO, logger="mast3r_sfm_dpp"):
         assert main(["filter-db", str(db), "--scores", str(tmp_path / "scores.csv"),
                      "--out", str(tmp_path / "filtered.db")]) == 0
+    assert "stage filter:" in caplog.text and "peak RSS" in caplog.text  # the stage logs its time and memory
     assert digest(db) == before
     assert table_pairs(tmp_path / "filtered.db", "two_view_geometries") == set(verified) - doppelgangers
     assert table_pairs(tmp_path / "filtered.db", "matches") == table_pairs(db, "matches") - doppelgangers
