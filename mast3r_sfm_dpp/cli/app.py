@@ -82,9 +82,22 @@ def configure_logging(verbose: bool, quiet: bool) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
-    if "-q" in argv or "--quiet" in argv:
-        # tqdm reads TQDM_DISABLE when it is imported, i.e. with the command modules just below
-        os.environ["TQDM_DISABLE"] = "1"
+    if not ("-q" in argv or "--quiet" in argv):
+        return _main(argv)
+    # tqdm reads TQDM_DISABLE when it is imported, i.e. with the command modules that _main imports; restored
+    # afterwards, so that a caller's later subprocesses do not inherit it
+    before = os.environ.get("TQDM_DISABLE")
+    os.environ["TQDM_DISABLE"] = "1"
+    try:
+        return _main(argv)
+    finally:
+        if before is None:
+            os.environ.pop("TQDM_DISABLE", None)
+        else:
+            os.environ["TQDM_DISABLE"] = before
+
+
+def _main(argv: list[str]) -> int:
     chosen = next((a for a in argv if not a.startswith("-")), None)
     parser = build_parser(chosen if chosen in COMMANDS else None)
     args = parser.parse_args(argv)

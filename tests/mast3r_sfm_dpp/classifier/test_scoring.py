@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import csv
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -74,6 +75,7 @@ def test_scores_are_bit_identical_across_runs(model, tower):
 
 def _cli(*args, **kw):
     env = dict(os.environ, PYTHONPATH=str(REPO))
+    env.pop("TQDM_DISABLE", None)  # the progress bars are what the interrupt test waits for
     return subprocess.Popen([sys.executable, "-m", "mast3r_sfm_dpp", *map(str, args)], cwd=REPO, env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kw)
 
@@ -99,7 +101,7 @@ def test_score_cli_writes_complete_csv(tiny_checkpoint, tower, tmp_path):
 @pytest.mark.slow
 def test_interrupted_score_leaves_no_csv(tiny_checkpoint, tower, tmp_path):
     # Six links to each photo: 42 images, 861 pairs, minutes of scoring, so the kill lands mid-run on any machine
-    # (7 images were scored before a fast machine saw the first progress line).
+    # (the 7 photos alone take seconds: no race between the run and the kill).
     folder = tmp_path / "imgs"
     folder.mkdir()
     for copy in range(6):
@@ -109,7 +111,8 @@ def test_interrupted_score_leaves_no_csv(tiny_checkpoint, tower, tmp_path):
     proc = _cli("score", folder, "--weights", tiny_checkpoint, "--size", 224, "--out", out)
     deadline = time.time() + 300
     seen = ""
-    while time.time() < deadline and "score:" not in seen:  # wait until pairs are being scored
+    bar = re.compile(r"score:\s+\d+%")  # the scoring bar (not the logger 'cli.score:' of a finished run)
+    while time.time() < deadline and not bar.search(seen):  # wait until pairs are being scored
         # what is there now (a buffered read(64) would wait for more output, and the run could finish meanwhile)
         chunk = os.read(proc.stderr.fileno(), 4096).decode(errors="replace")
         if not chunk:
@@ -117,7 +120,7 @@ def test_interrupted_score_leaves_no_csv(tiny_checkpoint, tower, tmp_path):
         seen += chunk
     proc.send_signal(signal.SIGKILL)
     proc.wait(timeout=60)
-    assert "score:" in seen, f"the run never reached the scoring loop: {seen[-2000:]}"
+    assert bar.search(seen), f"the run never reached the scoring loop: {seen[-2000:]}"
     assert proc.returncode == -signal.SIGKILL, f"the run ended before the kill (rc {proc.returncode}): {seen[-2000:]}"
     assert not out.exists()
 

@@ -6,6 +6,8 @@ fail in its checks, before any network runs: the whole sweep takes seconds.
 """
 from __future__ import annotations
 
+import os
+
 import numpy as np
 import pytest
 import torch
@@ -227,3 +229,14 @@ def test_values_in_messages(paths, capsys):
     assert main(["run", p["images"], "--out", p["out"], "--weights", p["weights"], "--device", "nodevice"]) == 2
     err = capsys.readouterr().err
     assert "nodevice" in err and "available: " in err and "cpu" in err
+
+
+@pytest.mark.parametrize("before", [None, "0"])
+def test_quiet_leaves_the_callers_environment_as_it_was(paths, monkeypatch, before):
+    # --quiet silences tqdm through TQDM_DISABLE; an in-process caller's later subprocesses must not inherit it
+    if before is None:
+        monkeypatch.delenv("TQDM_DISABLE", raising=False)
+    else:
+        monkeypatch.setenv("TQDM_DISABLE", before)
+    assert main(["score", paths["file"], "--weights", paths["weights"], "--out", paths["out"] + ".csv", "-q"]) == 2
+    assert os.environ.get("TQDM_DISABLE") == before
