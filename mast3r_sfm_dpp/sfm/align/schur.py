@@ -2,9 +2,11 @@
 Levenberg-Marquardt step (:mod:`mast3r_sfm_dpp.sfm.align.bundle` linearises; this module eliminates and solves)."""
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Protocol
 
 import numpy as np
+import scipy.linalg as sla
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
@@ -13,8 +15,10 @@ from mast3r_sfm_dpp.sfm.align.tracks import Tracks
 BLOCK = 10
 """Unknowns per image in the full parametrisation: rotation (3), translation (3), log depth scale, log focal,
 principal point (2)."""
-ENTRIES_PER_CHUNK = 4_000_000
-"""Bound on the 10x10 Schur products held at once (memory: 8 bytes each, plus indices)."""
+DENSE_MAX = 3000
+"""Reduced systems of at most this many unknowns are factorised dense (LAPACK Cholesky), larger ones sparse.
+Measured on the 96x72 street scenes (one thread): 256 images (2,553 unknowns, 31 % of the blocks non-zero) dense
+0.24 s against 0.45 s sparse; 1,000 images (9,993 unknowns, 11 %) dense 7.6 s against 3.9 s sparse."""
 
 
 def sum_by(index: np.ndarray, values: np.ndarray, size: int) -> np.ndarray:
@@ -32,34 +36,47 @@ def apply_rows(M: np.ndarray, v: np.ndarray) -> np.ndarray:
 
 
 class SchurPattern:
-    """The camera-block pairs of the reduced system (fixed while the tracks are): for each group of tracks
-    of one length, the compact id of every (camera a, camera b) block its observation pairs touch."""
+    """The block-sparse layout of the camera-point coupling (fixed while the tracks are): a (10n, 3T) matrix with
+    one 10x3 block per observation, at (its image, its track)."""
 
     def __init__(self, tracks: Tracks, n: int):
-        starts, lengths = tracks.starts, tracks.lengths
-        self.groups = []  # (obs index (T_k, k), block id (T_k, k, k))
-        keys = []
-        for k in np.unique(lengths):
-            first = starts[:-1][lengths == k]
-            obs = first[:, None] + np.arange(k)
-            cams = tracks.image[obs]
-            keys.append((cams[:, :, None] * n + cams[:, None, :]).ravel())
-            self.groups.append(obs)
-        keys = np.concatenate(keys + [np.arange(n) * (n + 1)])  # diagonal blocks always present
-        self.blocks, inverse = np.unique(keys, return_inverse=True)
-        self.block_ids, pos = [], 0
-        for obs in self.groups:
-            size = obs.shape[0] * obs.shape[1] ** 2
-            self.block_ids.append(inverse[pos:pos + size].reshape(obs.shape[0], obs.shape[1], obs.shape[1]))
-            pos += size
-        self.diagonal = inverse[pos:]
+        self.order = np.lexsort((tracks.track, tracks.image))
+        """(O,) the observations by image, then track: the order of the blocks."""
+        self.columns = tracks.track[self.order]
+        self.indptr = np.searchsorted(tracks.image[self.order], np.arange(n + 1))
+        self.shape = (BLOCK * n, 3 * tracks.num_tracks)
         self.n = n
 
-    def matrix(self, data: np.ndarray) -> sp.bsr_matrix:
-        """(10n, 10n) block-sparse matrix of the block values ``data`` (B, 10, 10)."""
-        rows, cols = self.blocks // self.n, self.blocks % self.n
-        return sp.bsr_matrix((data, cols, np.searchsorted(rows, np.arange(self.n + 1))),
-                             shape=(BLOCK * self.n, BLOCK * self.n))
+    def coupling(self, blocks: np.ndarray) -> sp.bsr_matrix:
+        """(10n, 3T) block-sparse matrix of the per-observation blocks ``blocks`` (O, 10, 3)."""
+        return sp.bsr_matrix((blocks[self.order], self.columns, self.indptr), shape=self.shape)
+
+    def diagonal(self, blocks: np.ndarray) -> sp.bsr_matrix:
+        """(10n, 10n) block-diagonal matrix of the per-image blocks ``blocks`` (n, 10, 10)."""
+        return sp.bsr_matrix((blocks, np.arange(self.n), np.arange(self.n + 1)), shape=(self.shape[0],) * 2)
+
+
+def factorize(S: sp.spmatrix, dense_max: int | None = None) -> Callable[[np.ndarray], np.ndarray] | None:
+    """A solver ``b -> S^-1 b`` for the symmetric positive definite ``S``; ``None`` where the factorisation fails
+    (dense: not positive definite; sparse: singular).
+
+    Up to ``dense_max`` unknowns (default :data:`DENSE_MAX`) a dense Cholesky; above, a sparse LU with a symmetric
+    minimum-degree ordering and diagonal pivots (a positive definite matrix needs no pivoting: this is Cholesky's
+    order of elimination; SuperLU's default column ordering with partial pivoting filled the 1,000-image system
+    to 65 M entries and took 40 s, against 3.9 s with this ordering)."""
+    dense_max = DENSE_MAX if dense_max is None else dense_max
+    if S.shape[0] <= dense_max:
+        try:
+            factor = sla.cho_factor(S.toarray(), check_finite=False)
+        except np.linalg.LinAlgError:
+            return None
+        return lambda b: sla.cho_solve(factor, b, check_finite=False)
+    try:
+        lu = spla.splu(S.tocsc(), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
+                       options={"SymmetricMode": True})
+    except RuntimeError:
+        return None
+    return lu.solve
 
 
 class NormalBlocks(Protocol):
@@ -86,28 +103,19 @@ def solve_step(lin: NormalBlocks, pattern: SchurPattern, tracks: Tracks, A: sp.c
     except np.linalg.LinAlgError:
         return None
     Y = lin.W @ Vinv[tracks.track]  # (O, 10, 3)
-    WT = lin.W.transpose(0, 2, 1)
-    data = np.zeros(len(pattern.blocks) * BLOCK * BLOCK)
-    for obs, ids in zip(pattern.groups, pattern.block_ids):
-        k = obs.shape[1]
-        step = max(1, ENTRIES_PER_CHUNK // (k * k * BLOCK * BLOCK))
-        for s in range(0, len(obs), step):
-            o = obs[s:s + step]
-            prod = Y[o][:, :, None] @ WT[o][:, None]  # (t, k, k, 10, 10): Y_a W_b^T
-            slots = (ids[s:s + step].reshape(-1, 1) * (BLOCK * BLOCK) + np.arange(BLOCK * BLOCK)).ravel()
-            data -= np.bincount(slots, weights=prod.ravel(), minlength=len(data))
-    data = data.reshape(-1, BLOCK * BLOCK)
+    # S = U - W V^-1 W^T over the camera blocks, in the reduced unknowns
     U = lin.U + mu * np.einsum("nii->ni", lin.U)[:, :, None] * np.eye(BLOCK)
-    np.add.at(data, pattern.diagonal, U.reshape(len(U), -1))
-    S = A.T @ pattern.matrix(data.reshape(-1, BLOCK, BLOCK)).tocsr() @ A
-    S = S + sp.diags(prior_h * (1 + mu) + 1e-9)
+    full = pattern.diagonal(U) - pattern.coupling(Y) @ pattern.coupling(lin.W).T
+    S = (A.T @ full @ A).tocsr() + sp.diags(prior_h * (1 + mu) + 1e-9)
     rhs_full = -lin.gc + sum_by(tracks.image, apply_rows(Y, lin.gp[tracks.track]), len(U))
     rhs = A.T @ rhs_full.ravel() - prior_g
-    try:
-        dc = spla.splu(S.tocsc()).solve(rhs)
-    except RuntimeError:
+    solve = factorize(S)
+    if solve is None:
+        return None
+    dc = solve(rhs)
+    if not np.isfinite(dc).all():
         return None
     dfull = (A @ dc).reshape(-1, BLOCK)
-    wdc = apply_rows(WT, dfull[tracks.image])
+    wdc = apply_rows(lin.W.transpose(0, 2, 1), dfull[tracks.image])
     dp = apply_rows(Vinv, -lin.gp - sum_by(tracks.track, wdc, tracks.num_tracks))
     return dfull, dp
