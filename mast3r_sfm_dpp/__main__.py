@@ -1,3 +1,3 @@
-from mast3r_sfm_dpp.cli import main
+from mast3r_sfm_dpp.cli import entry
 
-raise SystemExit(main())
+raise SystemExit(entry())

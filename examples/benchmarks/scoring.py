@@ -48,6 +48,7 @@ from backbone.config import DGPP_VITL_512
 from backbone.preprocess import PreprocessConfig, PreprocessedImage
 from heads.doppelganger import encoder_layer
 from mast3r_sfm_dpp.classifier.scoring import score_pairs
+from mast3r_sfm_dpp.core.allocator import keep_freed_memory
 from mast3r_sfm_dpp.core.jsonsafe import read_json
 from mast3r_sfm_dpp.sfm.images import discover_images, validate_images
 from mast3r_sfm_dpp.sfm.pairwise import precision
@@ -60,6 +61,8 @@ EXAMPLE_IMAGES = REPO / "examples" / "images"
 REFERENCE = Path(os.environ.get("MAST3R_REFERENCE_DIR", REPO.parent / "shared" / "reference"))
 """The reference set (its ``manifest.json`` lists the cases), as in the tests."""
 TAU = 0.8
+PAIRWISE = PairwiseConfig(geometry="all")
+"""The pairwise stage's config here: geometry for every pair."""
 SMALL = DGPP_VITL_512.with_(enc_depth=2, dec_embed_dim=128, dec_depth=10, dec_num_heads=4)
 """``--model small``: the full-size layout with a 2-block encoder and 128-wide decoders (seconds per run)."""
 
@@ -143,12 +146,11 @@ def fast_report(exact: np.ndarray, fast: np.ndarray, probes: list, t_fast: Profi
 
 
 # ---------------------------------------------------------------------------------------------- cases
-def score_case(model, files, pairs, args, profiler: PartProfiler) -> None:
+def score_case(model, files, pairs, args, profiler: PartProfiler, authors: tuple) -> None:
+    """Ours (float32 and fast mode) on ``pairs``, beside ``authors`` (what :func:`authors_route` returned)."""
     names = [f.name for f in files]
-    run = score_command(model, EXAMPLE_IMAGES, names, pairs, args.size)
-    ours, exact = profiled(profiler, run)
-    theirs, naive, _ = authors_route(model, files, pairs, PreprocessConfig(size=args.size), profiler, args.budget,
-                                     args.naive_pairs)
+    ours, exact = profiled(profiler, score_command(model, EXAMPLE_IMAGES, names, pairs, args.size))
+    theirs, naive, _ = authors
     sides = {"score, float32": ours, f"authors' route ({len(naive)} pairs timed)": theirs}
     if not args.skip_fast:
         with probe_record() as probes:
@@ -163,11 +165,10 @@ def score_case(model, files, pairs, args, profiler: PartProfiler) -> None:
         fast_report(exact, fast, probes, fast_profile, ours)
 
 
-def pairwise_case(model, files, pairs, args, profiler: PartProfiler) -> None:
-    pre = PreprocessConfig(size=args.size)
-    config = PairwiseConfig(geometry="all")
-    ours, arts = profiled(profiler, pairwise_stage(model, files, pairs, config, pre))
-    theirs, _, naive = authors_route(model, files, pairs, pre, profiler, args.budget, args.naive_pairs, config)
+def pairwise_case(model, files, pairs, args, profiler: PartProfiler, authors: tuple) -> None:
+    """Our pairwise stage on ``pairs``, beside ``authors`` (what :func:`authors_route` returned with its config)."""
+    ours, arts = profiled(profiler, pairwise_stage(model, files, pairs, PAIRWISE, PreprocessConfig(size=args.size)))
+    theirs, _, naive = authors
     table(f"pairwise stage (geometry for every pair) on {len(pairs)} pairs",
           {"pairwise stage, float32": ours, f"authors' route ({len(naive)} pairs timed)": theirs})
     comparison(ours, theirs, "pairwise stage")
@@ -175,6 +176,15 @@ def pairwise_case(model, files, pairs, args, profiler: PartProfiler) -> None:
     print(f"  on the {len(naive)} timed pairs: max |score diff| "
           f"{max(abs(a.score - b.score) for a, b in zip(mine, naive)):.1e}; matches "
           f"{sum(len(a.geometry['xy_i']) for a in mine)} (ours) vs {sum(len(a.geometry['xy_i']) for a in naive)}")
+
+
+def authors_cases(model, files, pairs, args, profiler: PartProfiler) -> dict[str, tuple]:
+    """The authors' route on ``pairs``: for the ``score`` case and (unless skipped) the pairwise stage's."""
+    pre = PreprocessConfig(size=args.size)
+    out = {"score": authors_route(model, files, pairs, pre, profiler, args.budget, args.naive_pairs)}
+    if not args.skip_pairwise:
+        out["pairwise"] = authors_route(model, files, pairs, pre, profiler, args.budget, args.naive_pairs, PAIRWISE)
+    return out
 
 
 # ---------------------------------------------------------------------------------------------- deviation
@@ -257,6 +267,9 @@ def main() -> None:
     parser.add_argument("--skip-fast", action="store_true")
     parser.add_argument("--skip-pairwise", action="store_true")
     parser.add_argument("--kernels", action="store_true", help="also compare the attention kernels")
+    parser.add_argument("--default-allocator", action="store_true",
+                        help="run our side under the C allocator's defaults too (the command line keeps freed large "
+                             "blocks for reuse)")
     args = parser.parse_args()
     if args.quick:
         args.size, args.images, args.retrieval_images = 224, 3, 4
@@ -273,16 +286,26 @@ def main() -> None:
           f"{time.perf_counter() - start:.0f} s), {args.threads} threads; float32 matmul peak {peak:.0f} GFLOP/s "
           f"(CPU share {t_peak.share:.2f})")
     profiler = PartProfiler()
+    cases = []
     for graph in args.graph:
         n = args.retrieval_images if parse_graph(graph)[0] == "retrieval" else args.images
         files = validate_images(discover_images(EXAMPLE_IMAGES))[0][:n]
-        pairs = graph_pairs(graph, files)
+        cases.append((graph, files, graph_pairs(graph, files)))
+    # the authors' route first, under the C allocator's defaults (their scripts' process); then ours as our command
+    # line runs (its entry point keeps freed large blocks for reuse: mast3r_sfm_dpp.core.allocator)
+    authors = {}
+    for graph, files, pairs in cases:
+        print(f"timing the authors' route on {graph} ...", flush=True)
+        authors[graph] = authors_cases(model, files, pairs, args, profiler)
+    kept = not args.default_allocator and keep_freed_memory()
+    print(f"allocator for our side: {'large blocks kept for reuse (as the command line)' if kept else 'default'}")
+    for graph, files, pairs in cases:
         h, w = PreprocessConfig(size=args.size).load(files[0].path).shape
         print(f"\n=== graph {graph}: {len(pairs)} pairs of {len(files)} images at {w}x{h} "
               f"({2 * len(pairs) / len(files):.1f} pairs per image)")
-        score_case(model, files, pairs, args, profiler)
+        score_case(model, files, pairs, args, profiler, authors[graph]["score"])
         if not args.skip_pairwise:
-            pairwise_case(model, files, pairs, args, profiler)
+            pairwise_case(model, files, pairs, args, profiler, authors[graph]["pairwise"])
     if not args.skip_fast:
         print()
         reference_deviation()
