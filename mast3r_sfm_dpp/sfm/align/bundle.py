@@ -12,8 +12,9 @@ log focal and principal point; per track a free 3D point ``X``. Residuals per ob
   maps see it, up to one scale per image (``lam``);
 * Gaussian priors on log focal and principal point around their starting values.
 
-The normal equations are reduced to the camera unknowns by the Schur complement (points are 3x3 blocks) and
-solved by a sparse Cholesky-like factorisation (SuperLU) of the reduced system. Why written here and not
+The normal equations are reduced to the camera unknowns by the Schur complement (points are 3x3 blocks) and the
+reduced system is factorised (:func:`~mast3r_sfm_dpp.sfm.align.schur.factorize`: dense Cholesky for small systems,
+SuperLU with a fill-reducing symmetric ordering for large ones). Why written here and not
 with Ceres: pycolmap 4.2's bundle adjuster only offers reprojection costs on a ``pycolmap.Reconstruction``,
 and pyceres can add the depth prior only as a Python callback per residual; see the README (alignment) for
 the measured comparison with COLMAP on the same tracks.
