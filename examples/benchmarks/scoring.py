@@ -23,6 +23,7 @@ The authors' route costs most of a full-size run (about 28 s a pair idle): ``--b
 after S seconds per case and ``--naive-pairs N`` after N pairs; the measured pairs are extrapolated to all of them
 (their scores compared on the measured pairs). ``--kernels`` adds the attention-kernel comparison.
     options: --graph G (repeatable) --images N --retrieval-images N --size S --threads T --skip-fast --skip-pairwise
+    --skip-score --default-allocator
 """
 from __future__ import annotations
 
@@ -181,7 +182,9 @@ def pairwise_case(model, files, pairs, args, profiler: PartProfiler, authors: tu
 def authors_cases(model, files, pairs, args, profiler: PartProfiler) -> dict[str, tuple]:
     """The authors' route on ``pairs``: for the ``score`` case and (unless skipped) the pairwise stage's."""
     pre = PreprocessConfig(size=args.size)
-    out = {"score": authors_route(model, files, pairs, pre, profiler, args.budget, args.naive_pairs)}
+    out = {}
+    if not args.skip_score:
+        out["score"] = authors_route(model, files, pairs, pre, profiler, args.budget, args.naive_pairs)
     if not args.skip_pairwise:
         out["pairwise"] = authors_route(model, files, pairs, pre, profiler, args.budget, args.naive_pairs, PAIRWISE)
     return out
@@ -266,6 +269,7 @@ def main() -> None:
     parser.add_argument("--naive-pairs", type=int, default=None, help="at most N pairs of the authors' loop per case")
     parser.add_argument("--skip-fast", action="store_true")
     parser.add_argument("--skip-pairwise", action="store_true")
+    parser.add_argument("--skip-score", action="store_true", help="only the pairwise stage")
     parser.add_argument("--kernels", action="store_true", help="also compare the attention kernels")
     parser.add_argument("--default-allocator", action="store_true",
                         help="run our side under the C allocator's defaults too (the command line keeps freed large "
@@ -303,7 +307,8 @@ def main() -> None:
         h, w = PreprocessConfig(size=args.size).load(files[0].path).shape
         print(f"\n=== graph {graph}: {len(pairs)} pairs of {len(files)} images at {w}x{h} "
               f"({2 * len(pairs) / len(files):.1f} pairs per image)")
-        score_case(model, files, pairs, args, profiler, authors[graph]["score"])
+        if not args.skip_score:
+            score_case(model, files, pairs, args, profiler, authors[graph]["score"])
         if not args.skip_pairwise:
             pairwise_case(model, files, pairs, args, profiler, authors[graph]["pairwise"])
     if not args.skip_fast:

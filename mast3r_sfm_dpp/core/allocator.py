@@ -22,8 +22,9 @@ M_TRIM_THRESHOLD = -1
 """``mallopt`` parameter: free memory at the top of the heap above this size is given back to the system."""
 M_MMAP_MAX = -4
 """``mallopt`` parameter: how many blocks may be served by ``mmap`` at once (0: none)."""
-NEVER_TRIM = 2**31 - 1
-"""The largest trim threshold ``mallopt`` takes (an int): 2 GiB of free heap top kept."""
+NEVER_TRIM = -1
+"""The trim threshold that disables trimming (mallopt(3)); the largest positive one, 2 GiB (an int), would give back
+every freed heap top above it, and a pass whose temporaries exceed 2 GiB would fault them afresh again."""
 
 
 def keep_freed_memory() -> bool:

@@ -19,8 +19,9 @@ from mast3r_sfm_dpp.core.allocator import keep_freed_memory
 applied = keep_freed_memory() if sys.argv[1] == "keep" else None
 libc = ctypes.CDLL("libc.so.6")
 libc.malloc.restype = ctypes.c_void_p
+libc.malloc.argtypes = [ctypes.c_size_t]
 libc.free.argtypes = [ctypes.c_void_p]
-size = 64 << 20
+size = int(sys.argv[2])
 def round_trip():
     before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
     p = libc.malloc(size)
@@ -32,8 +33,8 @@ print(applied, round_trip())
 """
 
 
-def _probe(mode: str, **env: str) -> tuple[str, int]:
-    out = subprocess.run([sys.executable, "-c", PROBE, mode], check=True, capture_output=True, text=True,
+def _probe(mode: str, size: int = 64 << 20, **env: str) -> tuple[str, int]:
+    out = subprocess.run([sys.executable, "-c", PROBE, mode, str(size)], check=True, capture_output=True, text=True,
                          env={**os.environ, **env}).stdout.split()
     return out[0], int(out[1])
 
@@ -54,3 +55,12 @@ def test_the_users_own_malloc_tunables_are_left_alone():
     applied, faults = _probe("keep", GLIBC_TUNABLES="glibc.malloc.mmap_max=65536")
     assert applied == "False"
     assert faults > pages // 2
+
+
+@pytest.mark.skipif(not GLIBC, reason="the setting is glibc's")
+def test_blocks_above_the_largest_trim_threshold_are_kept_too():
+    # mallopt's largest positive trim threshold is 2 GiB: a freed heap top above it would be given back
+    size = (2 << 30) + (256 << 20)
+    applied, kept = _probe("keep", size)
+    assert applied == "True"
+    assert kept < size // os.sysconf("SC_PAGE_SIZE") // 100
