@@ -1,10 +1,11 @@
 """The C allocator's handling of large blocks, set for a process that runs the network (glibc only).
 
 glibc serves every block above 32 MiB with a fresh ``mmap`` and unmaps it on ``free``. A batched forward pass
-allocates hundreds of such temporaries (attention, MLP activations of several pairs at 512x384), so every call
-makes the kernel map and zero-fill them again, page by page: on the scoring benchmark's 4-pair run (one thread)
-19 GiB of fresh pages per call and 5 % of its CPU time. Served from the heap and never trimmed, the next call
-reuses them (0.3 GiB fresh). The price: the process keeps its peak resident memory until it exits.
+allocates many such temporaries (attention, MLP activations of several pairs at 512x384), so every call
+makes the kernel map and zero-fill them again, page by page: 18.4 GiB of fresh pages per ``score_pairs`` call on
+4 pairs at 512x384 (``examples/benchmarks/allocator.py``, one thread). Served from the heap and never trimmed, the
+next call reuses them: no fresh pages, 13 % less CPU time, identical scores. The price: the process keeps its peak
+resident memory until it exits (there 4.5 -> 5.0 GiB).
 
 The command-line entry point applies :func:`keep_freed_memory` to its own process; library callers may do the
 same, or set ``GLIBC_TUNABLES=glibc.malloc.mmap_max=0:glibc.malloc.trim_threshold=<bytes>`` for the process.
