@@ -6,6 +6,7 @@ import ctypes.util
 import os
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -33,6 +34,15 @@ print(applied, round_trip())
 """
 
 
+def _fault_size() -> int:
+    """Bytes per page fault of a fresh anonymous mapping: a huge page where the kernel backs every mapping so."""
+    try:
+        always = "[always]" in Path("/sys/kernel/mm/transparent_hugepage/enabled").read_text()
+    except OSError:
+        always = False
+    return (2 << 20) if always else os.sysconf("SC_PAGE_SIZE")
+
+
 def _probe(mode: str, size: int = 64 << 20, **env: str) -> tuple[str, int]:
     out = subprocess.run([sys.executable, "-c", PROBE, mode, str(size)], check=True, capture_output=True, text=True,
                          env={**os.environ, **env}).stdout.split()
@@ -41,17 +51,17 @@ def _probe(mode: str, size: int = 64 << 20, **env: str) -> tuple[str, int]:
 
 @pytest.mark.skipif(not GLIBC, reason="the setting is glibc's")
 def test_freed_large_blocks_are_reused_without_fresh_pages():
-    pages = (64 << 20) // os.sysconf("SC_PAGE_SIZE")
+    pages = (64 << 20) // _fault_size()
     default = _probe("default")[1]
     applied, kept = _probe("keep")
     assert default > pages // 2, f"default malloc should map the block afresh ({default} faults of {pages} pages)"
     assert applied == "True"
-    assert kept < pages // 100, f"the freed block should be reused ({kept} faults of {pages} pages)"
+    assert kept < max(pages // 100, 2), f"the freed block should be reused ({kept} faults of {pages} pages)"
 
 
 @pytest.mark.skipif(not GLIBC, reason="the setting is glibc's")
 def test_the_users_own_malloc_tunables_are_left_alone():
-    pages = (64 << 20) // os.sysconf("SC_PAGE_SIZE")
+    pages = (64 << 20) // _fault_size()
     applied, faults = _probe("keep", GLIBC_TUNABLES="glibc.malloc.mmap_max=65536")
     assert applied == "False"
     assert faults > pages // 2
@@ -63,4 +73,4 @@ def test_blocks_above_the_largest_trim_threshold_are_kept_too():
     size = (2 << 30) + (256 << 20)
     applied, kept = _probe("keep", size)
     assert applied == "True"
-    assert kept < size // os.sysconf("SC_PAGE_SIZE") // 100
+    assert kept < max(size // _fault_size() // 100, 2)
