@@ -307,10 +307,9 @@ def main() -> None:
         h, w = PreprocessConfig(size=args.size).load(files[0].path).shape
         print(f"\n=== graph {graph}: {len(pairs)} pairs of {len(files)} images at {w}x{h} "
               f"({2 * len(pairs) / len(files):.1f} pairs per image)")
-        if not args.skip_score:
-            score_case(model, files, pairs, args, profiler, authors[graph]["score"])
-        if not args.skip_pairwise:
-            pairwise_case(model, files, pairs, args, profiler, authors[graph]["pairwise"])
+        for name, case in (("score", score_case), ("pairwise", pairwise_case)):
+            if name in authors[graph]:  # the cases not skipped
+                case(model, files, pairs, args, profiler, authors[graph][name])
     if not args.skip_fast:
         print()
         reference_deviation()
