@@ -35,7 +35,6 @@ from mast3r_sfm_dpp.sfm.align.tracks import Tracks
 log = logging.getLogger(__name__)
 
 
-
 @dataclass
 class BundleOptions:
     """What the adjustment optimises and how (built from :class:`~mast3r_sfm_dpp.sfm.align.config.AlignConfig`)."""
@@ -43,11 +42,11 @@ class BundleOptions:
     pixel_sigma: float = 1.0
     loss_scale: float = 2.0
     depth_sigma: float = 0.0
+    """Relative depth error of the point-map depth prior; 0 disables the prior (and the per-image depth scales)."""
     depth_cells: int = 0
     """> 0: the depth prior of one image weighs as much as this many independent observations in all (its
     observations' sigmas grow by ``sqrt(count / depth_cells)``): point-map depth errors are smooth, so the many
     observations of an image do not average them out. 0: every observation counts."""
-    """0 disables the depth prior (and the per-image depth scales)."""
     focal_sigma: float = 0.01
     pp_sigma: float = 0.005
     intrinsics: str = "per_image"

@@ -128,6 +128,13 @@ class AlignConfig:
     1.69 %; 96x72 'mild' 3.11 -> 3.07 % (median rotation error 1.62 -> 1.40 degrees); 512x384 'mild' 0.282 ->
     0.294 % (the one size where it costs a little). A looser focal prior does not help: ``ba_focal_prior`` 1e-2
     gives 0.94 % and 1e-1 1.06 % on the 256x192 'mild' ring."""
+    ba_track_merge_px: float = 1.0
+    """Pixels of one image that a track holds several times are merged into one observation (their
+    confidence-weighted mean) when they lie within this many pixels of each other along both axes, else dropped
+    (:func:`~mast3r_sfm_dpp.sfm.align.tracks.build_tracks`); 0 drops them all. Measured (ATE_rel, fine stage rerun
+    on one coarse result, 0 -> 1 px): 48-camera open rings at 256x192 'mild' 0.514 -> 0.458 %, 'hard' 1.687 ->
+    1.636 %, 25 % outliers 0.648 -> 0.658 %; at 96x72 'mild' 3.07 -> 3.31 %; 128-camera streets at 96x72 0.810 ->
+    0.798 % and (5 cm apart) 1.457 -> 1.402 %. 2 px: street 0.749 / 1.393 %, but rings 0.478 / 1.824 / 0.703 %."""
     ba_max_error_px: float = 4.0
     """Observations whose reprojection error exceeds this (px) after a round are dropped (COLMAP: 4 px)."""
     ba_min_angle_deg: float = 1.5
@@ -224,6 +231,7 @@ class AlignConfig:
         check_int("ba_rounds", "bundle-adjustment rounds", self.ba_rounds, 1, 100)
         check_int("ba_depth_cells", "independent depth measurements per image", self.ba_depth_cells, 0, 10**9)
         check_finite("ba_max_error_px", "a positive reprojection error bound", self.ba_max_error_px, 1e-6, 1e6)
+        check_finite("ba_track_merge_px", "a pixel distance", self.ba_track_merge_px, 0.0, 1e6)
         check_finite("ba_min_angle_deg", "a triangulation angle", self.ba_min_angle_deg, 0.0, 90.0)
         if self.ba_depth_scale not in ("pass", "image"):
             raise UserError(f"ba_depth_scale must be 'pass' or 'image', got {self.ba_depth_scale!r}")

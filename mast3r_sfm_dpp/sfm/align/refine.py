@@ -84,7 +84,8 @@ class _Sides:
     """Index of that point map: ``2 pair`` (side a) or ``2 pair + 1``."""
 
 
-def _observation_data(cams: Cameras, prob: Problem, inliers: torch.Tensor) -> tuple[Tracks, _Sides]:
+def _observation_data(cams: Cameras, prob: Problem, inliers: torch.Tensor, merge_px: float
+                      ) -> tuple[Tracks, _Sides]:
     """Tracks of the inlier matches and the per-side data."""
     m = prob.matches.select(inliers)
     img = torch.cat([m.img_a, m.img_b])
@@ -93,7 +94,7 @@ def _observation_data(cams: Cameras, prob: Problem, inliers: torch.Tensor) -> tu
     depth = pixel_depth(cams, img, anchor, offset).double().cpu().numpy()
     world = lift(cams, img, anchor, offset, uv).double().cpu().numpy()
     tracks = build_tracks(m.img_a.cpu().numpy(), m.uv_a.cpu().numpy(), m.img_b.cpu().numpy(), m.uv_b.cpu().numpy(),
-                          m.conf.double().cpu().numpy(), prob.sizes)
+                          m.conf.double().cpu().numpy(), prob.sizes, merge_px)
     pair = m.pair.cpu().numpy().astype(np.int64)
     own = torch.cat([m.own_a, m.own_b]).double().cpu().numpy()
     sides = _Sides(log_depth=np.log(np.clip(depth, 1e-9, None)), world=world,
@@ -112,7 +113,7 @@ def refine(prob: Problem, cfg: AlignConfig) -> tuple[Refined, dict]:
         cams = prob.model()
         r = losses.coarse_residuals(cams, prob.matches, cfg.pixel_sigma, cfg.depth_sigma)
     inliers = r <= cfg.fine_outlier_factor * cfg.coarse_scale
-    tracks, sides = _observation_data(cams, prob, inliers)
+    tracks, sides = _observation_data(cams, prob, inliers, cfg.ba_track_merge_px)
     stats = {"fine_inliers": int(inliers.sum()), "fine_matches": len(inliers), "tracks": tracks.num_tracks,
              "observations": len(tracks)}
     c2w = cams.rotation.double().cpu().numpy()

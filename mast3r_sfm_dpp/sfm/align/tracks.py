@@ -2,9 +2,11 @@
 
 A *keypoint* is an (image, pixel) node: matches are integer pixels at network resolution, so a pixel matched
 in several pairs is one node, and the connected components of the match graph over the nodes are the tracks
-(union-find, as COLMAP's correspondence graph). A track that holds two different pixels of one image is
-inconsistent (a wrong match, or two surfaces that project close together): those observations are dropped,
-and a track left with fewer than two images is dropped (COLMAP's mapper also keeps one observation per image).
+(union-find, as COLMAP's correspondence graph). A track that holds several pixels of one image keeps one
+observation there: adjacent pixels (the rounding of one sub-pixel position through different chains of matches,
+which on a dense graph is most tracks) are merged into their mean; pixels farther apart are inconsistent (a wrong
+match, or two surfaces that project close together) and dropped. A track left with fewer than two images is
+dropped (COLMAP's mapper also keeps one observation per image).
 
 Memory is linear in the matches: the nodes, one int64 key and a few columns per observation.
 """
@@ -59,9 +61,17 @@ class Tracks:
 
 
 def build_tracks(img_a: np.ndarray, uv_a: np.ndarray, img_b: np.ndarray, uv_b: np.ndarray, conf: np.ndarray,
-                 sizes: np.ndarray) -> Tracks:
+                 sizes: np.ndarray, merge_px: float = 1.0) -> Tracks:
     """Tracks of ``M`` matches ``(img_a, uv_a) <-> (img_b, uv_b)`` (integer pixels, (M,) and (M, 2)) with
-    confidences ``conf`` (M,), for images of ``sizes`` (n, 2) as (W, H)."""
+    confidences ``conf`` (M,), for images of ``sizes`` (n, 2) as (W, H).
+
+    Where a track holds several pixels of one image, they become one observation at their confidence-weighted
+    mean if they lie within ``merge_px`` of each other along both axes (the rounding of one sub-pixel position
+    through different chains of matches), else they are dropped. ``merge_px=0`` drops every such pixel.
+    """
+    if len(img_a) == 0:
+        none = np.zeros(0, np.int64)
+        return Tracks(track=none, image=none, uv=np.zeros((0, 2)), weight=np.zeros(0), source=none, num_tracks=0)
     img = np.concatenate([img_a, img_b]).astype(np.int64)
     uv = np.concatenate([uv_a, uv_b]).astype(np.int64)
     widths = sizes[:, 0].astype(np.int64)
@@ -73,15 +83,21 @@ def build_tracks(img_a: np.ndarray, uv_a: np.ndarray, img_b: np.ndarray, uv_b: n
     _, label = connected_components(graph, directed=False)
     node_conf = np.bincount(node_of, weights=np.concatenate([conf, conf]), minlength=len(nodes))
     node_conf /= np.bincount(node_of, minlength=len(nodes))
-    node_img = img[first]
-    # one observation per (track, image): drop every node of an image that a track holds twice
-    per_track_image = label * len(sizes) + node_img
-    _, inverse, counts = np.unique(per_track_image, return_inverse=True, return_counts=True)
-    consistent = counts[inverse] == 1
-    order = np.argsort(label, kind="stable")
-    tracks = Tracks(track=label[order], image=node_img[order], uv=uv[first][order].astype(np.float64),
-                    weight=node_conf[order], source=first[order], num_tracks=int(label.max()) + 1 if len(label) else 0)
-    return tracks.select(consistent[order])[0]
+    node_img, node_uv = img[first], uv[first].astype(np.float64)
+    # one observation per (track, image): the nodes of each (track, image), merged or dropped
+    order = np.lexsort((-node_conf, label * len(sizes) + node_img))
+    group_key = (label * len(sizes) + node_img)[order]
+    starts = np.flatnonzero(np.r_[True, group_key[1:] != group_key[:-1]])
+    counts = np.diff(np.r_[starts, len(order)])
+    uv_sorted, conf_sorted = node_uv[order], node_conf[order]
+    extent = np.maximum.reduceat(uv_sorted, starts) - np.minimum.reduceat(uv_sorted, starts)
+    consistent = (counts == 1) | (extent.max(1) <= merge_px)
+    weight_sum = np.add.reduceat(conf_sorted, starts)
+    mean_uv = np.add.reduceat(uv_sorted * conf_sorted[:, None], starts) / weight_sum[:, None]
+    head = order[starts]  # the most confident node of each group
+    tracks = Tracks(track=label[head], image=node_img[head], uv=mean_uv, weight=weight_sum / counts,
+                    source=first[head], num_tracks=int(label.max()) + 1)
+    return tracks.select(consistent)[0]
 
 
 def triangulate(tracks: Tracks, rotation: np.ndarray, translation: np.ndarray, K: np.ndarray) -> np.ndarray:

@@ -44,16 +44,35 @@ def _scene(n=5, points=300, seed=0, noise=0.0):
 def test_tracks_join_pixels_across_pairs_and_drop_inconsistent_ones():
     sizes = np.array([[10, 10]] * 3)
     # pixel (1,1) of image 0 matched to image 1 and image 2: one 3-view track
-    # pixel (5,5) of image 0 matched to (2,2) and (3,3) of image 1: inconsistent in image 1
+    # pixel (5,5) of image 0 matched to (2,2) and (6,6) of image 1: inconsistent in image 1
     img_a = np.array([0, 0, 0, 0])
     uv_a = np.array([[1, 1], [1, 1], [5, 5], [5, 5]])
     img_b = np.array([1, 2, 1, 1])
-    uv_b = np.array([[4, 4], [7, 7], [2, 2], [3, 3]])
-    t = build_tracks(img_a, uv_a, img_b, uv_b, np.ones(4), sizes)
-    assert t.num_tracks == 1  # the second lost both pixels of image 1, leaving one observation
-    assert sorted(t.image.tolist()) == [0, 1, 2]
-    got = {int(i): tuple(p) for i, p in zip(t.image, t.uv)}
-    assert got == {0: (1.0, 1.0), 1: (4.0, 4.0), 2: (7.0, 7.0)}
+    uv_b = np.array([[4, 4], [7, 7], [2, 2], [6, 6]])
+    for merge_px in (0.0, 1.0, 3.0):
+        t = build_tracks(img_a, uv_a, img_b, uv_b, np.ones(4), sizes, merge_px=merge_px)
+        assert t.num_tracks == 1  # the second lost both pixels of image 1, leaving one observation
+        assert sorted(t.image.tolist()) == [0, 1, 2]
+        got = {int(i): tuple(p) for i, p in zip(t.image, t.uv)}
+        assert got == {0: (1.0, 1.0), 1: (4.0, 4.0), 2: (7.0, 7.0)}
+    assert build_tracks(img_a[:0], uv_a[:0], img_b[:0], uv_b[:0], np.ones(0), sizes).num_tracks == 0
+
+
+def test_tracks_merge_adjacent_pixels_of_one_image_at_their_weighted_mean():
+    sizes = np.array([[10, 10]] * 3)
+    # a chain 0 -> 1 -> 2 and the direct match 0 -> 2 land on neighbouring pixels of image 2
+    img_a, uv_a = np.array([0, 1, 0]), np.array([[3, 3], [5, 4], [3, 3]])
+    img_b, uv_b = np.array([1, 2, 2]), np.array([[5, 4], [7, 2], [8, 2]])
+    conf = np.array([1.0, 1.0, 3.0])
+    t = build_tracks(img_a, uv_a, img_b, uv_b, conf, sizes)
+    assert t.num_tracks == 1 and sorted(t.image.tolist()) == [0, 1, 2]
+    # pixel (7,2) carries confidence 1, pixel (8,2) confidence 3
+    np.testing.assert_allclose(t.uv[t.image == 2], [[7.75, 2.0]])
+    assert t.weight[t.image == 2] == pytest.approx(2.0)
+    # the observation's source is the more confident pixel's match side (side b of match 2)
+    assert t.source[t.image == 2] == [2 + 3]
+    dropped = build_tracks(img_a, uv_a, img_b, uv_b, conf, sizes, merge_px=0.0)
+    assert sorted(dropped.image.tolist()) == [0, 1]
 
 
 def test_triangulation_is_exact_on_exact_projections():
