@@ -94,7 +94,10 @@ def test_outputs_are_consistent_with_the_cameras(level):
         cam = transform_points(np.linalg.inv(im.cam2world), xyz[None].astype(np.float64))[0]
         errs.append(np.hypot(*(im.K[:2, :2] @ (cam[:2] / cam[2]) + im.K[:2, 2] - (x, y))))
         assert len(obs) >= 2 and all(o[0] != i for o in obs[1:])
-        assert np.array_equal(sp.rgb[len(errs) - 1], im.colors[int(y), int(x)])
+        # coloured from the pixel nearest to the observation (merged track pixels sit between pixels)
+        nearest = [im.colors[v, u] for v in {int(np.floor(y + 0.5)), int(np.ceil(y - 0.5))}
+                   for u in {int(np.floor(x + 0.5)), int(np.ceil(x - 0.5))}]
+        assert any(np.array_equal(sp.rgb[len(errs) - 1], c) for c in nearest)
     if level == "coarse":
         assert np.max(errs) < 1e-2  # lifted from the observing pixel
     else:
