@@ -30,7 +30,7 @@ class Tracks:
     uv: np.ndarray
     """(O, 2) float64 pixel (x, y), pixel-centre convention."""
     weight: np.ndarray
-    """(O,) float64 observation weight (the mean confidence of the matches through this node)."""
+    """(O,) float64 observation weight (over its pixels, the mean of each pixel's mean match confidence)."""
     source: np.ndarray
     """(O,) int64 one match side of this node: ``k < M`` the side a of match ``k``, else side b of ``k - M``
     (to look up per-pixel data that the matches carry)."""
@@ -85,8 +85,9 @@ def build_tracks(img_a: np.ndarray, uv_a: np.ndarray, img_b: np.ndarray, uv_b: n
     node_conf /= np.bincount(node_of, minlength=len(nodes))
     node_img, node_uv = img[first], uv[first].astype(np.float64)
     # one observation per (track, image): the nodes of each (track, image), merged or dropped
-    order = np.lexsort((-node_conf, label * len(sizes) + node_img))
-    group_key = (label * len(sizes) + node_img)[order]
+    track_image = label * len(sizes) + node_img
+    order = np.lexsort((-node_conf, track_image))
+    group_key = track_image[order]
     starts = np.flatnonzero(np.r_[True, group_key[1:] != group_key[:-1]])
     counts = np.diff(np.r_[starts, len(order)])
     uv_sorted, conf_sorted = node_uv[order], node_conf[order]
