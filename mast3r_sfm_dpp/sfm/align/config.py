@@ -133,8 +133,9 @@ class AlignConfig:
     confidence-weighted mean) when they lie within this many pixels of each other along both axes, else dropped
     (:func:`~mast3r_sfm_dpp.sfm.align.tracks.build_tracks`); 0 drops them all. Measured (ATE_rel, fine stage rerun
     on one coarse result, 0 -> 1 px): 48-camera open rings at 256x192 'mild' 0.514 -> 0.458 %, 'hard' 1.687 ->
-    1.636 %, 25 % outliers 0.648 -> 0.658 %; at 512x384 'mild' 0.294 -> 0.285 %, at 96x72 3.07 -> 3.31 %; 128-camera streets at 96x72 0.810 ->
-    0.798 % and (5 cm apart) 1.457 -> 1.402 %. 2 px: street 0.749 / 1.393 %, but rings 0.478 / 1.824 / 0.703 %."""
+    1.636 %, 25 % outliers 0.648 -> 0.658 %; at 512x384 'mild' 0.294 -> 0.285 %, at 96x72 3.07 -> 3.31 %;
+    128-camera streets at 96x72 0.810 -> 0.798 % and (5 cm apart) 1.457 -> 1.402 %. 2 px: streets 0.749 /
+    1.393 %, but rings 0.478 / 1.824 / 0.703 %."""
     ba_max_error_px: float = 4.0
     """Observations whose reprojection error exceeds this (px) after a round are dropped (COLMAP: 4 px)."""
     ba_min_angle_deg: float = 1.5
