@@ -117,7 +117,8 @@ class AlignConfig:
     (:mod:`mast3r_sfm_dpp.sfm.align.refine`), with the point maps' depths as a prior on small images
     (:attr:`ba_depth_sigma`, :attr:`ba_depth_focal_px`); 'adam': the earlier first-order reprojection stage on
     frozen canonical depths, kept for comparison. Measured (ATE_rel, 48-camera open 'mild' rings, see
-    :attr:`ba_depth_focal_px`): the bundle adjustment is better at every size measured."""
+    :attr:`ba_depth_focal_px`): the bundle adjustment is better at every size measured; on a street of 128
+    cameras 5 cm apart at 96x72 the Adam stage is (0.74 against 1.40 %, README: alignment)."""
     ba_rounds: int = 3
     """Bundle-adjustment rounds; between rounds the observations with a reprojection error above
     :attr:`ba_max_error_px` are dropped (the tracks re-filtered, as COLMAP's mapper does)."""
