@@ -9,6 +9,11 @@ median / max relative rotation error, median focal error, registered images, wal
     PYTHONPATH=. python examples/benchmarks/cameras.py                      # the default scenes
     PYTHONPATH=. python examples/benchmarks/cameras.py --scenes ring48-open-mild street1000-mild
     PYTHONPATH=. python examples/benchmarks/cameras.py --list
+    PYTHONPATH=. python examples/benchmarks/cameras.py --scenes street128-mild --width 96 \
+        --variants '{}' '{"ba_track_merge_px": 0}' '{"fine_solver": "adam"}'
+
+``--variants`` compares fine stages instead: per scene, one setup and coarse stage, then the fine stage of each
+variant (``AlignConfig`` fields as JSON over the default) from that same coarse result, in this process.
 """
 from __future__ import annotations
 
@@ -80,6 +85,50 @@ def one(name: str, method: str, width: int) -> dict:
     return row
 
 
+def variants(name: str, width: int, overrides: list[dict]) -> list[dict]:
+    """The fine stage of each ``overrides`` (``AlignConfig`` fields) rerun from one coarse result of scene ``name``:
+    a row per variant (and one for the coarse result), as :func:`one` without the process-level figures."""
+    import copy
+    from dataclasses import replace
+
+    import torch
+
+    from mast3r_sfm_dpp.sfm.align import component
+    from mast3r_sfm_dpp.sfm.align.config import AlignConfig
+    from mast3r_sfm_dpp.sfm.align.problem import prepare
+    from mast3r_sfm_dpp.sfm.align.source import Subset
+    from mast3r_sfm_dpp.sfm.filter import filter_graph
+
+    torch.set_num_threads(1)
+    scene = _scene(name, width)
+    graph = filter_graph(scene.artefacts, images=scene.names)
+    prob = prepare(Subset(scene.artefacts, graph.component_edges(0)), scene.images, AlignConfig())
+    component._coarse(prob, AlignConfig(), progress=False)
+    coarse = copy.deepcopy(prob.model.state_dict())
+    rows = []
+    for label, override in [("coarse", None)] + [(json.dumps(v), v) for v in overrides]:
+        prob.model.load_state_dict(coarse)
+        cpu, refined, stats = time.process_time(), None, {}
+        if override is not None:
+            cfg = replace(AlignConfig(), **override)
+            if cfg.fine_solver == "ba":
+                refined, stats = component._bundle(prob, cfg)
+            else:
+                stats = component._fine(prob, cfg, "refine", progress=False)
+        m = scene.evaluate(component._outputs(prob, stats, refined))
+        rows.append({"scene": name, "method": label, "ate_rel": m["ate_rel"], "rre_med": m["rre_med"],
+                     "rre_max": m["rre_max"], "cpu_s": time.process_time() - cpu,
+                     "observations": stats.get("observations_final")})
+    return rows
+
+
+def _print_variants(rows: list[dict]) -> None:
+    for r in rows:
+        obs = "" if r["observations"] is None else f"  {r['observations']} observations"
+        print(f"{r['scene']:24} {r['method']:40} {100 * r['ate_rel']:.3f}%  RRE {r['rre_med']:.3f}/{r['rre_max']:.3f}"
+              f" deg  {r['cpu_s']:.1f} s CPU{obs}", flush=True)
+
+
 def _print(rows: list[dict]) -> None:
     head = (f"{'scene':24} {'method':19} {'ATE_rel':>8} {'RRE med/max deg':>16} {'focal':>8} {'reg':>9} "
             f"{'wall s':>7} {'cpu s':>7} {'RSS MB':>7}")
@@ -102,6 +151,8 @@ def main() -> None:
     parser.add_argument("--width", type=int, default=256, help="image width (px; height 3/4 of it)")
     parser.add_argument("--timeout", type=float, default=3600.0, help="seconds per run before it is abandoned")
     parser.add_argument("--list", action="store_true", help="list the scenes and exit")
+    parser.add_argument("--variants", nargs="+", metavar="JSON",
+                        help="fine stages to compare from one coarse result (AlignConfig fields as JSON objects)")
     parser.add_argument("--one", nargs=2, metavar=("SCENE", "METHOD"), help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.list:
@@ -110,6 +161,11 @@ def main() -> None:
         return
     if args.one:
         print(json.dumps(one(*args.one, args.width)))
+        return
+    if args.variants:
+        overrides = [json.loads(v) for v in args.variants]
+        for name in args.scenes:
+            _print_variants(variants(name, args.width, overrides))
         return
     rows = []
     env = dict(os.environ, OMP_NUM_THREADS="1")
