@@ -38,6 +38,8 @@ SCENES: dict[str, dict] = {
                                  doppelgangers=8),
     "ring128-open-mild": dict(n_images=128, span_deg=357.2, graph="swin-3-noncyclic", preset="mild"),
     "street128-mild": dict(n_images=128, trajectory="street", graph="retrieval-20-10", preset="mild"),
+    "street128-5cm-mild": dict(n_images=128, trajectory="street", graph="retrieval-20-10", preset="mild",
+                               street_step=0.05, span_deg=360.0, dtype="float16"),  # scale.py's street
     "ring1000-open-mild": dict(n_images=1000, span_deg=359.6, graph="swin-3-noncyclic", preset="mild"),
     "street1000-mild": dict(n_images=1000, trajectory="street", graph="retrieval-20-10", preset="mild"),
 }
