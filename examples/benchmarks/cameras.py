@@ -110,17 +110,13 @@ def variants(name: str, width: int, overrides: list[dict]) -> list[dict]:
     rows = []
     for label, override in [("coarse", None)] + [(json.dumps(v), v) for v in overrides]:
         prob.model.load_state_dict(coarse)
-        cpu, refined, stats = time.process_time(), None, {}
-        if override is not None:
-            cfg = replace(AlignConfig(), **override)
-            if cfg.fine_solver == "ba":
-                refined, stats = component._bundle(prob, cfg)
-            else:
-                stats = component._fine(prob, cfg, "refine", progress=False)
-        m = scene.evaluate(component._outputs(prob, stats, refined))
+        cpu = time.process_time()
+        level = "coarse" if override is None else "refine"
+        comp = component.finish_level(prob, replace(AlignConfig(), **(override or {})), level, {}, progress=False)
+        m = scene.evaluate(comp)
         rows.append({"scene": name, "method": label, "ate_rel": m["ate_rel"], "rre_med": m["rre_med"],
                      "rre_max": m["rre_max"], "cpu_s": time.process_time() - cpu,
-                     "observations": stats.get("observations_final")})
+                     "observations": comp.stats.get("observations_final")})
     return rows
 
 

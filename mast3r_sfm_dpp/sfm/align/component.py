@@ -190,18 +190,25 @@ def align_component_levels(artefacts: Sequence[PairArtefact], images: Mapping[st
         out = {}
         for level in levels:
             prob.model.load_state_dict(coarse_state)
-            stats = dict(base, level=level, stage="coarse")
-            refined = None
-            if level != "coarse" and cfg.niter2 > 0:
-                if cfg.fine_solver == "ba":
-                    refined, fine_stats = _bundle(prob, cfg)
-                    stats.update(fine_stats)
-                else:
-                    stats.update(_fine(prob, cfg, level, progress))
-                if stats["fine_kept"]:
-                    stats["stage"] = level
-            out[level] = _outputs(prob, stats, refined)
+            out[level] = finish_level(prob, cfg, level, base, progress)
     return out
+
+
+def finish_level(prob: Problem, cfg: AlignConfig, level: str, base: dict, progress: bool = True) -> AlignedComponent:
+    """The component at ``level`` from ``prob``'s model at its coarse optimum: the fine stage of ``cfg`` (bundle
+    adjustment or Adam; none for ``'coarse'``), then the outputs. ``base``: the statistics of setup and coarse
+    stage, copied into the result's."""
+    stats = dict(base, level=level, stage="coarse")
+    refined = None
+    if level != "coarse" and cfg.niter2 > 0:
+        if cfg.fine_solver == "ba":
+            refined, fine_stats = _bundle(prob, cfg)
+            stats.update(fine_stats)
+        else:
+            stats.update(_fine(prob, cfg, level, progress))
+        if stats["fine_kept"]:
+            stats["stage"] = level
+    return _outputs(prob, stats, refined)
 
 
 def align_component(artefacts: Sequence[PairArtefact], images: Mapping[str, ImageMeta] | None = None,

@@ -67,7 +67,7 @@ def build_tracks(img_a: np.ndarray, uv_a: np.ndarray, img_b: np.ndarray, uv_b: n
 
     Where a track holds several pixels of one image, they become one observation at their confidence-weighted
     mean if they lie within ``merge_px`` of each other along both axes (the rounding of one sub-pixel position
-    through different chains of matches), else they are dropped. ``merge_px=0`` drops every such pixel.
+    through different chains of matches), else they are dropped. ``merge_px=0`` (the least) drops every such pixel.
     """
     if len(img_a) == 0:
         none = np.zeros(0, np.int64)
@@ -92,7 +92,7 @@ def build_tracks(img_a: np.ndarray, uv_a: np.ndarray, img_b: np.ndarray, uv_b: n
     counts = np.diff(np.r_[starts, len(order)])
     uv_sorted, conf_sorted = node_uv[order], node_conf[order]
     extent = np.maximum.reduceat(uv_sorted, starts) - np.minimum.reduceat(uv_sorted, starts)
-    consistent = (counts == 1) | (extent.max(1) <= merge_px)
+    consistent = extent.max(1) <= merge_px  # a single pixel has extent 0
     weight_sum = np.add.reduceat(conf_sorted, starts)
     mean_uv = np.add.reduceat(uv_sorted * conf_sorted[:, None], starts) / weight_sum[:, None]
     head = order[starts]  # the most confident node of each group
