@@ -118,7 +118,7 @@ class AlignConfig:
     (:attr:`ba_depth_sigma`, :attr:`ba_depth_focal_px`); 'adam': the earlier first-order reprojection stage on
     frozen canonical depths, kept for comparison. Measured (ATE_rel, 48-camera open 'mild' rings, see
     :attr:`ba_depth_focal_px`): the bundle adjustment is better at every size measured; on a street of 128
-    cameras 5 cm apart at 96x72 the Adam stage is (0.74 against 1.40 %, README: alignment)."""
+    cameras 5 cm apart at 96x72 the Adam stage is (0.74 against 1.03 %, README: alignment)."""
     ba_rounds: int = 3
     """Bundle-adjustment rounds; between rounds the observations with a reprojection error above
     :attr:`ba_max_error_px` are dropped (the tracks re-filtered, as COLMAP's mapper does)."""
@@ -133,10 +133,20 @@ class AlignConfig:
     """Pixels of one image that a track holds several times are merged into one observation (their
     confidence-weighted mean) when they lie within this many pixels of each other along both axes, else dropped
     (:func:`~mast3r_sfm_dpp.sfm.align.tracks.build_tracks`); 0 drops them all. Measured (ATE_rel, fine stage rerun
-    on one coarse result, 0 -> 1 px): 48-camera open rings at 256x192 'mild' 0.514 -> 0.458 %, 'hard' 1.687 ->
-    1.636 %, 25 % outliers 0.648 -> 0.658 %; at 512x384 'mild' 0.294 -> 0.285 %, at 96x72 3.07 -> 3.31 %;
-    128-camera streets at 96x72 0.810 -> 0.798 % and (5 cm apart) 1.457 -> 1.402 %. 2 px: streets 0.749 /
+    on one coarse result, 0 -> 1 px, component tracks): 48-camera open rings at 256x192 'mild' 0.514 -> 0.458 %,
+    'hard' 1.687 -> 1.636 %, 25 % outliers 0.648 -> 0.658 %; at 512x384 'mild' 0.294 -> 0.285 %, at 96x72 3.07 ->
+    3.31 %; 128-camera streets at 96x72 0.810 -> 0.798 % and (5 cm apart) 1.457 -> 1.402 %. 2 px: streets 0.749 /
     1.393 %, but rings 0.478 / 1.824 / 0.703 %."""
+    ba_tracks: Literal["auto", "components", "stars"] = "auto"
+    """How matches become tracks (:func:`~mast3r_sfm_dpp.sfm.align.tracks.build_tracks`): 'components', the
+    connected components of the match graph (union-find, as COLMAP); 'stars', one hop from a keypoint (every match
+    to its endpoint with more matches), so that no track chains the pixel roundings of several matches; 'auto'
+    (default): stars where most keypoints lie in components that hold pixels of one image more than
+    :attr:`ba_track_merge_px` apart (dense retrieval graphs percolate into giant components), else components.
+    Measured (ATE_rel, fine stage rerun on one coarse result, components -> stars): 128-camera streets at 96x72
+    (retrieval-20-10; 75 and 80 % of the keypoints in such components) 0.798 -> 0.646 % and (5 cm apart) 1.402 ->
+    1.025 %; 48-camera open rings at 256x192 (window graphs; 17-24 %) 'mild' 0.458 -> 0.486 %, 'hard' 1.636 ->
+    1.890 %, 25 % outliers 0.658 -> 0.693 %: dropping the spread pixels there also drops outlier matches."""
     ba_max_error_px: float = 4.0
     """Observations whose reprojection error exceeds this (px) after a round are dropped (COLMAP: 4 px)."""
     ba_min_angle_deg: float = 1.5

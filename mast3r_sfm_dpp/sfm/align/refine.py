@@ -1,9 +1,9 @@
 """The fine stage: tracks from the kept matches, then rounds of bundle adjustment from the coarse stage's cameras.
 
 1. Matches whose coarse 3D residual is an outlier are left out (:attr:`AlignConfig.fine_outlier_factor`).
-2. Multi-view tracks (:func:`~mast3r_sfm_dpp.sfm.align.tracks.build_tracks`); each point starts at the mean of
-   its observations' lifts through the coarse cameras and depths (so low-parallax tracks start where the point
-   maps put them, not at an ill-conditioned triangulation).
+2. Multi-view tracks (:func:`~mast3r_sfm_dpp.sfm.align.tracks.build_tracks`, :attr:`AlignConfig.ba_tracks`);
+   each point starts at the mean of its observations' lifts through the coarse cameras and depths (so
+   low-parallax tracks start where the point maps put them, not at an ill-conditioned triangulation).
 3. :attr:`AlignConfig.ba_rounds` rounds of :func:`~mast3r_sfm_dpp.sfm.align.bundle.adjust`; between rounds the
    observations with a reprojection error above :attr:`AlignConfig.ba_max_error_px` or behind their camera are
    dropped, and without a depth prior also the tracks triangulated under :attr:`AlignConfig.ba_min_angle_deg`
@@ -84,7 +84,7 @@ class _Sides:
     """Index of that point map: ``2 pair`` (side a) or ``2 pair + 1``."""
 
 
-def _observation_data(cams: Cameras, prob: Problem, inliers: torch.Tensor, merge_px: float
+def _observation_data(cams: Cameras, prob: Problem, inliers: torch.Tensor, cfg: AlignConfig
                       ) -> tuple[Tracks, _Sides]:
     """Tracks of the inlier matches and the per-side data."""
     m = prob.matches.select(inliers)
@@ -94,7 +94,8 @@ def _observation_data(cams: Cameras, prob: Problem, inliers: torch.Tensor, merge
     depth = pixel_depth(cams, img, anchor, offset).double().cpu().numpy()
     world = lift(cams, img, anchor, offset, uv).double().cpu().numpy()
     tracks = build_tracks(m.img_a.cpu().numpy(), m.uv_a.cpu().numpy(), m.img_b.cpu().numpy(), m.uv_b.cpu().numpy(),
-                          m.conf.double().cpu().numpy(), prob.sizes, merge_px)
+                          m.conf.double().cpu().numpy(), prob.sizes, cfg.ba_track_merge_px,
+                          cfg.ba_tracks)
     pair = m.pair.cpu().numpy().astype(np.int64)
     own = torch.cat([m.own_a, m.own_b]).double().cpu().numpy()
     sides = _Sides(log_depth=np.log(np.clip(depth, 1e-9, None)), world=world,
@@ -113,7 +114,7 @@ def refine(prob: Problem, cfg: AlignConfig) -> tuple[Refined, dict]:
         cams = prob.model()
         r = losses.coarse_residuals(cams, prob.matches, cfg.pixel_sigma, cfg.depth_sigma)
     inliers = r <= cfg.fine_outlier_factor * cfg.coarse_scale
-    tracks, sides = _observation_data(cams, prob, inliers, cfg.ba_track_merge_px)
+    tracks, sides = _observation_data(cams, prob, inliers, cfg)
     stats = {"fine_inliers": int(inliers.sum()), "fine_matches": len(inliers), "tracks": tracks.num_tracks,
              "observations": len(tracks)}
     c2w = cams.rotation.double().cpu().numpy()

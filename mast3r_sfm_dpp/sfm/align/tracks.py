@@ -1,12 +1,19 @@
 """Multi-view tracks from the pairwise matches of a component, and their triangulation.
 
 A *keypoint* is an (image, pixel) node: matches are integer pixels at network resolution, so a pixel matched
-in several pairs is one node, and the connected components of the match graph over the nodes are the tracks
-(union-find, as COLMAP's correspondence graph). A track that holds several pixels of one image keeps one
-observation there: adjacent pixels (the rounding of one sub-pixel position through different chains of matches,
-which on a dense graph is most tracks) are merged into their mean; pixels farther apart are inconsistent (a wrong
-match, or two surfaces that project close together) and dropped. A track left with fewer than two images is
-dropped (COLMAP's mapper also keeps one observation per image).
+in several pairs is one node. Two rules make tracks of them (:func:`build_tracks`):
+
+* *components*: the connected components of the match graph over the nodes (union-find, as COLMAP's
+  correspondence graph). On a window graph they stay small (tens of keypoints) and long in views.
+* *stars*: one hop from a keypoint: each match joins the star of its endpoint with more matches. On a dense
+  retrieval graph the components percolate into giant ones (on a 128-camera street 5 cm apart: 96,767 keypoints
+  in one, 80 % of all keypoints in components that hold distant pixels of one image), because every hop adds the
+  rounding of one more integer-pixel match; a star chains none. The default picks stars exactly there.
+
+A track that holds several pixels of one image keeps one observation there: adjacent pixels (the rounding of one
+sub-pixel position through different chains of matches) are merged into their mean; pixels farther apart are
+inconsistent (a wrong match, or two surfaces that project close together) and dropped. A track left with fewer
+than two images is dropped (COLMAP's mapper also keeps one observation per image).
 
 Memory is linear in the matches: the nodes, one int64 key and a few columns per observation.
 """
@@ -60,16 +67,33 @@ class Tracks:
         return np.concatenate([[0], np.cumsum(self.lengths)])
 
 
+RULES = ("auto", "components", "stars")
+"""Track rules of :func:`build_tracks`."""
+STARS_ABOVE = 0.5
+"""``rule='auto'`` builds stars when more than this fraction of the keypoints lie in spread components."""
+
+
 def build_tracks(img_a: np.ndarray, uv_a: np.ndarray, img_b: np.ndarray, uv_b: np.ndarray, conf: np.ndarray,
-                 sizes: np.ndarray, merge_px: float = 1.0) -> Tracks:
+                 sizes: np.ndarray, merge_px: float = 1.0, rule: str = "auto") -> Tracks:
     """Tracks of ``M`` matches ``(img_a, uv_a) <-> (img_b, uv_b)`` (integer pixels, (M,) and (M, 2)) with
     confidences ``conf`` (M,), for images of ``sizes`` (n, 2) as (W, H).
+
+    ``rule='components'``: the connected components of the match graph over the keypoints (union-find).
+    ``rule='stars'``: one hop only: every match goes to the star of its endpoint of higher degree (more matches,
+    then more confidence), and a star is that keypoint with the other ends of its matches. A keypoint can then
+    be the centre of one star and a leaf of others, but no track chains the roundings of several hops.
+    ``rule='auto'``: stars where the components are mostly *spread* (more than :data:`STARS_ABOVE` of the
+    keypoints lie in a component that holds pixels of one image farther than ``merge_px`` apart: the match graph
+    percolates into giant components, as on dense retrieval graphs), else components.
 
     Where a track holds several pixels of one image, they become one observation at their confidence-weighted
     mean if they lie within ``merge_px`` of each other along both axes (the rounding of one sub-pixel position
     through different chains of matches), else they are dropped. ``merge_px=0`` (the least) drops every such pixel.
     """
-    if len(img_a) == 0:
+    if rule not in RULES:
+        raise ValueError(f"unknown track rule {rule!r}: one of {', '.join(RULES)}")
+    m = len(img_a)
+    if m == 0:
         none = np.zeros(0, np.int64)
         return Tracks(track=none, image=none, uv=np.zeros((0, 2)), weight=np.zeros(0), source=none, num_tracks=0)
     img = np.concatenate([img_a, img_b]).astype(np.int64)
@@ -78,26 +102,76 @@ def build_tracks(img_a: np.ndarray, uv_a: np.ndarray, img_b: np.ndarray, uv_b: n
     per_image = int((sizes[:, 0] * sizes[:, 1]).max())
     key = img * per_image + uv[:, 1] * widths[img] + uv[:, 0]
     nodes, first, node_of = np.unique(key, return_index=True, return_inverse=True)
-    m = len(img_a)
-    graph = coo_matrix((np.ones(m), (node_of[:m], node_of[m:])), shape=(len(nodes), len(nodes)))
-    _, label = connected_components(graph, directed=False)
-    node_conf = np.bincount(node_of, weights=np.concatenate([conf, conf]), minlength=len(nodes))
-    node_conf /= np.bincount(node_of, minlength=len(nodes))
-    node_img, node_uv = img[first], uv[first].astype(np.float64)
-    # one observation per (track, image): the nodes of each (track, image), merged or dropped
-    track_image = label * len(sizes) + node_img
-    order = np.lexsort((-node_conf, track_image))
+    side_conf = np.concatenate([conf, conf])
+    if rule != "stars":
+        graph = coo_matrix((np.ones(m), (node_of[:m], node_of[m:])), shape=(len(nodes), len(nodes)))
+        num_components, label = connected_components(graph, directed=False)
+        spread = _spread_components(label, img[first], uv[first], num_components, len(sizes), merge_px)
+        if rule == "components" or spread[label].mean() <= STARS_ABOVE:
+            node_conf = np.bincount(node_of, weights=side_conf, minlength=len(nodes))
+            node_conf /= np.bincount(node_of, minlength=len(nodes))
+            # one candidate per keypoint
+            return _one_per_image(label, img[first], uv[first], node_conf, first, len(sizes), merge_px)
+    label, sides, weight = _stars(node_of, side_conf)
+    return _one_per_image(label, img[sides], uv[sides], weight, sides, len(sizes), merge_px)
+
+
+def _spread_components(label: np.ndarray, image: np.ndarray, uv: np.ndarray, num_components: int,
+                       num_images: int, merge_px: float) -> np.ndarray:
+    """(C,) whether a component holds pixels of one image farther than ``merge_px`` apart along an axis."""
+    groups, group_of = np.unique(label * num_images + image, return_inverse=True)
+    low = np.full((len(groups), 2), np.iinfo(np.int64).max)
+    high = np.full((len(groups), 2), np.iinfo(np.int64).min)
+    np.minimum.at(low, group_of, uv)
+    np.maximum.at(high, group_of, uv)
+    spread = np.zeros(num_components, bool)
+    spread[groups[(high - low).max(1) > merge_px] // num_images] = True
+    return spread
+
+
+def _stars(node_of: np.ndarray, side_conf: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Star candidates of the ``M`` matches (``node_of`` (2M,): the keypoint of every match side): (label, match
+    side, weight) of every candidate, the centre of each star once (the mean confidence of its matches, its first
+    match side), then the leaves."""
+    m = len(node_of) // 2
+    k = np.arange(m)
+    degree = np.bincount(node_of)
+    conf_sum = np.bincount(node_of, weights=side_conf)
+    rank = np.empty(len(degree), np.int64)
+    rank[np.lexsort((-conf_sum, -degree))] = np.arange(len(degree))
+    a_leads = rank[node_of[k]] < rank[node_of[m + k]]
+    centre_side = np.where(a_leads, k, k + m)
+    leaf_side = np.where(a_leads, k + m, k)
+    star_of_match = np.unique(node_of[centre_side], return_inverse=True)[1]
+    num_stars = int(star_of_match.max()) + 1
+    centre_first = np.full(num_stars, 2 * m, np.int64)
+    np.minimum.at(centre_first, star_of_match, centre_side)
+    conf = side_conf[:m]
+    centre_conf = np.bincount(star_of_match, weights=conf, minlength=num_stars) / np.bincount(star_of_match)
+    return (np.concatenate([np.arange(num_stars), star_of_match]), np.concatenate([centre_first, leaf_side]),
+            np.concatenate([centre_conf, conf]))
+
+
+def _one_per_image(label: np.ndarray, image: np.ndarray, uv: np.ndarray, conf: np.ndarray, source: np.ndarray,
+                   num_images: int, merge_px: float) -> Tracks:
+    """Tracks from candidate observations (track ``label``, ``image``, integer ``uv``, ``conf``, match ``source``):
+    the candidates of one (track, image) merged at their confidence-weighted mean when they lie within ``merge_px``
+    of each other along both axes, else dropped; then the tracks left with fewer than two images dropped."""
+    track_image = label * num_images + image
+    order = np.lexsort((-conf, track_image))
     group_key = track_image[order]
     starts = np.flatnonzero(np.r_[True, group_key[1:] != group_key[:-1]])
     counts = np.diff(np.r_[starts, len(order)])
-    uv_sorted, conf_sorted = node_uv[order], node_conf[order]
+    uv_sorted, conf_sorted = uv[order].astype(np.float64), conf[order]
     extent = np.maximum.reduceat(uv_sorted, starts) - np.minimum.reduceat(uv_sorted, starts)
     consistent = extent.max(1) <= merge_px  # a single pixel has extent 0
     weight_sum = np.add.reduceat(conf_sorted, starts)
     mean_uv = np.add.reduceat(uv_sorted * conf_sorted[:, None], starts) / weight_sum[:, None]
-    head = order[starts]  # the most confident node of each group
-    tracks = Tracks(track=label[head], image=node_img[head], uv=mean_uv, weight=weight_sum / counts,
-                    source=first[head], num_tracks=int(label.max()) + 1)
+    head = order[starts]  # the most confident candidate of each group
+    num_tracks = int(label.max()) + 1
+    # sorted by track: the groups are sorted by (label, image)
+    tracks = Tracks(track=label[head], image=image[head], uv=mean_uv, weight=weight_sum / counts,
+                    source=source[head], num_tracks=num_tracks)
     return tracks.select(consistent)[0]
 
 

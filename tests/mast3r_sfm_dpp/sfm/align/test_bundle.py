@@ -50,7 +50,7 @@ def test_tracks_join_pixels_across_pairs_and_drop_inconsistent_ones():
     img_b = np.array([1, 2, 1, 1])
     uv_b = np.array([[4, 4], [7, 7], [2, 2], [6, 6]])
     for merge_px in (0.0, 1.0, 3.0):
-        t = build_tracks(img_a, uv_a, img_b, uv_b, np.ones(4), sizes, merge_px=merge_px)
+        t = build_tracks(img_a, uv_a, img_b, uv_b, np.ones(4), sizes, merge_px=merge_px, rule="components")
         assert t.num_tracks == 1  # the second lost both pixels of image 1, leaving one observation
         assert sorted(t.image.tolist()) == [0, 1, 2]
         got = {int(i): tuple(p) for i, p in zip(t.image, t.uv)}
@@ -64,15 +64,62 @@ def test_tracks_merge_adjacent_pixels_of_one_image_at_their_weighted_mean():
     img_a, uv_a = np.array([0, 1, 0]), np.array([[3, 3], [5, 4], [3, 3]])
     img_b, uv_b = np.array([1, 2, 2]), np.array([[5, 4], [7, 2], [8, 2]])
     conf = np.array([1.0, 1.0, 3.0])
-    t = build_tracks(img_a, uv_a, img_b, uv_b, conf, sizes)
+    t = build_tracks(img_a, uv_a, img_b, uv_b, conf, sizes, rule="components")
     assert t.num_tracks == 1 and sorted(t.image.tolist()) == [0, 1, 2]
     # pixel (7,2) carries confidence 1, pixel (8,2) confidence 3
     np.testing.assert_allclose(t.uv[t.image == 2], [[7.75, 2.0]])
     assert t.weight[t.image == 2] == pytest.approx(2.0)
     # the observation's source is the more confident pixel's match side (side b of match 2)
     assert t.source[t.image == 2] == [2 + 3]
-    dropped = build_tracks(img_a, uv_a, img_b, uv_b, conf, sizes, merge_px=0.0)
+    dropped = build_tracks(img_a, uv_a, img_b, uv_b, conf, sizes, merge_px=0.0, rule="components")
     assert sorted(dropped.image.tolist()) == [0, 1]
+
+
+def _as_sets(t: Tracks) -> list[list]:
+    """Each track as its sorted (image, pixel) observations."""
+    return sorted(sorted((int(i), tuple(float(x) for x in t.uv[o])) for o, i in enumerate(t.image) if t.track[o] == k)
+                  for k in range(t.num_tracks))
+
+
+def test_star_tracks_take_one_hop_from_the_keypoint_with_most_matches():
+    sizes = np.array([[10, 10]] * 5)
+    # a chain (0,a) - (1,b) - (2,c), and c also matched in images 3 and 4: c has three matches, b two
+    img_a, uv_a = np.array([0, 1, 2, 2]), np.array([[1, 1], [2, 2], [3, 3], [3, 3]])
+    img_b, uv_b = np.array([1, 2, 3, 4]), np.array([[2, 2], [3, 3], [4, 4], [5, 5]])
+    conf = np.array([1.0, 2.0, 3.0, 4.0])
+    joined = build_tracks(img_a, uv_a, img_b, uv_b, conf, sizes, rule="components")
+    assert joined.num_tracks == 1 and sorted(joined.image.tolist()) == [0, 1, 2, 3, 4]
+    t = build_tracks(img_a, uv_a, img_b, uv_b, conf, sizes, rule="stars")
+    # c's star holds its three neighbours; b keeps the match that c did not take
+    assert _as_sets(t) == [[(0, (1.0, 1.0)), (1, (2.0, 2.0))],
+                      [(1, (2.0, 2.0)), (2, (3.0, 3.0)), (3, (4.0, 4.0)), (4, (5.0, 5.0))]]
+    hub = t.track[(t.image == 2)][0]
+    in_hub = t.track == hub
+    # the centre weighs the mean of its matches' confidences and points at its first match side (side a of match 2)
+    assert t.weight[in_hub & (t.image == 2)] == pytest.approx(3.0)
+    assert t.source[in_hub & (t.image == 2)] == [2] and t.source[in_hub & (t.image == 1)] == [1]
+    assert t.weight[in_hub & (t.image == 4)] == pytest.approx(4.0)
+    with pytest.raises(ValueError, match="unknown track rule"):
+        build_tracks(img_a, uv_a, img_b, uv_b, conf, sizes, rule="chains")
+
+
+def test_auto_tracks_are_stars_where_most_keypoints_lie_in_spread_components():
+    sizes = np.array([[12, 12]] * 4)
+    # a consistent chain over four images (4 keypoints), and a component with two pixels of image 2, 2 px apart
+    img_a, uv_a = np.array([0, 1, 2, 0, 0, 1]), np.array([[1, 1], [2, 2], [3, 3], [5, 5], [5, 5], [6, 6]])
+    img_b, uv_b = np.array([1, 2, 3, 1, 2, 2]), np.array([[2, 2], [3, 3], [4, 4], [6, 6], [7, 7], [9, 9]])
+    conf = np.array([1.0, 1.0, 1.0, 3.0, 3.0, 1.0])
+    chain = [(0, (1.0, 1.0)), (1, (2.0, 2.0)), (2, (3.0, 3.0)), (3, (4.0, 4.0))]
+    components = _as_sets(build_tracks(img_a, uv_a, img_b, uv_b, conf, sizes, rule="components"))
+    assert components == [chain, [(0, (5.0, 5.0)), (1, (6.0, 6.0))]]  # union-find drops the spread pixels
+    stars = _as_sets(build_tracks(img_a, uv_a, img_b, uv_b, conf, sizes, rule="stars"))
+    assert [(0, (5.0, 5.0)), (1, (6.0, 6.0)), (2, (7.0, 7.0))] in stars and chain not in stars
+    # 4 of 8 keypoints in the spread component: not more than half, so components
+    assert _as_sets(build_tracks(img_a, uv_a, img_b, uv_b, conf, sizes)) == components
+    # one more keypoint on the spread side (image 3 matched to image 1's pixel): 5 of 9, so stars
+    more = (np.r_[img_a, 3], np.r_[uv_a, [[8, 8]]], np.r_[img_b, 1], np.r_[uv_b, [[6, 6]]], np.r_[conf, 1.0])
+    assert _as_sets(build_tracks(*more, sizes)) == _as_sets(build_tracks(*more, sizes, rule="stars"))
+    assert _as_sets(build_tracks(*more, sizes)) != _as_sets(build_tracks(*more, sizes, rule="components"))
 
 
 def test_triangulation_is_exact_on_exact_projections():
