@@ -63,6 +63,15 @@ class Profile:
                          p.gflop * factor) for k, p in self.parts.items()}
         return Profile(self.total.scaled(factor), parts)
 
+    def to_json(self) -> dict:
+        """A JSON-safe form (:meth:`from_json` reads it back), to pass a profile between processes."""
+        return {"total": dataclasses.asdict(self.total),
+                "parts": {k: dataclasses.asdict(p) for k, p in self.parts.items()}}
+
+    @classmethod
+    def from_json(cls, data: dict) -> Profile:
+        return cls(Timing(**data["total"]), {k: Part(**p) for k, p in data["parts"].items()})
+
     def __add__(self, other: Profile) -> Profile:
         parts = {k: dataclasses.replace(p) for k, p in self.parts.items()}
         for k, p in other.parts.items():

@@ -21,7 +21,10 @@ deviation over *all* the pairs against the guard's bound.
 
 The authors' route costs most of a full-size run (about 28 s a pair idle): ``--budget S`` stops its pair loop
 after S seconds per case and ``--naive-pairs N`` after N pairs; the measured pairs are extrapolated to all of them
-(their scores compared on the measured pairs). ``--kernels`` adds the attention-kernel comparison.
+(their scores compared on the measured pairs). The machine's speed drifts by several per cent within minutes, so
+the authors' route is timed twice, before our side and again after it in a fresh process (the C allocator's
+defaults, as their scripts run), and compared as the mean of both (``--no-authors-after``: before only).
+``--kernels`` adds the attention-kernel comparison.
     options: --graph G (repeatable) --images N --retrieval-images N --size S --threads T --skip-fast --skip-pairwise
     --skip-score --default-allocator
 """
@@ -29,8 +32,11 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import json
 import logging
 import os
+import subprocess
+import sys
 import time
 from collections.abc import Iterator, Mapping
 from pathlib import Path
@@ -73,6 +79,12 @@ def example_images(n: int, size: int) -> tuple[list, list[PreprocessedImage]]:
     files = validate_images(discover_images(EXAMPLE_IMAGES))[0][:n]
     pre = PreprocessConfig(size=size)
     return files, [pre.load(f.path) for f in files]
+
+
+def graph_files(graph: str, args) -> list:
+    """The example renders a graph runs on: ``--retrieval-images`` of them for a retrieval graph, else ``--images``."""
+    n = args.retrieval_images if parse_graph(graph)[0] == "retrieval" else args.images
+    return validate_images(discover_images(EXAMPLE_IMAGES))[0][:n]
 
 
 def graph_pairs(graph: str, files) -> list[tuple[int, int]]:
@@ -147,8 +159,26 @@ def fast_report(exact: np.ndarray, fast: np.ndarray, probes: list, t_fast: Profi
 
 
 # ---------------------------------------------------------------------------------------------- cases
-def score_case(model, files, pairs, args, profiler: PartProfiler, authors: tuple) -> None:
-    """Ours (float32 and fast mode) on ``pairs``, beside ``authors`` (what :func:`authors_route` returned)."""
+def authors_after(theirs: Profile, args, graph: str, case: str) -> Profile:
+    """The authors' route on ``graph`` for ``case`` timed again in a fresh process (its C allocator's defaults,
+    unlike ours) after our side; the mean of ``theirs`` (timed before) and that run, with both rates printed."""
+    if args.no_authors_after:
+        return theirs
+    command = [sys.executable, __file__, "--authors-only", case, "--graph", graph, "--model", args.model,
+               "--size", str(args.size), "--threads", str(args.threads), "--images", str(args.images),
+               "--retrieval-images", str(args.retrieval_images)]
+    for flag, value in (("--budget", args.budget), ("--naive-pairs", args.naive_pairs)):
+        command += [flag, str(value)] if value is not None else []
+    run = subprocess.run(command, capture_output=True, text=True, check=True)
+    after = Profile.from_json(json.loads(run.stdout.strip().splitlines()[-1]))
+    print(f"  authors' route ({case}): {theirs.rate:.1f} GFLOP/s before our side, {after.rate:.1f} after it "
+          f"(fresh process); compared below as the mean of both")
+    return (theirs + after).scaled(0.5)
+
+
+def score_case(model, files, pairs, args, profiler: PartProfiler, authors: tuple, graph: str) -> None:
+    """Ours (float32 and fast mode) on ``pairs``, beside ``authors`` (what :func:`authors_route` returned, timed
+    again after ours: :func:`authors_after`)."""
     names = [f.name for f in files]
     ours, exact = profiled(profiler, score_command(model, EXAMPLE_IMAGES, names, pairs, args.size))
     theirs, naive, _ = authors
@@ -158,6 +188,7 @@ def score_case(model, files, pairs, args, profiler: PartProfiler, authors: tuple
             fast_profile, fast = profiled(profiler, score_command(model, EXAMPLE_IMAGES, names, pairs, args.size,
                                                                   ["--fast-cpu"]), flops=False)
         sides["score, fast CPU mode (int8)"] = fast_profile
+    theirs = sides[f"authors' route ({len(naive)} pairs timed)"] = authors_after(theirs, args, graph, "score")
     table(f"score on {len(pairs)} pairs", sides)
     comparison(ours, theirs, "score, float32")
     diff = np.abs(exact[:len(naive)] - naive).max()
@@ -166,10 +197,12 @@ def score_case(model, files, pairs, args, profiler: PartProfiler, authors: tuple
         fast_report(exact, fast, probes, fast_profile, ours)
 
 
-def pairwise_case(model, files, pairs, args, profiler: PartProfiler, authors: tuple) -> None:
-    """Our pairwise stage on ``pairs``, beside ``authors`` (what :func:`authors_route` returned with its config)."""
+def pairwise_case(model, files, pairs, args, profiler: PartProfiler, authors: tuple, graph: str) -> None:
+    """Our pairwise stage on ``pairs``, beside ``authors`` (what :func:`authors_route` returned with its config,
+    timed again after ours)."""
     ours, arts = profiled(profiler, pairwise_stage(model, files, pairs, PAIRWISE, PreprocessConfig(size=args.size)))
     theirs, _, naive = authors
+    theirs = authors_after(theirs, args, graph, "pairwise")
     table(f"pairwise stage (geometry for every pair) on {len(pairs)} pairs",
           {"pairwise stage, float32": ours, f"authors' route ({len(naive)} pairs timed)": theirs})
     comparison(ours, theirs, "pairwise stage")
@@ -270,6 +303,11 @@ def main() -> None:
     parser.add_argument("--skip-fast", action="store_true")
     parser.add_argument("--skip-pairwise", action="store_true")
     parser.add_argument("--skip-score", action="store_true", help="only the pairwise stage")
+    parser.add_argument("--no-authors-after", action="store_true",
+                        help="time the authors' route before our side only (not again after it)")
+    parser.add_argument("--authors-only", choices=("score", "pairwise"),
+                        help="only the authors' route of this case on the first graph, its profile printed as JSON "
+                             "(the run after our side)")
     parser.add_argument("--kernels", action="store_true", help="also compare the attention kernels")
     parser.add_argument("--default-allocator", action="store_true",
                         help="run our side under the C allocator's defaults too (the command line keeps freed large "
@@ -285,6 +323,13 @@ def main() -> None:
 
     start = time.perf_counter()
     model = random_model(DGPP_VITL_512 if args.model == "full" else SMALL)
+    if args.authors_only:
+        files = graph_files(args.graph[0], args)
+        profile, _, _ = authors_route(model, files, graph_pairs(args.graph[0], files), PreprocessConfig(size=args.size),
+                                      PartProfiler(), args.budget, args.naive_pairs,
+                                      PAIRWISE if args.authors_only == "pairwise" else None)
+        print(json.dumps(profile.to_json()))
+        return
     peak, t_peak = matmul_peak()
     print(f"{'DGPP_VITL_512' if args.model == 'full' else 'small network'} (random weights, built in "
           f"{time.perf_counter() - start:.0f} s), {args.threads} threads; float32 matmul peak {peak:.0f} GFLOP/s "
@@ -292,8 +337,7 @@ def main() -> None:
     profiler = PartProfiler()
     cases = []
     for graph in args.graph:
-        n = args.retrieval_images if parse_graph(graph)[0] == "retrieval" else args.images
-        files = validate_images(discover_images(EXAMPLE_IMAGES))[0][:n]
+        files = graph_files(graph, args)
         cases.append((graph, files, graph_pairs(graph, files)))
     # the authors' route first, under the C allocator's defaults (their scripts' process); then ours as our command
     # line runs (its entry point keeps freed large blocks for reuse: mast3r_sfm_dpp.core.allocator)
@@ -309,7 +353,7 @@ def main() -> None:
               f"({2 * len(pairs) / len(files):.1f} pairs per image)")
         for name, case in (("score", score_case), ("pairwise", pairwise_case)):
             if name in authors[graph]:  # the cases not skipped
-                case(model, files, pairs, args, profiler, authors[graph][name])
+                case(model, files, pairs, args, profiler, authors[graph][name], graph)
     if not args.skip_fast:
         print()
         reference_deviation()

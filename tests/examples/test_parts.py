@@ -1,6 +1,7 @@
 """``examples/benchmarks/parts.py``: timed parts are exclusive, FLOP are counted per shape, patches are undone."""
 from __future__ import annotations
 
+import json
 import sys
 import time
 from pathlib import Path
@@ -43,6 +44,8 @@ def test_scaled_and_summed_profiles():
     q = p.scaled(3) + p
     assert q.total.wall == 8.0 and q.parts["a"].seconds == 4.0 and q.parts["a"].calls == 8
     assert q.gflop == 16.0 and q.rate == 2.0 and q.outside == 4.0
+    back = parts.Profile.from_json(json.loads(json.dumps(q.to_json())))  # as passed between processes
+    assert back == q and back.total.share == q.total.share
 
 
 def test_module_bindings_finds_every_import():
