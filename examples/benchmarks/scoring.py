@@ -1,11 +1,12 @@
-"""Benchmark: the ``score`` command and the pairwise stage against the authors' route, part by part, in one process.
+"""Benchmark: the ``score`` command and the pairwise stage against the authors' route, part by part, in one run.
 
 Full-size Doppelgangers++ architecture (DGPP_VITL_512) with random weights (timings do not depend on the weight
 values), the example renders of ``examples/images`` at 512x384, on each graph of ``--graph``: by default a window
 graph (``swin-2``: 12 pairs of 6 images) and a retrieval graph with k = 10 neighbours on all 12 renders (its
 similarity from grey thumbnails: random weights give no meaningful encoder retrieval). Both sides run the same
-pairs in the same process (``routes.py``): ours is the whole ``score`` command (and the pairwise stage with
-``geometry='all'``), theirs the per-pair symmetric batch of 2 with every head.
+pairs in the same process (``routes.py``; the authors' route once more after ours, in a fresh one): ours is the
+whole ``score`` command (and the pairwise stage with ``geometry='all'``), theirs the per-pair symmetric batch of 2
+with every head.
 
 Per side and part (read + preprocess, image checks + hashing, encoder, decoders, DG heads, 3D/desc heads,
 matching, artefact assembly, writing) it prints seconds, GFLOP and GFLOP/s, then the time outside every part and

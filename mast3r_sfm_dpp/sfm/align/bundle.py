@@ -29,7 +29,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from mast3r_sfm_dpp.core.geometry import exp_so3, log_so3, skew
-from mast3r_sfm_dpp.sfm.align.schur import BLOCK, SchurPattern, apply_rows, solve_step, sum_by
+from mast3r_sfm_dpp.sfm.align.schur import BLOCK, SchurPattern, apply_rows, gram_by, solve_step, sum_by
 from mast3r_sfm_dpp.sfm.align.tracks import Tracks
 
 log = logging.getLogger(__name__)
@@ -184,13 +184,13 @@ class _Linearisation:
         Jc *= sw[:, :, None]
         Jp *= sw[:, :, None]
         r *= sw
-        self.residual, self.Jc, self.Jp = r, Jc, Jp
+        self.residual, self.Jc = r, Jc
         # per-track point blocks, per-image diagonal blocks, gradients
         JpT, JcT = Jp.transpose(0, 2, 1), Jc.transpose(0, 2, 1)
-        self.V = sum_by(t, JpT @ Jp, tracks.num_tracks)
+        self.V = gram_by(t, Jp, tracks.num_tracks)
         self.gp = sum_by(t, apply_rows(JpT, r), tracks.num_tracks)
         n = len(state.rotation)
-        self.U = sum_by(i, JcT @ Jc, n)
+        self.U = gram_by(i, Jc, n)
         self.gc = sum_by(i, apply_rows(JcT, r), n)
         self.W = JcT @ Jp  # (O, 10, 3)
 

@@ -21,13 +21,33 @@ Measured on the 96x72 street scenes (one thread): 256 images (2,553 unknowns, 31
 0.24 s against 0.45 s sparse; 1,000 images (9,993 unknowns, 11 %) dense 7.6 s against 3.9 s sparse."""
 
 
+CHUNK_ELEMENTS = 1 << 22
+"""Elements of the temporaries per chunk of :func:`sum_by` and :func:`gram_by` (32 MiB of float64): their memory
+stays bounded at any number of observations (at 1,000 street cameras the unchunked products and their bincount
+slots took about 1.6 KB per observation)."""
+
+
 def sum_by(index: np.ndarray, values: np.ndarray, size: int) -> np.ndarray:
     """Sum of ``values`` (O, ...) grouped by ``index`` (O,) into (size, ...)."""
-    flat = values.reshape(len(values), -1)
+    flat = values.reshape(len(values), int(np.prod(values.shape[1:])))
     cols = flat.shape[1]
-    slots = (index[:, None] * cols + np.arange(cols)).ravel()
-    out = np.bincount(slots, weights=flat.ravel(), minlength=size * cols)
+    out = np.zeros(size * cols)
+    step = max(1, CHUNK_ELEMENTS // max(cols, 1))
+    for start in range(0, len(flat), step):
+        slots = (index[start:start + step, None] * cols + np.arange(cols)).ravel()
+        out += np.bincount(slots, weights=flat[start:start + step].ravel(), minlength=size * cols)
     return out.reshape((size,) + values.shape[1:])
+
+
+def gram_by(index: np.ndarray, J: np.ndarray, size: int) -> np.ndarray:
+    """Sum of ``J[o]^T J[o]`` over the (O, r, c) matrices ``J`` grouped by ``index`` (O,) into (size, c, c)."""
+    c = J.shape[2]
+    out = np.zeros((size, c, c))
+    step = max(1, CHUNK_ELEMENTS // (c * c))
+    for start in range(0, len(J), step):
+        part = J[start:start + step]
+        out += sum_by(index[start:start + step], part.transpose(0, 2, 1) @ part, size)
+    return out
 
 
 def apply_rows(M: np.ndarray, v: np.ndarray) -> np.ndarray:

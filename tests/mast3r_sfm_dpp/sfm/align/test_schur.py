@@ -8,13 +8,26 @@ import pytest
 import scipy.sparse as sp
 
 from mast3r_sfm_dpp.sfm.align import schur
-from mast3r_sfm_dpp.sfm.align.schur import BLOCK, SchurPattern, factorize, solve_step, sum_by
+from mast3r_sfm_dpp.sfm.align.schur import BLOCK, SchurPattern, factorize, gram_by, solve_step, sum_by
 from mast3r_sfm_dpp.sfm.align.tracks import Tracks
 
 
 def _random_spd(size: int, rng: np.random.Generator) -> sp.csr_matrix:
     J = sp.random(3 * size, size, density=0.05, random_state=np.random.RandomState(int(rng.integers(1 << 31))))
     return (J.T @ J + sp.eye(size)).tocsr()
+
+
+@pytest.mark.parametrize("chunk", [1 << 22, 7, 1], ids=["one chunk", "chunks", "row by row"])
+def test_grouped_sums_and_grams_do_not_depend_on_the_chunking(monkeypatch, chunk):
+    rng = np.random.default_rng(3)
+    index, J = rng.integers(0, 5, 40), rng.normal(size=(40, 2, 3))
+    monkeypatch.setattr(schur, "CHUNK_ELEMENTS", chunk)
+    expected = np.zeros((5, 3, 3))
+    for k, j in zip(index, J):
+        expected[k] += j.T @ j
+    np.testing.assert_allclose(gram_by(index, J, 5), expected, rtol=1e-12)
+    np.testing.assert_allclose(sum_by(index, J, 6)[:5], [J[index == k].sum(0) for k in range(5)], rtol=1e-12)
+    assert not sum_by(index, J, 6)[5].any() and sum_by(index[:0], J[:0], 2).shape == (2, 2, 3)
 
 
 @pytest.mark.parametrize("dense_max", [10_000, 0], ids=["dense", "sparse"])
