@@ -94,8 +94,7 @@ def _observation_data(cams: Cameras, prob: Problem, inliers: torch.Tensor, cfg: 
     depth = pixel_depth(cams, img, anchor, offset).double().cpu().numpy()
     world = lift(cams, img, anchor, offset, uv).double().cpu().numpy()
     tracks = build_tracks(m.img_a.cpu().numpy(), m.uv_a.cpu().numpy(), m.img_b.cpu().numpy(), m.uv_b.cpu().numpy(),
-                          m.conf.double().cpu().numpy(), prob.sizes, cfg.ba_track_merge_px,
-                          cfg.ba_tracks)
+                          m.conf.double().cpu().numpy(), prob.sizes, cfg.ba_track_merge_px, cfg.ba_tracks)
     pair = m.pair.cpu().numpy().astype(np.int64)
     own = torch.cat([m.own_a, m.own_b]).double().cpu().numpy()
     sides = _Sides(log_depth=np.log(np.clip(depth, 1e-9, None)), world=world,

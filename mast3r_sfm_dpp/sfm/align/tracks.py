@@ -102,17 +102,16 @@ def build_tracks(img_a: np.ndarray, uv_a: np.ndarray, img_b: np.ndarray, uv_b: n
     per_image = int((sizes[:, 0] * sizes[:, 1]).max())
     key = img * per_image + uv[:, 1] * widths[img] + uv[:, 0]
     nodes, first, node_of = np.unique(key, return_index=True, return_inverse=True)
-    side_conf = np.concatenate([conf, conf])
     if rule != "stars":
         graph = coo_matrix((np.ones(m), (node_of[:m], node_of[m:])), shape=(len(nodes), len(nodes)))
         num_components, label = connected_components(graph, directed=False)
         spread = _spread_components(label, img[first], uv[first], num_components, len(sizes), merge_px)
         if rule == "components" or spread[label].mean() <= STARS_ABOVE:
-            node_conf = np.bincount(node_of, weights=side_conf, minlength=len(nodes))
+            node_conf = np.bincount(node_of, weights=np.concatenate([conf, conf]), minlength=len(nodes))
             node_conf /= np.bincount(node_of, minlength=len(nodes))
             # one candidate per keypoint
             return _one_per_image(label, img[first], uv[first], node_conf, first, len(sizes), merge_px)
-    label, sides, weight = _stars(node_of, side_conf)
+    label, sides, weight = _stars(node_of, conf)
     return _one_per_image(label, img[sides], uv[sides], weight, sides, len(sizes), merge_px)
 
 
@@ -129,24 +128,23 @@ def _spread_components(label: np.ndarray, image: np.ndarray, uv: np.ndarray, num
     return spread
 
 
-def _stars(node_of: np.ndarray, side_conf: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Star candidates of the ``M`` matches (``node_of`` (2M,): the keypoint of every match side): (label, match
-    side, weight) of every candidate, the centre of each star once (the mean confidence of its matches, its first
-    match side), then the leaves."""
-    m = len(node_of) // 2
-    k = np.arange(m)
+def _stars(node_of: np.ndarray, conf: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Star candidates of the ``M`` matches (``node_of`` (2M,): the keypoint of every match side; ``conf`` (M,)):
+    (label, match side, weight) of every candidate, the centre of each star once (the mean confidence of its
+    matches, its first match side), then the leaves."""
+    m = len(conf)
     degree = np.bincount(node_of)
-    conf_sum = np.bincount(node_of, weights=side_conf)
+    conf_sum = np.bincount(node_of, weights=np.concatenate([conf, conf]))
     rank = np.empty(len(degree), np.int64)
     rank[np.lexsort((-conf_sum, -degree))] = np.arange(len(degree))
-    a_leads = rank[node_of[k]] < rank[node_of[m + k]]
+    a_leads = rank[node_of[:m]] < rank[node_of[m:]]
+    k = np.arange(m)
     centre_side = np.where(a_leads, k, k + m)
     leaf_side = np.where(a_leads, k + m, k)
     star_of_match = np.unique(node_of[centre_side], return_inverse=True)[1]
     num_stars = int(star_of_match.max()) + 1
     centre_first = np.full(num_stars, 2 * m, np.int64)
     np.minimum.at(centre_first, star_of_match, centre_side)
-    conf = side_conf[:m]
     centre_conf = np.bincount(star_of_match, weights=conf, minlength=num_stars) / np.bincount(star_of_match)
     return (np.concatenate([np.arange(num_stars), star_of_match]), np.concatenate([centre_first, leaf_side]),
             np.concatenate([centre_conf, conf]))
