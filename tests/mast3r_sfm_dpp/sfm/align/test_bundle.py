@@ -92,7 +92,7 @@ def test_star_tracks_take_one_hop_from_the_keypoint_with_most_matches():
     t = build_tracks(img_a, uv_a, img_b, uv_b, conf, sizes, rule="stars")
     # c's star holds its three neighbours; b keeps the match that c did not take
     assert _as_sets(t) == [[(0, (1.0, 1.0)), (1, (2.0, 2.0))],
-                      [(1, (2.0, 2.0)), (2, (3.0, 3.0)), (3, (4.0, 4.0)), (4, (5.0, 5.0))]]
+                           [(1, (2.0, 2.0)), (2, (3.0, 3.0)), (3, (4.0, 4.0)), (4, (5.0, 5.0))]]
     hub = t.track[(t.image == 2)][0]
     in_hub = t.track == hub
     # the centre weighs the mean of its matches' confidences and points at its first match side (side a of match 2)
