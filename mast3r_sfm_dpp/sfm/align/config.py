@@ -14,6 +14,7 @@ from mast3r_sfm_dpp.core.checks import check_finite, check_int
 from mast3r_sfm_dpp.core.config import check_field_types
 from mast3r_sfm_dpp.core.device import resolve_device
 from mast3r_sfm_dpp.core.errors import UserError
+from mast3r_sfm_dpp.sfm.align.tracks import TrackRule
 
 Level = Literal["coarse", "refine", "refine+depth"]
 LEVELS: tuple[str, ...] = get_args(Level)
@@ -137,7 +138,7 @@ class AlignConfig:
     'hard' 1.687 -> 1.636 %, 25 % outliers 0.648 -> 0.658 %; at 512x384 'mild' 0.294 -> 0.285 %, at 96x72 3.07 ->
     3.31 %; 128-camera streets at 96x72 0.810 -> 0.798 % and (5 cm apart) 1.457 -> 1.402 %. 2 px: streets 0.749 /
     1.393 %, but rings 0.478 / 1.824 / 0.703 %."""
-    ba_tracks: Literal["auto", "components", "stars"] = "auto"
+    ba_tracks: TrackRule = "auto"
     """How matches become tracks (:func:`~mast3r_sfm_dpp.sfm.align.tracks.build_tracks`): 'components', the
     connected components of the match graph (union-find, as COLMAP); 'stars', one hop from a keypoint (every match
     to its endpoint with more matches), so that no track chains the pixel roundings of several matches; 'auto'

@@ -20,6 +20,7 @@ Memory is linear in the matches: the nodes, one int64 key and a few columns per 
 from __future__ import annotations
 
 from dataclasses import dataclass, fields
+from typing import Literal, get_args
 
 import numpy as np
 from scipy.sparse import coo_matrix
@@ -67,14 +68,15 @@ class Tracks:
         return np.concatenate([[0], np.cumsum(self.lengths)])
 
 
-RULES = ("auto", "components", "stars")
-"""Track rules of :func:`build_tracks`."""
+TrackRule = Literal["auto", "components", "stars"]
+RULES: tuple[str, ...] = get_args(TrackRule)
+"""Track rules of :func:`build_tracks` (and :attr:`~mast3r_sfm_dpp.sfm.align.config.AlignConfig.ba_tracks`)."""
 STARS_ABOVE = 0.5
 """``rule='auto'`` builds stars when more than this fraction of the keypoints lie in spread components."""
 
 
 def build_tracks(img_a: np.ndarray, uv_a: np.ndarray, img_b: np.ndarray, uv_b: np.ndarray, conf: np.ndarray,
-                 sizes: np.ndarray, merge_px: float = 1.0, rule: str = "auto") -> Tracks:
+                 sizes: np.ndarray, merge_px: float = 1.0, rule: TrackRule = "auto") -> Tracks:
     """Tracks of ``M`` matches ``(img_a, uv_a) <-> (img_b, uv_b)`` (integer pixels, (M,) and (M, 2)) with
     confidences ``conf`` (M,), for images of ``sizes`` (n, 2) as (W, H).
 
@@ -105,8 +107,8 @@ def build_tracks(img_a: np.ndarray, uv_a: np.ndarray, img_b: np.ndarray, uv_b: n
     if rule != "stars":
         graph = coo_matrix((np.ones(m), (node_of[:m], node_of[m:])), shape=(len(nodes), len(nodes)))
         num_components, label = connected_components(graph, directed=False)
-        spread = _spread_components(label, img[first], uv[first], num_components, len(sizes), merge_px)
-        if rule == "components" or spread[label].mean() <= STARS_ABOVE:
+        if rule == "components" or (_spread_components(label, img[first], uv[first], num_components, len(sizes),
+                                                       merge_px)[label].mean() <= STARS_ABOVE):
             node_conf = np.bincount(node_of, weights=np.concatenate([conf, conf]), minlength=len(nodes))
             node_conf /= np.bincount(node_of, minlength=len(nodes))
             # one candidate per keypoint
@@ -118,14 +120,22 @@ def build_tracks(img_a: np.ndarray, uv_a: np.ndarray, img_b: np.ndarray, uv_b: n
 def _spread_components(label: np.ndarray, image: np.ndarray, uv: np.ndarray, num_components: int,
                        num_images: int, merge_px: float) -> np.ndarray:
     """(C,) whether a component holds pixels of one image farther than ``merge_px`` apart along an axis."""
-    groups, group_of = np.unique(label * num_images + image, return_inverse=True)
-    low = np.full((len(groups), 2), np.iinfo(np.int64).max)
-    high = np.full((len(groups), 2), np.iinfo(np.int64).min)
-    np.minimum.at(low, group_of, uv)
-    np.maximum.at(high, group_of, uv)
+    key = label * num_images + image
+    order = np.argsort(key, kind="stable")
+    starts = _run_starts(key[order])
     spread = np.zeros(num_components, bool)
-    spread[groups[(high - low).max(1) > merge_px] // num_images] = True
+    spread[label[order[starts]][_extent(uv[order], starts) > merge_px]] = True
     return spread
+
+
+def _run_starts(sorted_key: np.ndarray) -> np.ndarray:
+    """(G,) first index of each run of equal values in ``sorted_key`` (N,), N > 0."""
+    return np.flatnonzero(np.r_[True, sorted_key[1:] != sorted_key[:-1]])
+
+
+def _extent(uv: np.ndarray, starts: np.ndarray) -> np.ndarray:
+    """(G,) largest extent along either axis of the pixels ``uv`` (N, 2) in each run beginning at ``starts``."""
+    return (np.maximum.reduceat(uv, starts) - np.minimum.reduceat(uv, starts)).max(1)
 
 
 def _stars(node_of: np.ndarray, conf: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -157,12 +167,10 @@ def _one_per_image(label: np.ndarray, image: np.ndarray, uv: np.ndarray, conf: n
     of each other along both axes, else dropped; then the tracks left with fewer than two images dropped."""
     track_image = label * num_images + image
     order = np.lexsort((-conf, track_image))
-    group_key = track_image[order]
-    starts = np.flatnonzero(np.r_[True, group_key[1:] != group_key[:-1]])
+    starts = _run_starts(track_image[order])
     counts = np.diff(np.r_[starts, len(order)])
     uv_sorted, conf_sorted = uv[order].astype(np.float64), conf[order]
-    extent = np.maximum.reduceat(uv_sorted, starts) - np.minimum.reduceat(uv_sorted, starts)
-    consistent = extent.max(1) <= merge_px  # a single pixel has extent 0
+    consistent = _extent(uv_sorted, starts) <= merge_px  # a single pixel has extent 0
     weight_sum = np.add.reduceat(conf_sorted, starts)
     mean_uv = np.add.reduceat(uv_sorted * conf_sorted[:, None], starts) / weight_sum[:, None]
     head = order[starts]  # the most confident candidate of each group
