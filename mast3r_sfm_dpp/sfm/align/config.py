@@ -148,7 +148,8 @@ class AlignConfig:
     (retrieval-20-10; 75 and 80 % of the keypoints in such components) 0.798 -> 0.646 % and (5 cm apart) 1.402 ->
     1.025 %, 1,000 cameras 1.57 -> 0.404 % (527 s CPU, 4.9 GB); 48-camera open rings at 256x192 (window graphs;
     17-24 %) 'mild' 0.458 -> 0.486 %, 'hard' 1.636 -> 1.890 %, 25 % outliers 0.658 -> 0.693 %: dropping the spread
-    pixels there also drops outlier matches."""
+    pixels there also drops outlier matches. Those rings are seed 0: on seeds 1-3 of the 'mild' ring, and on the
+    16-, 128- and 1,000-camera rings, stars won; on 'hard' components won on three of four seeds (README)."""
     ba_max_error_px: float = 4.0
     """Observations whose reprojection error exceeds this (px) after a round are dropped (COLMAP: 4 px)."""
     ba_min_angle_deg: float = 1.5
