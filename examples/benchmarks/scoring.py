@@ -183,13 +183,14 @@ def score_case(model, files, pairs, args, profiler: PartProfiler, authors: tuple
     names = [f.name for f in files]
     ours, exact = profiled(profiler, score_command(model, EXAMPLE_IMAGES, names, pairs, args.size))
     theirs, naive, _ = authors
-    sides = {"score, float32": ours, f"authors' route ({len(naive)} pairs timed)": theirs}
+    label = f"authors' route ({len(naive)} pairs timed)"
+    sides = {"score, float32": ours, label: theirs}
     if not args.skip_fast:
         with probe_record() as probes:
             fast_profile, fast = profiled(profiler, score_command(model, EXAMPLE_IMAGES, names, pairs, args.size,
                                                                   ["--fast-cpu"]), flops=False)
         sides["score, fast CPU mode (int8)"] = fast_profile
-    theirs = sides[f"authors' route ({len(naive)} pairs timed)"] = authors_after(theirs, args, graph, "score")
+    theirs = sides[label] = authors_after(theirs, args, graph, "score")
     table(f"score on {len(pairs)} pairs", sides)
     comparison(ours, theirs, "score, float32")
     diff = np.abs(exact[:len(naive)] - naive).max()
@@ -213,15 +214,17 @@ def pairwise_case(model, files, pairs, args, profiler: PartProfiler, authors: tu
           f"{sum(len(a.geometry['xy_i']) for a in mine)} (ours) vs {sum(len(a.geometry['xy_i']) for a in naive)}")
 
 
+def authors_case(model, files, pairs, args, profiler: PartProfiler, case: str) -> tuple:
+    """The authors' route on ``pairs`` for ``case`` ('score', or 'pairwise' with the pairwise stage's config)."""
+    return authors_route(model, files, pairs, PreprocessConfig(size=args.size), profiler, args.budget,
+                         args.naive_pairs, PAIRWISE if case == "pairwise" else None)
+
+
 def authors_cases(model, files, pairs, args, profiler: PartProfiler) -> dict[str, tuple]:
-    """The authors' route on ``pairs``: for the ``score`` case and (unless skipped) the pairwise stage's."""
-    pre = PreprocessConfig(size=args.size)
-    out = {}
-    if not args.skip_score:
-        out["score"] = authors_route(model, files, pairs, pre, profiler, args.budget, args.naive_pairs)
-    if not args.skip_pairwise:
-        out["pairwise"] = authors_route(model, files, pairs, pre, profiler, args.budget, args.naive_pairs, PAIRWISE)
-    return out
+    """The authors' route on ``pairs``: for the ``score`` case and the pairwise stage's, unless skipped."""
+    skipped = {"score": args.skip_score, "pairwise": args.skip_pairwise}
+    return {case: authors_case(model, files, pairs, args, profiler, case) for case, skip in skipped.items()
+            if not skip}
 
 
 # ---------------------------------------------------------------------------------------------- deviation
@@ -326,9 +329,8 @@ def main() -> None:
     model = random_model(DGPP_VITL_512 if args.model == "full" else SMALL)
     if args.authors_only:
         files = graph_files(args.graph[0], args)
-        profile, _, _ = authors_route(model, files, graph_pairs(args.graph[0], files), PreprocessConfig(size=args.size),
-                                      PartProfiler(), args.budget, args.naive_pairs,
-                                      PAIRWISE if args.authors_only == "pairwise" else None)
+        profile, _, _ = authors_case(model, files, graph_pairs(args.graph[0], files), args, PartProfiler(),
+                                     args.authors_only)
         print(json.dumps(profile.to_json()))
         return
     peak, t_peak = matmul_peak()
