@@ -8,12 +8,17 @@ median / max relative rotation error, median focal error, registered images, wal
 
     PYTHONPATH=. python examples/benchmarks/cameras.py                      # the default scenes
     PYTHONPATH=. python examples/benchmarks/cameras.py --scenes ring48-open-mild street1000-mild
+    PYTHONPATH=. python examples/benchmarks/cameras.py --scenes ring48-open-mild --seeds 0 1 2 3
     PYTHONPATH=. python examples/benchmarks/cameras.py --list
     PYTHONPATH=. python examples/benchmarks/cameras.py --scenes street128-mild --width 96 \
         --variants '{}' '{"ba_track_merge_px": 0}' '{"fine_solver": "adam"}'
 
 ``--variants`` compares fine stages instead: per scene, one setup and coarse stage, then the fine stage of each
 variant (``AlignConfig`` fields as JSON over the default) from that same coarse result, in this process.
+
+``--seeds`` draws each scene with several noise seeds (``SyntheticConfig.seed``: the cameras' jitter, the point
+maps' noise, the matches and their outliers) and prints the mean over the seeds per (scene, method) after the rows:
+differences between methods of a few tenths of their error are within the spread of one seed.
 """
 from __future__ import annotations
 
@@ -48,12 +53,12 @@ METHODS = ("ours", "ours-coarse", "ours-adam", "colmap-incremental", "colmap-glo
 """'ours': global init, coarse stage, bundle adjustment; 'ours-adam': the earlier Adam fine stage instead."""
 
 
-def _scene(name: str, width: int):
+def _scene(name: str, width: int, seed: int):
     from mast3r_sfm_dpp.testing import SyntheticConfig, make_scene
-    return make_scene(SyntheticConfig(width=width, height=width * 3 // 4, **SCENES[name]))
+    return make_scene(SyntheticConfig(width=width, height=width * 3 // 4, seed=seed, **SCENES[name]))
 
 
-def one(name: str, method: str, width: int) -> dict:
+def one(name: str, method: str, width: int, seed: int = 0) -> dict:
     """Run ``method`` on scene ``name`` in this process; the row as a dict."""
     import torch
 
@@ -63,7 +68,7 @@ def one(name: str, method: str, width: int) -> dict:
     from mast3r_sfm_dpp.sfm.filter import filter_graph
 
     torch.set_num_threads(1)
-    scene = _scene(name, width)
+    scene = _scene(name, width, seed)
     graph = filter_graph(scene.artefacts, images=scene.names)
     wall, cpu = time.perf_counter(), time.process_time()
     if method.startswith("colmap"):
@@ -77,7 +82,7 @@ def one(name: str, method: str, width: int) -> dict:
         recon = align_scene(scene.artefacts, graph, scene.images, cfg, progress=False)
     wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
     comps = sorted(recon.components, key=lambda c: -len(c.images))
-    row = {"scene": name, "method": method, "images": len(scene.names), "components": len(comps),
+    row = {"scene": name, "seed": seed, "method": method, "images": len(scene.names), "components": len(comps),
            "registered": sum(len(c.images) for c in comps), "wall_s": wall, "cpu_s": cpu,
            "peak_rss_mb": peak_rss_mb()}
     if comps:
@@ -87,7 +92,7 @@ def one(name: str, method: str, width: int) -> dict:
     return row
 
 
-def variants(name: str, width: int, overrides: list[dict]) -> list[dict]:
+def variants(name: str, width: int, overrides: list[dict], seed: int = 0) -> list[dict]:
     """The fine stage of each ``overrides`` (``AlignConfig`` fields) rerun from one coarse result of scene ``name``:
     a row per variant (and one for the coarse result), as :func:`one` without the process-level figures."""
     import copy
@@ -102,7 +107,7 @@ def variants(name: str, width: int, overrides: list[dict]) -> list[dict]:
     from mast3r_sfm_dpp.sfm.filter import filter_graph
 
     torch.set_num_threads(1)
-    scene = _scene(name, width)
+    scene = _scene(name, width, seed)
     graph = filter_graph(scene.artefacts, images=scene.names)
     prob = prepare(Subset(scene.artefacts, graph.component_edges(0)), scene.images, AlignConfig())
     component._coarse(prob, AlignConfig(), progress=False)
@@ -114,7 +119,7 @@ def variants(name: str, width: int, overrides: list[dict]) -> list[dict]:
         level = "coarse" if override is None else "refine"
         comp = component.finish_level(prob, replace(AlignConfig(), **(override or {})), level, {}, progress=False)
         m = scene.evaluate(comp)
-        rows.append({"scene": name, "method": label, "ate_rel": m["ate_rel"], "rre_med": m["rre_med"],
+        rows.append({"scene": name, "seed": seed, "method": label, "ate_rel": m["ate_rel"], "rre_med": m["rre_med"],
                      "rre_max": m["rre_max"], "cpu_s": time.process_time() - cpu,
                      "observations": comp.stats.get("observations_final")})
     return rows
@@ -123,63 +128,97 @@ def variants(name: str, width: int, overrides: list[dict]) -> list[dict]:
 def _print_variants(rows: list[dict]) -> None:
     for r in rows:
         obs = "" if r["observations"] is None else f"  {r['observations']} observations"
-        print(f"{r['scene']:24} {r['method']:40} {100 * r['ate_rel']:.3f}%  RRE {r['rre_med']:.3f}/{r['rre_max']:.3f}"
-              f" deg  {r['cpu_s']:.1f} s CPU{obs}", flush=True)
+        print(f"{r['scene']:24} {r['seed']:4} {r['method']:40} {100 * r['ate_rel']:.3f}%  RRE {r['rre_med']:.3f}/"
+              f"{r['rre_max']:.3f} deg  {r['cpu_s']:.1f} s CPU{obs}", flush=True)
 
 
 def _print(rows: list[dict]) -> None:
-    head = (f"{'scene':24} {'method':19} {'ATE_rel':>8} {'RRE med/max deg':>16} {'focal':>8} {'reg':>9} "
+    head = (f"{'scene':24} {'seed':>4} {'method':19} {'ATE_rel':>8} {'RRE med/max deg':>16} {'focal':>8} {'reg':>9} "
             f"{'wall s':>7} {'cpu s':>7} {'RSS MB':>7}")
     print(head)
     for r in rows:
         if "error" in r:
-            print(f"{r['scene']:24} {r['method']:19} failed: {r['error']}")
+            print(f"{r['scene']:24} {r['seed']:4} {r['method']:19} failed: {r['error']}")
             continue
         ate = f"{100 * r['ate_rel']:.3f}%" if "ate_rel" in r else "-"
         rre = f"{r.get('rre_med', np.nan):.3f}/{r.get('rre_max', np.nan):.3f}"
         reg = f"{r.get('largest', 0)}/{r['images']}"
-        print(f"{r['scene']:24} {r['method']:19} {ate:>8} {rre:>16} {r.get('focal_med', np.nan):8.1e} {reg:>9} "
-              f"{r['wall_s']:7.1f} {r['cpu_s']:7.1f} {r['peak_rss_mb']:7.0f}", flush=True)
+        print(f"{r['scene']:24} {r['seed']:4} {r['method']:19} {ate:>8} {rre:>16} {r.get('focal_med', np.nan):8.1e} "
+              f"{reg:>9} {r['wall_s']:7.1f} {r['cpu_s']:7.1f} {r['peak_rss_mb']:7.0f}", flush=True)
+
+
+def seed_means(rows: list[dict]) -> list[dict]:
+    """Per (scene, method), in first-seen order: the mean and the range of ATE_rel over its seeds, and the mean
+    median rotation error (a failed run or one that registered nothing counts as a missing seed)."""
+    groups: dict[tuple[str, str], list[dict]] = {}
+    for r in rows:
+        groups.setdefault((r["scene"], r["method"]), []).append(r)
+    out = []
+    for (scene, method), rs in groups.items():
+        ok = [r for r in rs if "ate_rel" in r]
+        ate = np.array([r["ate_rel"] for r in ok]) if ok else np.full(1, np.nan)
+        out.append({"scene": scene, "method": method, "seeds": len(ok), "of": len(rs), "ate_rel": float(ate.mean()),
+                    "ate_min": float(ate.min()), "ate_max": float(ate.max()),
+                    "rre_med": float(np.mean([r["rre_med"] for r in ok])) if ok else float("nan")})
+    return out
+
+
+def _print_means(rows: list[dict]) -> None:
+    means = seed_means(rows)
+    if all(m["of"] == 1 for m in means):
+        return
+    print(f"\nmean over seeds\n{'scene':24} {'method':40} {'seeds':>5} {'ATE_rel':>8} {'range':>17} {'RRE med':>8}")
+    for m in means:
+        print(f"{m['scene']:24} {m['method']:40} {m['seeds']:>2}/{m['of']:<2} {100 * m['ate_rel']:7.3f}% "
+              f"{100 * m['ate_min']:7.3f}-{100 * m['ate_max']:.3f}% {m['rre_med']:8.3f}")
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--scenes", nargs="+", default=DEFAULT, choices=sorted(SCENES))
     parser.add_argument("--methods", nargs="+", default=list(METHODS), choices=METHODS)
+    parser.add_argument("--seeds", nargs="+", type=int, default=[0], help="noise seeds of every scene (default: 0)")
     parser.add_argument("--width", type=int, default=256, help="image width (px; height 3/4 of it)")
     parser.add_argument("--timeout", type=float, default=3600.0, help="seconds per run before it is abandoned")
     parser.add_argument("--list", action="store_true", help="list the scenes and exit")
     parser.add_argument("--variants", nargs="+", metavar="JSON",
                         help="fine stages to compare from one coarse result (AlignConfig fields as JSON objects)")
-    parser.add_argument("--one", nargs=2, metavar=("SCENE", "METHOD"), help=argparse.SUPPRESS)
+    parser.add_argument("--one", nargs=3, metavar=("SCENE", "METHOD", "SEED"), help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.list:
         for k, v in SCENES.items():
             print(k, v)
         return
     if args.one:
-        print(json.dumps(one(*args.one, args.width)))
+        print(json.dumps(one(args.one[0], args.one[1], args.width, int(args.one[2]))))
         return
+    rows = []
     if args.variants:
         overrides = [json.loads(v) for v in args.variants]
         for name in args.scenes:
-            _print_variants(variants(name, args.width, overrides))
+            for seed in args.seeds:
+                rows += variants(name, args.width, overrides, seed)
+                _print_variants(rows[-len(overrides) - 1:])
+        _print_means(rows)
         return
-    rows = []
     env = dict(os.environ, OMP_NUM_THREADS="1")
     for name in args.scenes:
-        for method in args.methods:
-            cmd = [sys.executable, __file__, "--one", name, method, "--width", str(args.width)]
-            try:
-                done = subprocess.run(cmd, capture_output=True, text=True, timeout=args.timeout, env=env)
-                last = done.stdout.strip().splitlines()[-1] if done.stdout.strip() else ""
-                rows.append(json.loads(last) if done.returncode == 0 else
-                            {"scene": name, "method": method, "error": done.stderr.strip().splitlines()[-1:]})
-            except subprocess.TimeoutExpired:
-                rows.append({"scene": name, "method": method, "error": f"timeout after {args.timeout:.0f} s"})
-            _print(rows[-1:] if len(rows) > 1 else rows)
+        for seed in args.seeds:
+            for method in args.methods:
+                cmd = [sys.executable, __file__, "--one", name, method, str(seed), "--width", str(args.width)]
+                try:
+                    done = subprocess.run(cmd, capture_output=True, text=True, timeout=args.timeout, env=env)
+                    last = done.stdout.strip().splitlines()[-1] if done.stdout.strip() else ""
+                    rows.append(json.loads(last) if done.returncode == 0 else
+                                {"scene": name, "seed": seed, "method": method,
+                                 "error": done.stderr.strip().splitlines()[-1:]})
+                except subprocess.TimeoutExpired:
+                    rows.append({"scene": name, "seed": seed, "method": method,
+                                 "error": f"timeout after {args.timeout:.0f} s"})
+                _print(rows[-1:] if len(rows) > 1 else rows)
     print()
     _print(rows)
+    _print_means(rows)
 
 
 if __name__ == "__main__":
