@@ -196,3 +196,20 @@ def lift(cam2world: np.ndarray, K: np.ndarray, depth: np.ndarray) -> np.ndarray:
     cam = transform(pixels, np.linalg.inv(K)) * np.asarray(depth, np.float64).reshape(-1, 1)
     c2w = np.asarray(cam2world, np.float64)
     return transform(cam, c2w[:3, :3], c2w[:3, 3]).reshape(H, W, 3)
+
+
+def sampson_errors(rot_a: np.ndarray, center_a: np.ndarray, K_a: np.ndarray, rot_b: np.ndarray,
+                   center_b: np.ndarray, K_b: np.ndarray, uv_a: np.ndarray, uv_b: np.ndarray) -> np.ndarray:
+    """(M,) Sampson (first-order geometric) distance, in pixels, of ``M`` matches ``uv_a <-> uv_b`` (M, 2) to the
+    epipolar geometry of their cameras: camera-to-world rotations ``rot_*`` (M, 3, 3), centres ``center_*`` (M, 3)
+    and intrinsics ``K_*`` (M, 3, 3), one row per match. Zero for a match consistent with the two cameras,
+    whatever its depth; about ``|d| / sqrt(2)`` for a pixel moved by ``d`` across the epipolar line."""
+    rel = np.einsum("mji,mjk->mik", rot_b, rot_a)  # a's camera frame to b's
+    t = np.einsum("mji,mj->mi", rot_b, center_a - center_b)
+    F = np.linalg.inv(K_b).transpose(0, 2, 1) @ skew(t) @ rel @ np.linalg.inv(K_a)
+    xa = np.c_[uv_a, np.ones(len(uv_a))]
+    xb = np.c_[uv_b, np.ones(len(uv_b))]
+    Fxa = np.einsum("mij,mj->mi", F, xa)
+    Ftxb = np.einsum("mji,mj->mi", F, xb)
+    denom = Fxa[:, 0] ** 2 + Fxa[:, 1] ** 2 + Ftxb[:, 0] ** 2 + Ftxb[:, 1] ** 2
+    return np.abs((xb * Fxa).sum(1)) / np.sqrt(np.maximum(denom, 1e-300))

@@ -142,14 +142,20 @@ class AlignConfig:
     """How matches become tracks (:func:`~mast3r_sfm_dpp.sfm.align.tracks.build_tracks`): 'components', the
     connected components of the match graph (union-find, as COLMAP); 'stars', one hop from a keypoint (every match
     to its endpoint with more matches), so that no track chains the pixel roundings of several matches; 'auto'
-    (default): stars where most keypoints lie in components that hold pixels of one image more than
-    :attr:`ba_track_merge_px` apart (dense retrieval graphs percolate into giant components), else components.
-    Measured (ATE_rel, fine stage rerun on one coarse result, components -> stars): 128-camera streets at 96x72
-    (retrieval-20-10; 75 and 80 % of the keypoints in such components) 0.798 -> 0.646 % and (5 cm apart) 1.402 ->
-    1.025 %, 1,000 cameras 1.57 -> 0.404 % (527 s CPU, 4.9 GB); 48-camera open rings at 256x192 (window graphs;
-    17-24 %) 'mild' 0.458 -> 0.486 %, 'hard' 1.636 -> 1.890 %, 25 % outliers 0.658 -> 0.693 %: dropping the spread
-    pixels there also drops outlier matches. Those rings are seed 0: on seeds 1-3 of the 'mild' ring, and on the
-    16-, 128- and 1,000-camera rings, stars won; on 'hard' components won on three of four seeds (README)."""
+    (default): stars where the matches are precise (their median Sampson distance under the coarse cameras at most
+    :attr:`ba_stars_noise_px`, :func:`~mast3r_sfm_dpp.sfm.align.refine.track_rule`), and where most keypoints lie
+    in components that hold pixels of one image more than :attr:`ba_track_merge_px` apart (dense retrieval graphs
+    percolate into giant components); else components, whose dropped inconsistent pixels filter noisy matches.
+    Measured (ATE_rel, fine stage rerun on one coarse result, mean of seeds 0-3, components -> stars): 48-camera
+    open rings at 256x192 (window graphs) 'mild' 0.629 -> 0.542 %, 25 % outliers 0.876 -> 0.830 %, 'hard' 1.796 ->
+    2.085 %; seed 0: the 16-, 128- and 1,000-camera rings 0.758 -> 0.704, 0.961 -> 0.799, 7.06 -> 6.63 %, the
+    48-camera ring at 512x384 0.285 -> 0.214 % and at 96x72 3.31 -> 3.24 %, 128-camera streets at 96x72 0.798 ->
+    0.646 % and (5 cm apart) 1.402 -> 1.025 %, 1,000 cameras 1.57 -> 0.404 %."""
+    ba_stars_noise_px: float = 0.5
+    """With ``ba_tracks='auto'``, stars where the kept matches' median Sampson distance (px) under the coarse
+    cameras is at most this. Measured (seed 0): 0.36-0.37 px on the 'mild' and 25 % outlier scenes (match noise
+    0.7 px; rings at 96x72, 256x192 and 512x384, streets at 96x72), 0.75 px on the 'hard' rings (1.5 px), 0.18 px on
+    the clean one."""
     ba_max_error_px: float = 4.0
     """Observations whose reprojection error exceeds this (px) after a round are dropped (COLMAP: 4 px)."""
     ba_min_angle_deg: float = 1.5
@@ -247,6 +253,7 @@ class AlignConfig:
         check_int("ba_depth_cells", "independent depth measurements per image", self.ba_depth_cells, 0, 10**9)
         check_finite("ba_max_error_px", "a positive reprojection error bound", self.ba_max_error_px, 1e-6, 1e6)
         check_finite("ba_track_merge_px", "a pixel distance", self.ba_track_merge_px, 0.0, 1e6)
+        check_finite("ba_stars_noise_px", "a pixel distance", self.ba_stars_noise_px, 0.0, 1e6)
         check_finite("ba_min_angle_deg", "a triangulation angle", self.ba_min_angle_deg, 0.0, 90.0)
         if self.ba_depth_scale not in ("pass", "image"):
             raise UserError(f"ba_depth_scale must be 'pass' or 'image', got {self.ba_depth_scale!r}")

@@ -1,7 +1,8 @@
 """The fine stage: tracks from the kept matches, then rounds of bundle adjustment from the coarse stage's cameras.
 
 1. Matches whose coarse 3D residual is an outlier are left out (:attr:`AlignConfig.fine_outlier_factor`).
-2. Multi-view tracks (:func:`~mast3r_sfm_dpp.sfm.align.tracks.build_tracks`, :attr:`AlignConfig.ba_tracks`);
+2. Multi-view tracks (:func:`~mast3r_sfm_dpp.sfm.align.tracks.build_tracks`, :attr:`AlignConfig.ba_tracks`: by
+   default stars where the matches are precise under the coarse cameras, :func:`track_rule`);
    each point starts at the mean of its observations' lifts through the coarse cameras and depths (so
    low-parallax tracks start where the point maps put them, not at an ill-conditioned triangulation).
 3. :attr:`AlignConfig.ba_rounds` rounds of :func:`~mast3r_sfm_dpp.sfm.align.bundle.adjust`; between rounds the
@@ -18,15 +19,17 @@ from dataclasses import dataclass, replace
 import numpy as np
 import torch
 
+from mast3r_sfm_dpp.core.geometry import sampson_errors
 from mast3r_sfm_dpp.core.types import GREY, SparsePoints
 from mast3r_sfm_dpp.sfm.align import losses
 from mast3r_sfm_dpp.sfm.align.bundle import BundleOptions, BundleState, adjust, group_scales
 from mast3r_sfm_dpp.sfm.align.config import AlignConfig
 from mast3r_sfm_dpp.sfm.align.known_poses import given_poses, known_images, pose_prior, to_user_frame
+from mast3r_sfm_dpp.sfm.align.matches import MatchSet
 from mast3r_sfm_dpp.sfm.align.model import Cameras, lift, pixel_depth
 from mast3r_sfm_dpp.sfm.align.problem import Problem
 from mast3r_sfm_dpp.sfm.align.schur import sum_by
-from mast3r_sfm_dpp.sfm.align.tracks import Tracks, build_tracks, triangulation_angle
+from mast3r_sfm_dpp.sfm.align.tracks import TrackRule, Tracks, build_tracks, triangulation_angle
 
 log = logging.getLogger(__name__)
 
@@ -84,9 +87,40 @@ class _Sides:
     """Index of that point map: ``2 pair`` (side a) or ``2 pair + 1``."""
 
 
-def _observation_data(cams: Cameras, prob: Problem, inliers: torch.Tensor, cfg: AlignConfig
+EPIPOLAR_SAMPLE = 100_000
+"""Matches whose epipolar distances give :func:`match_noise_px` (an even stride over all of them)."""
+
+
+def epipolar_errors(cams: Cameras, matches: MatchSet) -> np.ndarray:
+    """(M,) Sampson distance (px) of every match to the epipolar geometry of its two cameras."""
+    rot, center = cams.rotation.double().cpu().numpy(), cams.center.double().cpu().numpy()
+    focal, pp = cams.focal.double().cpu().numpy(), cams.pp.double().cpu().numpy()
+    K = np.zeros((len(focal), 3, 3))
+    K[:, 0, 0] = K[:, 1, 1] = focal
+    K[:, :2, 2], K[:, 2, 2] = pp, 1.0
+    a, b = matches.img_a.cpu().numpy(), matches.img_b.cpu().numpy()
+    return sampson_errors(rot[a], center[a], K[a], rot[b], center[b], K[b], matches.uv_a.double().cpu().numpy(),
+                          matches.uv_b.double().cpu().numpy())
+
+
+def match_noise_px(cams: Cameras, matches: MatchSet) -> float:
+    """The median Sampson distance (px) of ``matches`` under ``cams``: the matches' pixel noise across the epipolar
+    lines, plus what the cameras' own error adds (at most :data:`EPIPOLAR_SAMPLE` matches, evenly strided)."""
+    if len(matches) == 0:
+        return 0.0
+    stride = -(-len(matches) // EPIPOLAR_SAMPLE)
+    return float(np.median(epipolar_errors(cams, matches.select(torch.arange(0, len(matches), stride)))))
+
+
+def track_rule(cfg: AlignConfig, noise_px: float) -> TrackRule:
+    """The rule :func:`~mast3r_sfm_dpp.sfm.align.tracks.build_tracks` gets: :attr:`AlignConfig.ba_tracks`, with
+    'auto' made 'stars' where the matches are precise (``noise_px`` <= :attr:`AlignConfig.ba_stars_noise_px`)."""
+    return "stars" if cfg.ba_tracks == "auto" and noise_px <= cfg.ba_stars_noise_px else cfg.ba_tracks
+
+
+def _observation_data(cams: Cameras, prob: Problem, inliers: torch.Tensor, cfg: AlignConfig, rule: TrackRule
                       ) -> tuple[Tracks, _Sides]:
-    """Tracks of the inlier matches and the per-side data."""
+    """Tracks of the inlier matches (by ``rule``) and the per-side data."""
     m = prob.matches.select(inliers)
     img = torch.cat([m.img_a, m.img_b])
     anchor, offset, uv = torch.cat([m.anchor_a, m.anchor_b]), torch.cat([m.offset_a, m.offset_b]), \
@@ -94,7 +128,7 @@ def _observation_data(cams: Cameras, prob: Problem, inliers: torch.Tensor, cfg: 
     depth = pixel_depth(cams, img, anchor, offset).double().cpu().numpy()
     world = lift(cams, img, anchor, offset, uv).double().cpu().numpy()
     tracks = build_tracks(m.img_a.cpu().numpy(), m.uv_a.cpu().numpy(), m.img_b.cpu().numpy(), m.uv_b.cpu().numpy(),
-                          m.conf.double().cpu().numpy(), prob.sizes, cfg.ba_track_merge_px, cfg.ba_tracks)
+                          m.conf.double().cpu().numpy(), prob.sizes, cfg.ba_track_merge_px, rule)
     pair = m.pair.cpu().numpy().astype(np.int64)
     own = torch.cat([m.own_a, m.own_b]).double().cpu().numpy()
     sides = _Sides(log_depth=np.log(np.clip(depth, 1e-9, None)), world=world,
@@ -113,9 +147,11 @@ def refine(prob: Problem, cfg: AlignConfig) -> tuple[Refined, dict]:
         cams = prob.model()
         r = losses.coarse_residuals(cams, prob.matches, cfg.pixel_sigma, cfg.depth_sigma)
     inliers = r <= cfg.fine_outlier_factor * cfg.coarse_scale
-    tracks, sides = _observation_data(cams, prob, inliers, cfg)
-    stats = {"fine_inliers": int(inliers.sum()), "fine_matches": len(inliers), "tracks": tracks.num_tracks,
-             "observations": len(tracks)}
+    noise = match_noise_px(cams, prob.matches.select(inliers))
+    rule = track_rule(cfg, noise)
+    tracks, sides = _observation_data(cams, prob, inliers, cfg, rule)
+    stats = {"fine_inliers": int(inliers.sum()), "fine_matches": len(inliers), "match_noise_px": noise,
+             "ba_tracks": rule, "tracks": tracks.num_tracks, "observations": len(tracks)}
     c2w = cams.rotation.double().cpu().numpy()
     centers = cams.center.double().cpu().numpy()
     rot = c2w.transpose(0, 2, 1)

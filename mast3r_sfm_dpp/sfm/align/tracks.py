@@ -8,7 +8,9 @@ in several pairs is one node. Two rules make tracks of them (:func:`build_tracks
 * *stars*: one hop from a keypoint: each match joins the star of its endpoint with more matches. On a dense
   retrieval graph the components percolate into giant ones (on a 128-camera street 5 cm apart: 96,767 keypoints
   in one, 80 % of all keypoints in components that hold distant pixels of one image), because every hop adds the
-  rounding of one more integer-pixel match; a star chains none. The default picks stars exactly there.
+  rounding of one more integer-pixel match; a star chains none. ``rule='auto'`` picks stars exactly there; the
+  fine stage's default also takes stars wherever the matches are precise
+  (:func:`~mast3r_sfm_dpp.sfm.align.refine.track_rule`).
 
 A track that holds several pixels of one image keeps one observation there: adjacent pixels (the rounding of one
 sub-pixel position through different chains of matches) are merged into their mean; pixels farther apart are

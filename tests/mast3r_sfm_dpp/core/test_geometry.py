@@ -20,6 +20,7 @@ from mast3r_sfm_dpp.core.geometry import (
     rotation_about_axis,
     rotation_angle_deg,
     rotmat_to_qvec,
+    sampson_errors,
     skew,
     transform,
     transform_points,
@@ -123,3 +124,24 @@ def test_pixel_grid_samples_stride_centres():
     g = pixel_grid(8, 12, stride=4)
     assert g.shape == (2, 3, 2)
     assert g[0, 0].tolist() == [2, 2] and g[1, 2].tolist() == [10, 6]
+
+
+def test_sampson_error_is_zero_on_true_matches_and_the_analytic_distance_on_a_stereo_rig():
+    rng = np.random.default_rng(3)
+    K = intrinsics_matrix(300.0, 160.0, 120.0)
+    a, b = _pose(1), _pose(2)
+    world = a[:3, 3] + (a[:3, :3] @ np.c_[rng.uniform(-1, 1, (50, 2)), np.ones(50)].T).T * rng.uniform(2, 9, (50, 1))
+    uv = [np.stack(project(cam, K, world)[1:], 1) for cam in (a, b)]
+    rows = lambda T: (np.repeat(T[None, :3, :3], 50, 0), np.repeat(T[None, :3, 3], 50, 0),  # noqa: E731
+                      np.repeat(K[None], 50, 0))
+    assert np.abs(sampson_errors(*rows(a), *rows(b), uv[0], uv[1])).max() < 1e-6
+    # a rectified stereo pair: epipolar lines are the rows, so a vertical shift d of one pixel reads d / sqrt(2)
+    # (the first-order correction splits it between both images), a horizontal one (a depth change) 0
+    right = np.eye(4)
+    right[0, 3] = 0.3
+    shift = rng.uniform(-3, 3, 50)
+    left_uv = rng.uniform(0, 300, (50, 2))
+    vertical = sampson_errors(*rows(np.eye(4)), *rows(right), left_uv, left_uv + np.c_[np.zeros(50), shift])
+    np.testing.assert_allclose(vertical, np.abs(shift) / np.sqrt(2), atol=1e-9)
+    horizontal = sampson_errors(*rows(np.eye(4)), *rows(right), left_uv, left_uv + np.c_[shift, np.zeros(50)])
+    assert np.abs(horizontal).max() < 1e-9

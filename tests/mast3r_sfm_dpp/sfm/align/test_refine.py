@@ -1,0 +1,55 @@
+"""The fine stage's match-noise gauge and the track rule it picks, against a synthetic scene's true cameras."""
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+
+from mast3r_sfm_dpp.sfm.align.config import AlignConfig
+from mast3r_sfm_dpp.sfm.align.model import Cameras
+from mast3r_sfm_dpp.sfm.align.problem import prepare
+from mast3r_sfm_dpp.sfm.align.refine import epipolar_errors, match_noise_px, track_rule
+from mast3r_sfm_dpp.testing import SyntheticConfig, make_scene
+
+OUTLIERS = 0.3
+
+
+@pytest.fixture(scope="module")
+def truth():
+    """A small clean scene with 30 % random matches, and its true cameras in the problem's image order."""
+    scene = make_scene(SyntheticConfig(n_images=6, span_deg=90.0, graph="swin-2-noncyclic", width=96, height=72,
+                                       outlier_frac=OUTLIERS))
+    prob = prepare(scene.artefacts, scene.images, AlignConfig())
+    idx = scene.index(prob.names)
+    c2w, K = torch.from_numpy(scene.cam2world[idx]), torch.from_numpy(scene.K[idx])
+    cams = Cameras(rotation=c2w[:, :3, :3], center=c2w[:, :3, 3], focal=K[:, 0, 0], pp=K[:, :2, 2],
+                   focal_ratio=torch.ones(len(idx)), anchor_depth=torch.zeros(0))
+    return prob, cams
+
+
+def test_true_matches_lie_within_their_rounding_of_the_epipolar_lines_and_random_ones_off_them(truth):
+    prob, cams = truth
+    err = epipolar_errors(cams, prob.matches)
+    # a clean match is its true pixel on one side and the rounded projection on the other: at most sqrt(2) / 2 px
+    # from its place, so within 0.71 px of the epipolar line; a random pixel pair rarely lands that close
+    near = err <= np.sqrt(2) / 2 + 1e-6
+    assert near.mean() == pytest.approx(1 - OUTLIERS, abs=0.05)
+    assert np.median(err[~near]) > 5.0
+
+
+def test_the_noise_gauge_is_the_median_and_samples_evenly(truth, monkeypatch):
+    prob, cams = truth
+    err = epipolar_errors(cams, prob.matches)
+    assert match_noise_px(cams, prob.matches) == pytest.approx(float(np.median(err)))
+    from mast3r_sfm_dpp.sfm.align import refine
+    monkeypatch.setattr(refine, "EPIPOLAR_SAMPLE", len(prob.matches) // 7)
+    assert match_noise_px(cams, prob.matches) == pytest.approx(float(np.median(err[::8])))  # every 8th match
+
+
+def test_auto_takes_stars_for_precise_matches_and_leaves_noisy_ones_to_the_spread_test():
+    cfg = AlignConfig()
+    assert track_rule(cfg, cfg.ba_stars_noise_px) == "stars"
+    assert track_rule(cfg, 1.01 * cfg.ba_stars_noise_px) == "auto"
+    assert track_rule(replace(cfg, ba_tracks="components"), 0.0) == "components"
