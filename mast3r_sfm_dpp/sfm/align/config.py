@@ -143,8 +143,8 @@ class AlignConfig:
     connected components of the match graph (union-find, as COLMAP); 'stars', one hop from a keypoint (every match
     to its endpoint with more matches), so that no track chains the pixel roundings of several matches; 'auto'
     (default): stars where the matches are precise (their median Sampson distance under the coarse cameras at most
-    :attr:`ba_stars_noise_px`, :func:`~mast3r_sfm_dpp.sfm.align.refine.track_rule`), and where most keypoints lie
-    in components that hold pixels of one image more than :attr:`ba_track_merge_px` apart (dense retrieval graphs
+    :attr:`ba_stars_noise_px`, :func:`~mast3r_sfm_dpp.sfm.align.refine.track_rule`), and also where most keypoints
+    lie in components that hold pixels of one image more than :attr:`ba_track_merge_px` apart (dense retrieval graphs
     percolate into giant components); else components, whose dropped inconsistent pixels filter noisy matches.
     Measured (ATE_rel, fine stage rerun on one coarse result, mean of seeds 0-3, components -> stars): 48-camera
     open rings at 256x192 (window graphs) 'mild' 0.629 -> 0.542 %, 25 % outliers 0.876 -> 0.830 %, 'hard' 1.796 ->

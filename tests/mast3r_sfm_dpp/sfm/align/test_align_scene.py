@@ -71,7 +71,8 @@ def test_doppelganger_edges_are_dropped_and_do_damage_when_kept():
 def test_outputs_are_consistent_with_the_cameras(level):
     """Sparse points: the coarse stage lifts one point per matched pixel (it reprojects exactly there); the bundle
     adjustment's are its free track points (they reproject within its observation filter, about the match noise
-    of 0.7 px in the median)."""
+    of 0.7 px in the median), star tracks on these precise matches (a pixel can be the centre of one star and a
+    leaf of others, each track sees an image once)."""
     scene = make_scene(SyntheticConfig(**SMALL, preset="mild"))
     cfg = replace(FAST, level=level)
     comp = align_component(scene.artefacts, scene.images, cfg)
@@ -85,8 +86,12 @@ def test_outputs_are_consistent_with_the_cameras(level):
     # sparse points: seen where they were observed, coloured from the images
     sp = comp.sparse
     assert len(sp.xyz) == len(sp.observations) == len(sp.rgb) > 100
-    seen = {(o[0][0], o[0][1], o[0][2]) for o in sp.observations}
-    assert len(seen) == len(sp.observations)  # one point per matched image pixel
+    if level == "coarse":
+        seen = {(o[0][0], o[0][1], o[0][2]) for o in sp.observations}
+        assert len(seen) == len(sp.observations)  # one point per matched image pixel
+    else:
+        assert comp.stats["ba_tracks"] == "stars" and comp.stats["match_noise_px"] < cfg.ba_stars_noise_px
+        assert all(len({o[0] for o in obs}) == len(obs) for obs in sp.observations)
     errs = []
     for xyz, obs in zip(sp.xyz[:300], sp.observations[:300]):
         i, x, y = obs[0]
