@@ -118,10 +118,9 @@ def track_rule(cfg: AlignConfig, noise_px: float) -> TrackRule:
     return "stars" if cfg.ba_tracks == "auto" and noise_px <= cfg.ba_stars_noise_px else cfg.ba_tracks
 
 
-def _observation_data(cams: Cameras, prob: Problem, inliers: torch.Tensor, cfg: AlignConfig, rule: TrackRule
+def _observation_data(cams: Cameras, prob: Problem, m: MatchSet, cfg: AlignConfig, rule: TrackRule
                       ) -> tuple[Tracks, _Sides]:
-    """Tracks of the inlier matches (by ``rule``) and the per-side data."""
-    m = prob.matches.select(inliers)
+    """Tracks of the kept matches ``m`` (by ``rule``) and the per-side data."""
     img = torch.cat([m.img_a, m.img_b])
     anchor, offset, uv = torch.cat([m.anchor_a, m.anchor_b]), torch.cat([m.offset_a, m.offset_b]), \
         torch.cat([m.uv_a, m.uv_b])
@@ -147,9 +146,10 @@ def refine(prob: Problem, cfg: AlignConfig) -> tuple[Refined, dict]:
         cams = prob.model()
         r = losses.coarse_residuals(cams, prob.matches, cfg.pixel_sigma, cfg.depth_sigma)
     inliers = r <= cfg.fine_outlier_factor * cfg.coarse_scale
-    noise = match_noise_px(cams, prob.matches.select(inliers))
+    kept = prob.matches.select(inliers)
+    noise = match_noise_px(cams, kept)
     rule = track_rule(cfg, noise)
-    tracks, sides = _observation_data(cams, prob, inliers, cfg, rule)
+    tracks, sides = _observation_data(cams, prob, kept, cfg, rule)
     stats = {"fine_inliers": int(inliers.sum()), "fine_matches": len(inliers), "match_noise_px": noise,
              "ba_tracks": rule, "tracks": tracks.num_tracks, "observations": len(tracks)}
     c2w = cams.rotation.double().cpu().numpy()

@@ -132,8 +132,10 @@ def test_sampson_error_is_zero_on_true_matches_and_the_analytic_distance_on_a_st
     a, b = _pose(1), _pose(2)
     world = a[:3, 3] + (a[:3, :3] @ np.c_[rng.uniform(-1, 1, (50, 2)), np.ones(50)].T).T * rng.uniform(2, 9, (50, 1))
     uv = [np.stack(project(cam, K, world)[1:], 1) for cam in (a, b)]
-    rows = lambda T: (np.repeat(T[None, :3, :3], 50, 0), np.repeat(T[None, :3, 3], 50, 0),  # noqa: E731
-                      np.repeat(K[None], 50, 0))
+
+    def rows(T):  # one pose and K per match
+        return np.repeat(T[None, :3, :3], 50, 0), np.repeat(T[None, :3, 3], 50, 0), np.repeat(K[None], 50, 0)
+
     assert np.abs(sampson_errors(*rows(a), *rows(b), uv[0], uv[1])).max() < 1e-6
     # a rectified stereo pair: epipolar lines are the rows, so a vertical shift d of one pixel reads d / sqrt(2)
     # (the first-order correction splits it between both images), a horizontal one (a depth change) 0
