@@ -1,4 +1,5 @@
-"""The fine stage's match-noise gauge and the track rule it picks, against a synthetic scene's true cameras."""
+"""The fine stage's match-noise gauge and the track rule it picks: against a synthetic scene's true cameras and the
+analytic noise of its matches."""
 from __future__ import annotations
 
 from dataclasses import replace
@@ -7,11 +8,12 @@ import numpy as np
 import pytest
 import torch
 
+from mast3r_sfm_dpp.sfm.align.component import align_component
 from mast3r_sfm_dpp.sfm.align.config import AlignConfig
 from mast3r_sfm_dpp.sfm.align.model import Cameras
 from mast3r_sfm_dpp.sfm.align.problem import prepare
 from mast3r_sfm_dpp.sfm.align.refine import epipolar_errors, match_noise_px, track_rule
-from mast3r_sfm_dpp.testing import SyntheticConfig, make_scene
+from mast3r_sfm_dpp.testing import PRESETS, SyntheticConfig, make_scene
 
 OUTLIERS = 0.3
 
@@ -53,3 +55,14 @@ def test_auto_takes_stars_for_precise_matches_and_leaves_noisy_ones_to_the_sprea
     assert track_rule(cfg, cfg.ba_stars_noise_px) == "stars"
     assert track_rule(cfg, 1.01 * cfg.ba_stars_noise_px) == "auto"
     assert track_rule(replace(cfg, ba_tracks="components"), 0.0) == "components"
+
+
+@pytest.mark.parametrize("preset", ["mild", "hard"])
+def test_the_fine_stage_reads_the_match_noise_and_keeps_components_for_noisy_matches(preset):
+    # a match is one exact pixel and one projection moved by N(0, s) per axis and rounded (variance 1/12): its
+    # Sampson distance is about its offset across the epipolar line over sqrt(2), whose median is 0.674 of that std
+    scene = make_scene(SyntheticConfig(width=128, height=96, n_images=6, preset=preset))
+    comp = align_component(scene.artefacts, scene.images, AlignConfig(num_threads=1, niter2=100), progress=False)
+    expected = 0.674 / np.sqrt(2) * np.sqrt(PRESETS[preset].match_px ** 2 + 1 / 12)
+    assert comp.stats["match_noise_px"] == pytest.approx(expected, rel=0.1)
+    assert comp.stats["ba_tracks"] == ("stars" if preset == "mild" else "auto")  # 'auto': the spread test decides
