@@ -19,7 +19,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 import torch
 
-from mast3r_sfm_dpp.core.geometry import sampson_errors
+from mast3r_sfm_dpp.core.geometry import intrinsics_matrix, sampson_errors
 from mast3r_sfm_dpp.core.types import GREY, SparsePoints
 from mast3r_sfm_dpp.sfm.align import losses
 from mast3r_sfm_dpp.sfm.align.bundle import BundleOptions, BundleState, adjust, group_scales
@@ -95,9 +95,7 @@ def epipolar_errors(cams: Cameras, matches: MatchSet) -> np.ndarray:
     """(M,) Sampson distance (px) of every match to the epipolar geometry of its two cameras."""
     rot, center = cams.rotation.double().cpu().numpy(), cams.center.double().cpu().numpy()
     focal, pp = cams.focal.double().cpu().numpy(), cams.pp.double().cpu().numpy()
-    K = np.zeros((len(focal), 3, 3))
-    K[:, 0, 0] = K[:, 1, 1] = focal
-    K[:, :2, 2], K[:, 2, 2] = pp, 1.0
+    K = np.stack([intrinsics_matrix(f, cx, cy) for f, (cx, cy) in zip(focal, pp)])
     a, b = matches.img_a.cpu().numpy(), matches.img_b.cpu().numpy()
     return sampson_errors(rot[a], center[a], K[a], rot[b], center[b], K[b], matches.uv_a.double().cpu().numpy(),
                           matches.uv_b.double().cpu().numpy())
