@@ -220,6 +220,16 @@ class AlignConfig:
     refine ATE_rel 0.032 -> 0.027)."""
     fine_outlier_factor: float = 3.0
     """Matches whose coarse residual exceeds this many ``coarse_scale`` are left out of the fine stage."""
+    fine_epipolar_factor: float = 5.0
+    """> 0: the bundle adjustment also leaves out the matches whose Sampson distance to the coarse cameras'
+    epipolar geometry exceeds this many times the matches' median one (the noise gauge of
+    :func:`~mast3r_sfm_dpp.sfm.align.refine.match_noise_px`: about 1.8 px for 0.7 px match noise, 3.7 px for 1.5 px);
+    0: off. The bundle adjustment's own filter (:attr:`ba_max_error_px`) acts only after a round and cannot see the
+    wrong matches that reproject within 4 px; the Cauchy kernel still gives those the pull of a good match.
+    Measured (ATE_rel, 48-camera open rings at 256x192, fine stage rerun on one coarse result, mean of seeds 0-3,
+    off -> 5 -> 8): 25 % outlier matches 0.830 -> 0.791 -> 0.812 %, 'mild' 0.542 -> 0.541 -> 0.539 %, 'hard'
+    1.796 -> 1.786 -> 1.791 %. It drops about 150 of 156k observations on the outlier ring. Tightening the bundle
+    adjustment's own bound instead (3 or 2.5 px, or 3x the median reprojection error) is no better or worse."""
     opt_pp: bool = True
     """Optimise the principal points in the fine stage."""
     shared_intrinsics: bool = False
@@ -282,6 +292,8 @@ class AlignConfig:
         check_finite("coarse_anneal", "initial/final coarse kernel scale", self.coarse_anneal, 1.0, 1e6)
         check_finite("fine_depth_weight", "a non-negative alignment weight", self.fine_depth_weight, 0.0, 1e6)
         check_finite("fine_outlier_factor", "a positive alignment parameter", self.fine_outlier_factor, 1e-12, 1e6)
+        check_finite("fine_epipolar_factor", "a non-negative multiple of the match noise", self.fine_epipolar_factor,
+                     0.0, 1e6)
         if self.fine_step_px is not None:
             check_finite("fine_step_px", "initial fine step in pixels", self.fine_step_px, 1e-12, 1e6)
         check_int("weiszfeld_iters", "focal initialisation iterations", self.weiszfeld_iters, 0, 10**6)

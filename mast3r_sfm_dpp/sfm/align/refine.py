@@ -1,6 +1,8 @@
 """The fine stage: tracks from the kept matches, then rounds of bundle adjustment from the coarse stage's cameras.
 
-1. Matches whose coarse 3D residual is an outlier are left out (:attr:`AlignConfig.fine_outlier_factor`).
+1. Matches whose coarse 3D residual is an outlier are left out (:attr:`AlignConfig.fine_outlier_factor`), and so
+   are those far off the coarse cameras' epipolar lines for their noise (:attr:`AlignConfig.fine_epipolar_factor`
+   times :func:`match_noise_px`).
 2. Multi-view tracks (:func:`~mast3r_sfm_dpp.sfm.align.tracks.build_tracks`, :attr:`AlignConfig.ba_tracks`: by
    default stars where the matches are precise under the coarse cameras, :func:`track_rule`);
    each point starts at the mean of its observations' lifts through the coarse cameras and depths (so
@@ -92,13 +94,18 @@ EPIPOLAR_SAMPLE = 100_000
 
 
 def epipolar_errors(cams: Cameras, matches: MatchSet) -> np.ndarray:
-    """(M,) Sampson distance (px) of every match to the epipolar geometry of its two cameras."""
+    """(M,) Sampson distance (px) of every match to the epipolar geometry of its two cameras (in blocks of
+    :data:`EPIPOLAR_SAMPLE` matches, so that the per-match matrices stay small)."""
     rot, center = cams.rotation.double().cpu().numpy(), cams.center.double().cpu().numpy()
     focal, pp = cams.focal.double().cpu().numpy(), cams.pp.double().cpu().numpy()
     K = np.stack([intrinsics_matrix(f, cx, cy) for f, (cx, cy) in zip(focal, pp)])
     a, b = matches.img_a.cpu().numpy(), matches.img_b.cpu().numpy()
-    return sampson_errors(rot[a], center[a], K[a], rot[b], center[b], K[b], matches.uv_a.double().cpu().numpy(),
-                          matches.uv_b.double().cpu().numpy())
+    uv_a, uv_b = matches.uv_a.double().cpu().numpy(), matches.uv_b.double().cpu().numpy()
+    out = np.zeros(len(a))
+    for s in range(0, len(a), EPIPOLAR_SAMPLE):
+        i, j, k = a[s:s + EPIPOLAR_SAMPLE], b[s:s + EPIPOLAR_SAMPLE], slice(s, s + EPIPOLAR_SAMPLE)
+        out[k] = sampson_errors(rot[i], center[i], K[i], rot[j], center[j], K[j], uv_a[k], uv_b[k])
+    return out
 
 
 def match_noise_px(cams: Cameras, matches: MatchSet) -> float:
@@ -108,6 +115,12 @@ def match_noise_px(cams: Cameras, matches: MatchSet) -> float:
         return 0.0
     stride = -(-len(matches) // EPIPOLAR_SAMPLE)
     return float(np.median(epipolar_errors(cams, matches.select(torch.arange(0, len(matches), stride)))))
+
+
+def near_epipolar(cams: Cameras, matches: MatchSet, noise_px: float, factor: float) -> np.ndarray:
+    """(M,) whether each match lies within ``factor`` times ``noise_px`` (the gauge, :func:`match_noise_px`) of its
+    cameras' epipolar geometry (Sampson distance)."""
+    return epipolar_errors(cams, matches) <= factor * noise_px
 
 
 def track_rule(cfg: AlignConfig, noise_px: float) -> TrackRule:
@@ -146,10 +159,14 @@ def refine(prob: Problem, cfg: AlignConfig) -> tuple[Refined, dict]:
     inliers = r <= cfg.fine_outlier_factor * cfg.coarse_scale
     kept = prob.matches.select(inliers)
     noise = match_noise_px(cams, kept)
+    stats = {"fine_inliers": int(inliers.sum()), "fine_matches": len(inliers), "match_noise_px": noise}
+    if cfg.fine_epipolar_factor > 0:
+        near = near_epipolar(cams, kept, noise, cfg.fine_epipolar_factor)
+        kept = kept.select(torch.from_numpy(near))
+        stats["epipolar_dropped"] = int((~near).sum())
     rule = track_rule(cfg, noise)
     tracks, sides = _observation_data(cams, prob, kept, cfg, rule)
-    stats = {"fine_inliers": int(inliers.sum()), "fine_matches": len(inliers), "match_noise_px": noise,
-             "ba_tracks": rule, "tracks": tracks.num_tracks, "observations": len(tracks)}
+    stats.update(ba_tracks=rule, tracks=tracks.num_tracks, observations=len(tracks))
     c2w = cams.rotation.double().cpu().numpy()
     centers = cams.center.double().cpu().numpy()
     rot = c2w.transpose(0, 2, 1)

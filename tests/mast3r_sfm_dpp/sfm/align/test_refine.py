@@ -12,7 +12,7 @@ from mast3r_sfm_dpp.sfm.align.component import align_component
 from mast3r_sfm_dpp.sfm.align.config import AlignConfig
 from mast3r_sfm_dpp.sfm.align.model import Cameras
 from mast3r_sfm_dpp.sfm.align.problem import prepare
-from mast3r_sfm_dpp.sfm.align.refine import epipolar_errors, match_noise_px, track_rule
+from mast3r_sfm_dpp.sfm.align.refine import epipolar_errors, match_noise_px, near_epipolar, track_rule
 from mast3r_sfm_dpp.testing import PRESETS, SyntheticConfig, make_scene
 
 OUTLIERS = 0.3
@@ -66,3 +66,23 @@ def test_the_fine_stage_reads_the_match_noise_and_keeps_components_for_noisy_mat
     expected = 0.674 / np.sqrt(2) * np.sqrt(PRESETS[preset].match_px ** 2 + 1 / 12)
     assert comp.stats["match_noise_px"] == pytest.approx(expected, rel=0.1)
     assert comp.stats["ba_tracks"] == ("stars" if preset == "mild" else "auto")  # 'auto': the spread test decides
+
+
+def test_the_epipolar_filter_keeps_the_true_matches_and_drops_the_random_ones(truth):
+    prob, cams = truth
+    err = epipolar_errors(cams, prob.matches)
+    true = err <= np.sqrt(2) / 2 + 1e-6
+    near = near_epipolar(cams, prob.matches, match_noise_px(cams, prob.matches), 5.0)
+    assert near[true].all()
+    # a random pixel pair lands within 5 gauges (about 1.5 px) of its epipolar line in a few percent of the draws
+    assert (~near[~true]).mean() > 0.9
+    assert not near_epipolar(cams, prob.matches, 0.1, 1.0)[err > 0.1 + 1e-9].any()
+
+
+def test_epipolar_errors_in_blocks_are_those_of_one_block(truth, monkeypatch):
+    prob, cams = truth
+    whole = epipolar_errors(cams, prob.matches)
+    from mast3r_sfm_dpp.sfm.align import refine
+    monkeypatch.setattr(refine, "EPIPOLAR_SAMPLE", 97)
+    assert len(prob.matches) > 3 * 97
+    np.testing.assert_allclose(epipolar_errors(cams, prob.matches), whole, rtol=0, atol=1e-12)
