@@ -229,8 +229,9 @@ class AlignConfig:
     Measured (ATE_rel, 48-camera open rings at 256x192, fine stage rerun on one coarse result, mean of seeds 0-3,
     off -> 5 -> 8): 25 % outlier matches 0.830 -> 0.791 -> 0.812 %, 'mild' 0.542 -> 0.541 -> 0.539 %, 'hard'
     1.796 -> 1.786 -> 1.791 %; off -> 5: the 16- and 128-camera 'mild' rings 0.680 -> 0.675 % and 1.094 -> 1.099 %,
-    128-camera streets at 96x72 (seed 0) unchanged, 0.643 and (5 cm apart) 1.028 %. It drops about 150 of 156k observations on the outlier ring. Tightening the bundle
-    adjustment's own bound instead (3 or 2.5 px, or 3x the median reprojection error) is no better or worse."""
+    128-camera streets at 96x72 (seed 0) unchanged, 0.643 and (5 cm apart) 1.028 %. It drops about 150 of 156k
+    observations on the outlier ring. Tightening the bundle adjustment's own bound instead (3 or 2.5 px, or 3x the
+    median reprojection error) is no better, or worse."""
     opt_pp: bool = True
     """Optimise the principal points in the fine stage."""
     shared_intrinsics: bool = False

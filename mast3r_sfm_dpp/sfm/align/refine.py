@@ -117,10 +117,15 @@ def match_noise_px(cams: Cameras, matches: MatchSet) -> float:
     return float(np.median(epipolar_errors(cams, matches.select(torch.arange(0, len(matches), stride)))))
 
 
+NOISE_FLOOR_PX = 0.1
+"""The least noise :func:`near_epipolar` assumes (integer-pixel matches alone measure about 0.17 px), so that a
+gauge near zero (a handful of matches the coarse stage fits exactly) does not drop good matches."""
+
+
 def near_epipolar(cams: Cameras, matches: MatchSet, noise_px: float, factor: float) -> np.ndarray:
-    """(M,) whether each match lies within ``factor`` times ``noise_px`` (the gauge, :func:`match_noise_px`) of its
-    cameras' epipolar geometry (Sampson distance)."""
-    return epipolar_errors(cams, matches) <= factor * noise_px
+    """(M,) whether each match lies within ``factor`` times ``noise_px`` (the gauge, :func:`match_noise_px`; at least
+    :data:`NOISE_FLOOR_PX`) of its cameras' epipolar geometry (Sampson distance)."""
+    return epipolar_errors(cams, matches) <= factor * max(noise_px, NOISE_FLOOR_PX)
 
 
 def track_rule(cfg: AlignConfig, noise_px: float) -> TrackRule:

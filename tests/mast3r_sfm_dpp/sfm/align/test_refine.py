@@ -12,7 +12,7 @@ from mast3r_sfm_dpp.sfm.align.component import align_component
 from mast3r_sfm_dpp.sfm.align.config import AlignConfig
 from mast3r_sfm_dpp.sfm.align.model import Cameras
 from mast3r_sfm_dpp.sfm.align.problem import prepare
-from mast3r_sfm_dpp.sfm.align.refine import epipolar_errors, match_noise_px, near_epipolar, track_rule
+from mast3r_sfm_dpp.sfm.align.refine import NOISE_FLOOR_PX, epipolar_errors, match_noise_px, near_epipolar, track_rule
 from mast3r_sfm_dpp.testing import PRESETS, SyntheticConfig, make_scene
 
 OUTLIERS = 0.3
@@ -77,6 +77,8 @@ def test_the_epipolar_filter_keeps_the_true_matches_and_drops_the_random_ones(tr
     # a random pixel pair lands within 5 gauges (about 1.5 px) of its epipolar line in a few percent of the draws
     assert (~near[~true]).mean() > 0.9
     assert not near_epipolar(cams, prob.matches, 0.1, 1.0)[err > 0.1 + 1e-9].any()
+    # a gauge of zero still keeps what lies within the floor
+    np.testing.assert_array_equal(near_epipolar(cams, prob.matches, 0.0, 3.0), err <= 3.0 * NOISE_FLOOR_PX)
 
 
 def test_epipolar_errors_in_blocks_are_those_of_one_block(truth, monkeypatch):
