@@ -108,13 +108,16 @@ def epipolar_errors(cams: Cameras, matches: MatchSet) -> np.ndarray:
     return out
 
 
-def match_noise_px(cams: Cameras, matches: MatchSet) -> float:
+def match_noise_px(cams: Cameras, matches: MatchSet, errors: np.ndarray | None = None) -> float:
     """The median Sampson distance (px) of ``matches`` under ``cams``: the matches' pixel noise across the epipolar
-    lines, plus what the cameras' own error adds (at most :data:`EPIPOLAR_SAMPLE` matches, evenly strided)."""
+    lines, plus what the cameras' own error adds (at most :data:`EPIPOLAR_SAMPLE` matches, evenly strided).
+    ``errors`` (M,): the :func:`epipolar_errors` of all ``matches`` where they are already computed."""
     if len(matches) == 0:
         return 0.0
     stride = -(-len(matches) // EPIPOLAR_SAMPLE)
-    return float(np.median(epipolar_errors(cams, matches.select(torch.arange(0, len(matches), stride)))))
+    if errors is None:
+        return float(np.median(epipolar_errors(cams, matches.select(torch.arange(0, len(matches), stride)))))
+    return float(np.median(errors[::stride]))
 
 
 NOISE_FLOOR_PX = 0.1
@@ -122,10 +125,10 @@ NOISE_FLOOR_PX = 0.1
 gauge near zero (a handful of matches the coarse stage fits exactly) does not drop good matches."""
 
 
-def near_epipolar(cams: Cameras, matches: MatchSet, noise_px: float, factor: float) -> np.ndarray:
-    """(M,) whether each match lies within ``factor`` times ``noise_px`` (the gauge, :func:`match_noise_px`; at least
-    :data:`NOISE_FLOOR_PX`) of its cameras' epipolar geometry (Sampson distance)."""
-    return epipolar_errors(cams, matches) <= factor * max(noise_px, NOISE_FLOOR_PX)
+def near_epipolar(errors: np.ndarray, noise_px: float, factor: float) -> np.ndarray:
+    """(M,) whether each match's Sampson distance ``errors`` (M,, :func:`epipolar_errors`) is within ``factor`` times
+    ``noise_px`` (the gauge, :func:`match_noise_px`; at least :data:`NOISE_FLOOR_PX`)."""
+    return errors <= factor * max(noise_px, NOISE_FLOOR_PX)
 
 
 def track_rule(cfg: AlignConfig, noise_px: float) -> TrackRule:
@@ -163,10 +166,11 @@ def refine(prob: Problem, cfg: AlignConfig) -> tuple[Refined, dict]:
         r = losses.coarse_residuals(cams, prob.matches, cfg.pixel_sigma, cfg.depth_sigma)
     inliers = r <= cfg.fine_outlier_factor * cfg.coarse_scale
     kept = prob.matches.select(inliers)
-    noise = match_noise_px(cams, kept)
+    errors = epipolar_errors(cams, kept) if cfg.fine_epipolar_factor > 0 else None  # the filter needs them all
+    noise = match_noise_px(cams, kept, errors)
     stats = {"fine_inliers": int(inliers.sum()), "fine_matches": len(inliers), "match_noise_px": noise}
-    if cfg.fine_epipolar_factor > 0:
-        near = near_epipolar(cams, kept, noise, cfg.fine_epipolar_factor)
+    if errors is not None:
+        near = near_epipolar(errors, noise, cfg.fine_epipolar_factor)
         kept = kept.select(torch.from_numpy(near))
         stats["epipolar_dropped"] = int((~near).sum())
     rule = track_rule(cfg, noise)

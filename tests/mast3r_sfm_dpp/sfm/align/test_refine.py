@@ -48,6 +48,7 @@ def test_the_noise_gauge_is_the_median_and_samples_evenly(truth, monkeypatch):
     from mast3r_sfm_dpp.sfm.align import refine
     monkeypatch.setattr(refine, "EPIPOLAR_SAMPLE", len(prob.matches) // 7)
     assert match_noise_px(cams, prob.matches) == pytest.approx(float(np.median(err[::8])))  # every 8th match
+    assert match_noise_px(cams, prob.matches, err) == pytest.approx(float(np.median(err[::8])))  # given the errors
 
 
 def test_auto_takes_stars_for_precise_matches_and_leaves_noisy_ones_to_the_spread_test():
@@ -72,13 +73,13 @@ def test_the_epipolar_filter_keeps_the_true_matches_and_drops_the_random_ones(tr
     prob, cams = truth
     err = epipolar_errors(cams, prob.matches)
     true = err <= np.sqrt(2) / 2 + 1e-6
-    near = near_epipolar(cams, prob.matches, match_noise_px(cams, prob.matches), 5.0)
+    near = near_epipolar(err, match_noise_px(cams, prob.matches), 5.0)
     assert near[true].all()
     # a random pixel pair lands within 5 gauges (about 1.5 px) of its epipolar line in a few percent of the draws
     assert (~near[~true]).mean() > 0.9
-    assert not near_epipolar(cams, prob.matches, 0.1, 1.0)[err > 0.1 + 1e-9].any()
+    assert not near_epipolar(err, 0.1, 1.0)[err > 0.1 + 1e-9].any()
     # a gauge of zero still keeps what lies within the floor
-    np.testing.assert_array_equal(near_epipolar(cams, prob.matches, 0.0, 3.0), err <= 3.0 * NOISE_FLOOR_PX)
+    np.testing.assert_array_equal(near_epipolar(err, 0.0, 3.0), err <= 3.0 * NOISE_FLOOR_PX)
 
 
 def test_epipolar_errors_in_blocks_are_those_of_one_block(truth, monkeypatch):
