@@ -196,14 +196,18 @@ class AlignConfig:
     per image, Cauchy kernel at 3 sigmas), used on components whose focal is below :attr:`ba_depth_focal_px`;
     0 disables it (plain bundle adjustment, as COLMAP, with our tracks, initialisation and focal). Measured on
     the 48-camera open 'mild' ring at 96x72, seeds 0-3 (ATE_rel): no prior 4.8-6.9 %, sigma 0.02 3.7-4.0 %, 0.03
-    3.0-3.3 %, 0.05 2.2-2.8 %, 0.1 3.6-4.4 %; the Adam stage 3.1-5.1 %."""
+    3.0-3.3 %, 0.05 2.2-2.8 %, 0.1 3.6-4.4 %; the Adam stage 3.1-5.1 %. 128-camera streets at 96x72 (mean of seeds
+    0-3, fine stage rerun on one coarse result; no prior / 0.03 / 0.05 / 0.1): 1.136 / 0.717 / 0.579 / 0.582 %, and
+    5 cm apart 1.104 / 0.977 / 0.845 / 1.058 %."""
     ba_depth_focal_px: float = 160.0
     """The depth prior applies to a component whose median focal (px, network resolution) is below this. Measured on
     the 48-camera open 'mild' ring (ATE_rel, seeds 0 / 1; focal = 0.87 x width), with the prior / without / the Adam
     stage: width 96 (83 px) 3.30 % (sigma 0.03) / 5.79 % / 3.88 % (seeds 1-3 at sigma 0.05: 2.2-2.8 % / 4.8-6.9 % /
     3.1-5.1 %); 128 (111 px) 1.64 / 1.99 %, 2.32 / - %, 2.01 / 1.85 %; 160 (139 px) 1.39 / 1.76 %, 2.35 / 1.89 %,
     1.40 / 1.91 %; 192 (166 px) 1.08 / 1.40 %, 1.29 / 1.04 %, 1.10 / 1.04 %; 256 (222 px) 1.19 %, 0.65 %, 0.93 %.
-    Network images of 512 (about 440 px) and 224 (about 195 px) are above it."""
+    Network images of 512 (about 440 px) and 224 (about 195 px) are above it. The length of a chain is no rule for
+    it: on the 128-camera open ring at 256x192 the prior helps (four seeds, 1.099 -> 0.762 %), at 512x384 it costs
+    (seed 0: 0.281 -> 0.658 %), as on the 48-camera ring at 256x192 (0.541 -> 0.793 %)."""
     fine_loss: str = "cauchy"
     """Robust kernel of the reprojection errors (px). The official rho_0.5 ('gamma-0.5') is available;
     measured on the §8.2 scenes, a Cauchy kernel (quadratic for inliers) gives better poses."""
