@@ -91,19 +91,21 @@ class _Sides:
 
 EPIPOLAR_SAMPLE = 100_000
 """Matches whose epipolar distances give :func:`match_noise_px` (an even stride over all of them)."""
+EPIPOLAR_BLOCK = 100_000
+"""Matches whose per-match 3x3 matrices :func:`epipolar_errors` builds at once (bounded memory at 1,000 cameras)."""
 
 
 def epipolar_errors(cams: Cameras, matches: MatchSet) -> np.ndarray:
     """(M,) Sampson distance (px) of every match to the epipolar geometry of its two cameras (in blocks of
-    :data:`EPIPOLAR_SAMPLE` matches, so that the per-match matrices stay small)."""
+    :data:`EPIPOLAR_BLOCK` matches, so that the per-match matrices stay small)."""
     rot, center = cams.rotation.double().cpu().numpy(), cams.center.double().cpu().numpy()
     focal, pp = cams.focal.double().cpu().numpy(), cams.pp.double().cpu().numpy()
     K = np.stack([intrinsics_matrix(f, cx, cy) for f, (cx, cy) in zip(focal, pp)])
     a, b = matches.img_a.cpu().numpy(), matches.img_b.cpu().numpy()
     uv_a, uv_b = matches.uv_a.double().cpu().numpy(), matches.uv_b.double().cpu().numpy()
     out = np.zeros(len(a))
-    for s in range(0, len(a), EPIPOLAR_SAMPLE):
-        i, j, k = a[s:s + EPIPOLAR_SAMPLE], b[s:s + EPIPOLAR_SAMPLE], slice(s, s + EPIPOLAR_SAMPLE)
+    for s in range(0, len(a), EPIPOLAR_BLOCK):
+        i, j, k = a[s:s + EPIPOLAR_BLOCK], b[s:s + EPIPOLAR_BLOCK], slice(s, s + EPIPOLAR_BLOCK)
         out[k] = sampson_errors(rot[i], center[i], K[i], rot[j], center[j], K[j], uv_a[k], uv_b[k])
     return out
 

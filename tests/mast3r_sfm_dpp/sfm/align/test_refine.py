@@ -86,6 +86,6 @@ def test_epipolar_errors_in_blocks_are_those_of_one_block(truth, monkeypatch):
     prob, cams = truth
     whole = epipolar_errors(cams, prob.matches)
     from mast3r_sfm_dpp.sfm.align import refine
-    monkeypatch.setattr(refine, "EPIPOLAR_SAMPLE", 97)
+    monkeypatch.setattr(refine, "EPIPOLAR_BLOCK", 97)
     assert len(prob.matches) > 3 * 97
     np.testing.assert_allclose(epipolar_errors(cams, prob.matches), whole, rtol=0, atol=1e-12)
