@@ -31,8 +31,8 @@ PAIRWISE_OPTIONS = [*WEIGHTS_OPTIONS, *GRAPH_OPTIONS, "on_bad_image", *PREPROCES
                     "timeout_s"]
 FILTER_OPTIONS = [*TAU_OPTIONS, "filter_enabled", "min_matches"]
 ALIGN_OPTIONS = ["align.level", "align.init", "align.shared_intrinsics", "align.known_intrinsics", "align.niter1",
-                 "align.niter2", "align.fine_solver", "align.ba_depth_sigma", "align.known_poses", "align.device",
-                 "align.num_threads"]
+                 "align.niter2", "align.fine_solver", "align.ba_depth_sigma", "align.ba_refine_pp", "align.known_poses",
+                 "align.device", "align.num_threads"]
 KNOWN_CAMERA_OPTIONS = ["intrinsics", "poses", "exif_focal_prior"]
 MASK_OPTIONS = ["masks"]
 VIDEO_OPTIONS = ["video.fps", "video.every", "video.blur_ratio", "video.duplicate_diff", "video.frames"]

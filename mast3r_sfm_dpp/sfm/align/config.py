@@ -190,7 +190,8 @@ class AlignConfig:
     """Std of the log-focal prior around an EXIF focal (``ImageMeta.focal_prior``), which replaces the point-map
     prior of that image (EXIF focals are typically within a few percent: lens rounding, crops, focus breathing)."""
     ba_pp_prior: float = 0.001
-    """Std of the prior on the principal point (fraction of the image size) in the bundle adjustment."""
+    """Std of the prior on the principal point (fraction of the image size) in the bundle adjustment, where it
+    refines them (:attr:`ba_refine_pp`)."""
     ba_depth_sigma: float = 0.05
     """Relative depth error assumed for the point maps' depth prior in the bundle adjustment (one free scale
     per image, Cauchy kernel at 3 sigmas), used on components whose focal is below :attr:`ba_depth_focal_px`;
@@ -237,7 +238,17 @@ class AlignConfig:
     observations on the outlier ring. Tightening the bundle adjustment's own bound instead (3 or 2.5 px, or 3x the
     median reprojection error) is no better, or worse."""
     opt_pp: bool = True
-    """Optimise the principal points in the fine stage."""
+    """Optimise the principal points in the fine stage (the bundle adjustment only with :attr:`ba_refine_pp`)."""
+    ba_refine_pp: bool = False
+    """The bundle adjustment refines the principal points too (with :attr:`opt_pp`). Off by default, as in COLMAP's
+    mapper (``refine_principal_point = false``): they stay at the image centre (or the given intrinsics), because
+    the reprojections of a narrow field of view trade per-image principal points against the rotations. Measured
+    (ATE_rel, mean of seeds 0-3, the fine stage rerun on one coarse result, refined -> held): 48-camera open rings
+    at 512x384 'mild' 0.244 -> 0.208 % and 25 % outliers 0.276 -> 0.227 %; at 256x192 'mild' 0.541 -> 0.505 %,
+    'hard' 1.786 -> 1.741 %, outliers 0.791 -> 0.762 %, the 16- and 128-camera 'mild' rings 0.675 -> 0.663 % and
+    1.099 -> 1.005 %; at 96x72 unchanged (48-camera ring 2.880 -> 2.885 %, 128-camera streets 0.579 -> 0.582 %).
+    The synthetic principal point is the image centre, where the alignment starts. On photographs it is off by a
+    little; refined under its prior (:attr:`ba_pp_prior`, 0.5 px at 512) it could not follow that either."""
     shared_intrinsics: bool = False
     """One focal and one principal point for all images (same camera; needs one image size)."""
     known_intrinsics: bool = False

@@ -89,3 +89,19 @@ def test_epipolar_errors_in_blocks_are_those_of_one_block(truth, monkeypatch):
     monkeypatch.setattr(refine, "EPIPOLAR_BLOCK", 97)
     assert len(prob.matches) > 3 * 97
     np.testing.assert_allclose(epipolar_errors(cams, prob.matches), whole, rtol=0, atol=1e-12)
+
+
+def test_the_bundle_adjustment_holds_the_principal_points_unless_asked():
+    """The synthetic cameras' principal point is the image centre, where the alignment starts: by default the
+    bundle adjustment keeps it there exactly (as COLMAP's mapper), with ``ba_refine_pp`` it moves them within their
+    prior (``ba_pp_prior`` of the image size)."""
+    scene = make_scene(SyntheticConfig(n_images=4, width=96, height=72, span_deg=30.0, preset="mild"))
+    cfg = AlignConfig(num_threads=1, niter1=60, niter2=20)
+    centre = scene.K[0, :2, 2]
+    held = align_component(scene.artefacts, scene.images, cfg, progress=False)
+    assert held.stats["stage"] == "refine"
+    assert all(np.array_equal(im.K[:2, 2], centre) for im in held.images)
+    freed = align_component(scene.artefacts, scene.images, replace(cfg, ba_refine_pp=True), progress=False)
+    moved = np.abs(np.stack([im.K[:2, 2] for im in freed.images]) - centre)
+    assert moved.max() > 1e-3
+    assert moved.max() < 5 * cfg.ba_pp_prior * 96
