@@ -246,7 +246,8 @@ class AlignConfig:
     (ATE_rel, mean of seeds 0-3, the fine stage rerun on one coarse result, refined -> held): 48-camera open rings
     at 512x384 'mild' 0.244 -> 0.208 % and 25 % outliers 0.276 -> 0.227 % (the 128-camera ring 0.336 ->
     0.264 %); at 256x192 'mild' 0.541 -> 0.505 %, 'hard' 1.786 -> 1.741 %, outliers 0.791 -> 0.762 %, the 16- and
-    128-camera 'mild' rings 0.675 -> 0.663 % and 1.099 -> 1.005 %; at 96x72 unchanged (48-camera ring 2.880 -> 2.885 %, 128-camera streets 0.579 -> 0.582 %).
+    128-camera 'mild' rings 0.675 -> 0.663 % and 1.099 -> 1.005 %; at 96x72 unchanged (48-camera ring 2.880 ->
+    2.885 %, 128-camera streets 0.579 -> 0.582 %).
     The synthetic principal point is the image centre, where the alignment starts. On photographs it is off by a
     little; refined under its prior (:attr:`ba_pp_prior`, 0.5 px at 512) it could not follow that either."""
     shared_intrinsics: bool = False
