@@ -238,11 +238,11 @@ class AlignConfig:
     observations on the outlier ring. Tightening the bundle adjustment's own bound instead (3 or 2.5 px, or 3x the
     median reprojection error) is no better, or worse."""
     opt_pp: bool = True
-    """Optimise the principal points in the fine stage (the bundle adjustment only with :attr:`ba_refine_pp`)."""
+    """Optimise the principal points in the Adam fine stage (the bundle adjustment's is :attr:`ba_refine_pp`)."""
     ba_refine_pp: bool = False
-    """The bundle adjustment refines the principal points too (with :attr:`opt_pp`). Off by default, as in COLMAP's
-    mapper (``refine_principal_point = false``): they stay at the image centre (or the given intrinsics), because
-    the reprojections of a narrow field of view trade per-image principal points against the rotations. Measured
+    """The bundle adjustment refines the principal points too. Off by default, as in COLMAP's mapper
+    (``refine_principal_point = false``): they stay at the image centre (or the given intrinsics), because the
+    reprojections of a narrow field of view trade per-image principal points against the rotations. Measured
     (ATE_rel, mean of seeds 0-3, the fine stage rerun on one coarse result, refined -> held): 48-camera open rings
     at 512x384 'mild' 0.244 -> 0.208 % and 25 % outliers 0.276 -> 0.227 % (the 128-camera ring 0.336 ->
     0.264 %); at 256x192 'mild' 0.541 -> 0.505 %, 'hard' 1.786 -> 1.741 %, outliers 0.791 -> 0.762 %, the 16- and

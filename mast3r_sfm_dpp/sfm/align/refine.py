@@ -72,7 +72,7 @@ def _options(cfg: AlignConfig, root: int, focal: np.ndarray) -> BundleOptions:
                          depth_sigma=depth_prior_sigma(cfg, focal),
                          depth_cells=cfg.ba_depth_cells,
                          focal_sigma=cfg.ba_focal_prior, pp_sigma=cfg.ba_pp_prior, intrinsics=intrinsics,
-                         optimize_pp=cfg.opt_pp and cfg.ba_refine_pp, max_iterations=cfg.niter2, root=root)
+                         optimize_pp=cfg.ba_refine_pp, max_iterations=cfg.niter2, root=root)
 
 
 @dataclass
